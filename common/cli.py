@@ -1,0 +1,66 @@
+"""The `bher` command: subcommands dispatch lazily so `bher --help` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bher.common.config import ConfigError, add_arguments, build_config, overrides_from_args
+
+
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="run Algorithm 2 synchronously in this process",
+        description="Train BHER in one process (paper Algorithm 2): every head plays an episode "
+        "per cycle, Algorithm 1 fills the HER buffer with variance-scored hindsight transitions, "
+        "every head is updated on its own prioritized minibatch, and every head is evaluated "
+        "without noise after each epoch. Writes config.toml, metrics.csv and checkpoint.pt to "
+        "the run directory. Options default to the environment's preset; --config FILE (TOML) "
+        "overrides the preset and options given here override the file.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--config", metavar="FILE", default=None, help="TOML configuration file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_arguments(p)
+    p.set_defaults(func=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    cfg = build_config(file=args.config, overrides=overrides_from_args(args))
+    from bher.learner.trainer import train
+
+    print(f"bher train: env {cfg.env}, {cfg.agent.heads} heads, {cfg.epochs} epochs x "
+          f"{cfg.n_cycles} cycles x {cfg.n_batches} updates (batch {cfg.batch_size}), priority "
+          f"{cfg.replay.priority} T={cfg.replay.temperature:g}, run dir {cfg.run_dir()}",
+          flush=True)
+    result = train(cfg, progress=not args.no_progress)
+    print(f"final success rate {result.success_rates[-1]:.3f}; run directory {result.run_dir}")
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bher",
+        description="Bootstrapped Hindsight Experience Replay with Counterintuitive "
+        "Prioritization.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _train_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"bher: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bher: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,329 @@
+"""Typed run configuration: dataclasses, per-environment presets, TOML load/save, CLI overrides.
+
+Every field carries a docstring right below it; `field_docs` reads them from the source so that
+`--help` shows the same text as the code. Precedence: dataclass default < environment preset <
+TOML file < command line.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import textwrap
+import tomllib
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import tomli_w
+
+PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
+
+
+@dataclass
+class AgentConfig:
+    """Multi-head DDPG (bootstrapped actor and critic)."""
+
+    heads: int = 8
+    """K, the number of bootstrapped heads of the actor and of the critic (paper: 8)."""
+    hidden: int = 256
+    """Width of every hidden layer (authors: 256)."""
+    shared_layers: int = 2
+    """Hidden layers in the trunk shared by all heads; each head adds one more and its output."""
+    gamma: float = 0.0
+    """Discount; 0 means 1 - 1/T from the episode length (0.98 for T = 50)."""
+    polyak: float = 0.95
+    """Target networks: target <- polyak * target + (1 - polyak) * main, once per cycle."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+    action_l2: float = 1.0
+    """Weight of the L2 penalty on the actor's actions (in units of max_u)."""
+    clip_obs: float = 200.0
+    """Observations and goals are clipped to +-clip_obs before normalization."""
+    norm_eps: float = 0.01
+    """Smallest standard deviation the normalizer divides by."""
+    norm_clip: float = 5.0
+    """Normalized inputs are clipped to +-norm_clip."""
+    noise_eps: float = 0.2
+    """Gaussian exploration noise, as a fraction of max_u."""
+    random_eps: float = 0.3
+    """Probability of a uniformly random action during exploration."""
+    device: str = "auto"
+    """Torch device of the learner: auto (cuda when present), cpu or cuda."""
+
+
+@dataclass
+class ReplayConfig:
+    """Original buffer, hindsight relabeling and the prioritized HER buffer."""
+
+    buffer_size: int = 1_000_000
+    """Capacity of the original buffer B_o in transitions (whole episodes, FIFO)."""
+    replay_k: int = 4
+    """HER 'future' ratio: a sampled transition is relabeled with probability 1 - 1/(1 + k)."""
+    priority: str = "low-variance"
+    """Sampling from B_h: low-variance (paper eq. 2), high-variance or uniform."""
+    temperature: float = 9.0
+    """T of eq. 2, the sharpness of the priority distribution (paper Table 1)."""
+    priority_eps: float = 1e-6
+    """epsilon of eq. 2."""
+    her_buffer_size: int = 0
+    """Capacity of B_h in transitions; 0 means batch_size * n_batches * heads (the authors')."""
+    refill: int = 0
+    """Relabeled transitions scored and pushed into B_h per cycle; 0 means her_buffer_size."""
+    weight_by_priority: bool = True
+    """Weight each sample's losses by its priority, normalized to mean 1 in its minibatch."""
+
+
+@dataclass
+class TrainConfig:
+    """One training run of Algorithm 2."""
+
+    env: str = "Point2DLargeEnv"
+    """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
+    HandReach, HandManipulatePenRotate) or any gymnasium goal-env id."""
+    epochs: int = 30
+    """Training epochs M (paper: 30 for goal reaching, 100 for robotics)."""
+    n_cycles: int = 1
+    """Cycles N per epoch; a cycle is one episode per head, then n_batches updates."""
+    batch_size: int = 64
+    """Minibatch size of each head."""
+    n_batches: int = 5
+    """Updates per cycle (each update steps every head on its own minibatch)."""
+    n_test_rollouts: int = 10
+    """Evaluation rollouts per epoch; in each rollout every head plays one noise-free episode."""
+    seed: int = 0
+    """Seed of numpy, torch and the environments; same seed, same numbers."""
+    out: str = ""
+    """Run directory; empty means runs/<env>-<priority>-s<seed>."""
+    torch_threads: int = 0
+    """torch intra-op threads; 0 leaves torch's default."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """Network and DDPG settings."""
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    """Buffer and priority settings."""
+
+    def her_buffer_size(self) -> int:
+        return self.replay.her_buffer_size or self.batch_size * self.n_batches * self.agent.heads
+
+    def refill(self) -> int:
+        return self.replay.refill or self.her_buffer_size()
+
+    def gamma(self, episode_steps: int) -> float:
+        return self.agent.gamma or 1.0 - 1.0 / episode_steps
+
+    def run_dir(self) -> Path:
+        return Path(self.out or f"runs/{self.env}-{self.replay.priority}-s{self.seed}")
+
+
+# The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches (DESIGN.md §1).
+# 30 epochs for goal reaching (batch 64), 100 for robotics control (batch 256).
+_GOAL_REACHING = {"epochs": 30, "batch_size": 64, "n_batches": 5}
+_ROBOTICS = {"epochs": 100, "batch_size": 256, "n_batches": 40, "n_cycles": 50}
+PRESETS: dict[str, dict[str, Any]] = {
+    "Point2DLargeEnv": {**_GOAL_REACHING, "n_cycles": 1, "replay": {"temperature": 9.0}},
+    "Reacher": {**_GOAL_REACHING, "n_cycles": 15, "replay": {"temperature": 9.0}},
+    "FetchReach": {**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 9.0}},
+    "SawyerReach": {**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 7.0}},
+    # Authors: 10-20 cycles of 64 x 5 for SawyerDoor; 100 epochs as a robotics task.
+    "SawyerDoor": {"epochs": 100, "batch_size": 64, "n_batches": 5, "n_cycles": 20,
+                   "replay": {"temperature": 1.0}},
+    "HandReach": {**_ROBOTICS, "replay": {"temperature": 7.0}},
+    "HandManipulatePenRotate": {**_ROBOTICS, "replay": {"temperature": 7.0}},
+}
+DEFAULT_PRESET: dict[str, Any] = {**_ROBOTICS, "replay": {"temperature": 7.0}}
+"""Any other gymnasium goal env gets the authors' robotics settings."""
+
+
+class ConfigError(ValueError):
+    """A configuration value or key that cannot be used."""
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each dataclass field, read from the class source."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for stmt, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[stmt.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def _merge(obj: Any, values: dict[str, Any], where: str) -> None:
+    """Set dataclass fields from a nested dict, checking names and types."""
+    hints = get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in values.items():
+        if key not in names:
+            raise ConfigError(f"unknown option {where}{key!r}; known: {', '.join(sorted(names))}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}{key} must be a table")
+            _merge(current, value, f"{where}{key}.")
+            continue
+        setattr(obj, key, _coerce(value, hints[key], f"{where}{key}"))
+
+
+def _coerce(value: Any, kind: Any, name: str) -> Any:
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            if not isinstance(value, bool):
+                raise ValueError(value)
+            return value
+        if kind is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError(value)
+            return int(value)
+        if kind is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: {value!r} is not a valid {kind.__name__}") from None
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Reject values that cannot train, with a message naming the option."""
+    checks = [
+        (cfg.epochs >= 1, "epochs must be >= 1"),
+        (cfg.n_cycles >= 1, "n_cycles must be >= 1"),
+        (cfg.batch_size >= 1, "batch_size must be >= 1"),
+        (cfg.n_batches >= 0, "n_batches must be >= 0"),
+        (cfg.n_test_rollouts >= 1, "n_test_rollouts must be >= 1"),
+        (cfg.agent.heads >= 1, "agent.heads must be >= 1"),
+        (cfg.agent.hidden >= 1, "agent.hidden must be >= 1"),
+        (cfg.agent.shared_layers >= 0, "agent.shared_layers must be >= 0"),
+        (0.0 <= cfg.agent.gamma < 1.0, "agent.gamma must be in [0, 1)"),
+        (0.0 <= cfg.agent.polyak <= 1.0, "agent.polyak must be in [0, 1]"),
+        (cfg.agent.device in ("auto", "cpu", "cuda"), "agent.device must be auto, cpu or cuda"),
+        (cfg.replay.priority in PRIORITY_MODES,
+         f"replay.priority must be one of {', '.join(PRIORITY_MODES)}"),
+        (cfg.replay.temperature > 0, "replay.temperature must be > 0"),
+        (cfg.replay.priority_eps > 0, "replay.priority_eps must be > 0"),
+        (cfg.replay.replay_k >= 0, "replay.replay_k must be >= 0"),
+        (cfg.replay.buffer_size >= 1, "replay.buffer_size must be >= 1"),
+        (cfg.replay.her_buffer_size >= 0, "replay.her_buffer_size must be >= 0"),
+        (cfg.replay.refill >= 0, "replay.refill must be >= 0"),
+        (cfg.torch_threads >= 0, "torch_threads must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    return cfg
+
+
+def preset_for(env: str) -> dict[str, Any]:
+    from bher.common.envs import canonical_name
+
+    return PRESETS.get(canonical_name(env), DEFAULT_PRESET)
+
+
+def build_config(
+    env: str | None = None,
+    file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> TrainConfig:
+    """Resolve a configuration: defaults, then the env preset, the TOML file, the overrides.
+
+    `overrides` is nested like the TOML file ({"agent": {"heads": 4}}).
+    """
+    from_file: dict[str, Any] = {}
+    if file is not None:
+        try:
+            from_file = tomllib.loads(Path(file).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read config file {file}: {exc}") from exc
+    overrides = overrides or {}
+    name = overrides.get("env") or env or from_file.get("env") or TrainConfig.env
+    cfg = TrainConfig()
+    _merge(cfg, preset_for(name), "preset.")
+    _merge(cfg, from_file, "")
+    _merge(cfg, overrides, "")
+    cfg.env = name
+    return validate(cfg)
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(values: dict[str, Any]) -> TrainConfig:
+    cfg = TrainConfig()
+    _merge(cfg, values, "")
+    return validate(cfg)
+
+
+def save_toml(cfg: TrainConfig, path: Path, extra: dict[str, Any] | None = None) -> None:
+    data = to_dict(cfg)
+    if extra:
+        data = {**data, **extra}
+    path.write_text(tomli_w.dumps(data))
+
+
+def load_toml(path: Path) -> TrainConfig:
+    data = tomllib.loads(path.read_text())
+    data.pop("versions", None)
+    return from_dict(data)
+
+
+ALIASES = {
+    "agent.heads": "--heads",
+    "replay.priority": "--priority",
+    "replay.temperature": "--temperature",
+    "agent.device": "--device",
+}
+"""Short flags for the options users change most."""
+
+
+def add_arguments(parser: Any, cls: type = TrainConfig, prefix: str = "") -> None:
+    """Add a `--section.field` option for every leaf field, its help from the field docstring."""
+    docs = field_docs(cls)
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            add_arguments(parser, kind, f"{prefix}{f.name}.")  # type: ignore[arg-type]
+            continue
+        default = f.default
+        name = f"{prefix}{f.name}"
+        flags = [f"--{name}".replace("_", "-")] + ([ALIASES[name]] if name in ALIASES else [])
+        parser.add_argument(
+            *flags,
+            dest=f"cfg:{prefix}{f.name}",
+            default=None,
+            metavar=kind.__name__.upper(),
+            help=f"{docs.get(f.name, '')} (default: {default!r}, or the env preset)",
+        )
+
+
+def overrides_from_args(args: Any) -> dict[str, Any]:
+    """Collect the `cfg:` options that were given into a nested override dict."""
+    out: dict[str, Any] = {}
+    for key, value in vars(args).items():
+        if not key.startswith("cfg:") or value is None:
+            continue
+        node = out
+        *parents, leaf = key[4:].split(".")
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = value
+    return out

@@ -1,0 +1,123 @@
+"""Bootstrapped networks: a trunk shared by all heads and K heads computed batched.
+
+Heads hold their weights stacked as [K, in, out] so that all heads run in one `baddbmm`: a
+`[K, B, in]` input (each head its own minibatch) gives a `[K, B, out]` output. Inputs are
+normalized here, so a network and its normalizer statistics travel together.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+class StackedLinear(nn.Module):
+    """K independent linear layers applied at once: [K, B, in] -> [K, B, out]."""
+
+    def __init__(self, heads: int, n_in: int, n_out: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)  # same init as nn.Linear
+        self.weight = nn.Parameter(torch.empty(heads, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(heads, 1, n_out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class MultiHeadMLP(nn.Module):
+    """Trunk of `shared_layers` ReLU layers, then per head one ReLU layer and a linear output."""
+
+    def __init__(self, n_in: int, n_out: int, heads: int, hidden: int, shared_layers: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = n_in
+        for _ in range(shared_layers):
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.head_hidden = StackedLinear(heads, width, hidden)
+        self.head_out = StackedLinear(heads, hidden, n_out)
+        self.heads = heads
+
+    def _heads(self, z: torch.Tensor) -> torch.Tensor:
+        return self.head_out(torch.relu(self.head_hidden(z)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [K, B, in]: head k sees x[k]. Returns [K, B, out]."""
+        k, b, _ = x.shape
+        z = self.trunk(x.reshape(k * b, -1)).reshape(k, b, -1)
+        return self._heads(z)
+
+    def forward_all(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, in]: every head sees the same batch (trunk computed once). Returns [K, B, out]."""
+        z = self.trunk(x)
+        return self._heads(z.unsqueeze(0).expand(self.heads, -1, -1))
+
+
+class InputNorm(nn.Module):
+    """Clip, then normalize (o, g) with running statistics held as buffers."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, clip_obs: float, norm_clip: float) -> None:
+        super().__init__()
+        self.register_buffer("o_mean", torch.zeros(obs_dim))
+        self.register_buffer("o_std", torch.ones(obs_dim))
+        self.register_buffer("g_mean", torch.zeros(goal_dim))
+        self.register_buffer("g_std", torch.ones(goal_dim))
+        self.clip_obs = clip_obs
+        self.norm_clip = norm_clip
+
+    def forward(self, o: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        o = torch.clamp(o, -self.clip_obs, self.clip_obs)
+        g = torch.clamp(g, -self.clip_obs, self.clip_obs)
+        o = torch.clamp((o - self.o_mean) / self.o_std, -self.norm_clip, self.norm_clip)
+        g = torch.clamp((g - self.g_mean) / self.g_std, -self.norm_clip, self.norm_clip)
+        return torch.cat([o, g], dim=-1)
+
+    def set_stats(self, o_stats: tuple[torch.Tensor, torch.Tensor],
+                  g_stats: tuple[torch.Tensor, torch.Tensor]) -> None:
+        self.o_mean.copy_(o_stats[0])
+        self.o_std.copy_(o_stats[1])
+        self.g_mean.copy_(g_stats[0])
+        self.g_std.copy_(g_stats[1])
+
+
+class Actor(nn.Module):
+    """pi_k(o, g) = max_u * tanh(head_k(trunk(norm(o, g))))."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_u: float, heads: int,
+                 hidden: int, shared_layers: int) -> None:
+        super().__init__()
+        self.net = MultiHeadMLP(obs_dim + goal_dim, act_dim, heads, hidden, shared_layers)
+        self.max_u = max_u
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [K, B, o+g] normalized inputs; head k acts on x[k]."""
+        return self.max_u * torch.tanh(self.net(x))
+
+
+class Critic(nn.Module):
+    """Q_k(o, g, u) = head_k(trunk([norm(o, g), u / max_u]))."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_u: float, heads: int,
+                 hidden: int, shared_layers: int) -> None:
+        super().__init__()
+        self.net = MultiHeadMLP(obs_dim + goal_dim + act_dim, 1, heads, hidden, shared_layers)
+        self.max_u = max_u
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """x [K, B, o+g], u [K, B, act] -> Q [K, B]."""
+        return self.net(torch.cat([x, u / self.max_u], dim=-1)).squeeze(-1)
+
+    def forward_all(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Every head on the same batch: x [B, o+g], u [B, act] -> Q [K, B]."""
+        return self.net.forward_all(torch.cat([x, u / self.max_u], dim=-1)).squeeze(-1)
+
+
+def q_variance(critic: Critic, norm: InputNorm, o: torch.Tensor, g: torch.Tensor,
+               u: torch.Tensor) -> torch.Tensor:
+    """Population variance of Q(o, g, u) across the K critic heads, per transition [B]."""
+    with torch.no_grad():
+        q = critic.forward_all(norm(o, g), u)
+        return q.var(dim=0, unbiased=False)

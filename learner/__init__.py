@@ -1,0 +1,1 @@
+"""bher.learner."""

@@ -1,0 +1,47 @@
+"""The replay's algorithm, free of any bus: B_o, 'future' relabeling, the producer that scores
+Q variance across heads, and B_h with its priority sampler (paper Algorithm 1).
+
+The synchronous trainer calls it directly; the replay service wraps it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from bher.common.config import TrainConfig
+from bher.common.types import Batch, EnvSpec, Episodes, Transitions
+from bher.replay.episodes import EpisodeBuffer
+from bher.replay.her_buffer import HERBuffer
+from bher.replay.relabel import RewardFn, sample_future
+
+ScoreFn = Callable[[Transitions], np.ndarray]
+"""Variance of Q(o, g, u) across the K critic heads, one per transition."""
+
+
+class ReplayCore:
+    def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn,
+                 rng: np.random.Generator) -> None:
+        self.cfg, self.spec, self.reward_fn, self.rng = cfg, spec, reward_fn, rng
+        self.original = EpisodeBuffer(cfg.replay.buffer_size, spec.horizon, spec.obs_dim,
+                                      spec.goal_dim, spec.act_dim)
+        self.her = HERBuffer(cfg.her_buffer_size(), spec.obs_dim, spec.goal_dim, spec.act_dim)
+        self.relabel_all = False  # the 'no original data' ablation sets it
+
+    def insert(self, episodes: Episodes) -> None:
+        self.original.store(episodes)
+
+    def refill(self, score: ScoreFn, n: int | None = None) -> Transitions:
+        """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h."""
+        n = self.cfg.refill() if n is None else n
+        tr = sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn, self.rng,
+                           relabel_all=self.relabel_all)
+        # Scored in every mode, uniform included, so the ablations record the same variances.
+        self.her.push(tr, score(tr))
+        return tr
+
+    def sample(self, heads: int, batch_size: int) -> Batch:
+        rc = self.cfg.replay
+        return self.her.sample(heads, batch_size, rc.priority, rc.temperature, rc.priority_eps,
+                               self.rng, weighted=rc.weight_by_priority)

@@ -1,0 +1,60 @@
+"""The HER buffer B_h: a small FIFO of relabeled transitions, each with its Q variance."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bher.common.types import Batch, Transitions
+from bher.replay.priority import loss_weights, sample_indices, sampling_probs
+
+
+class HERBuffer:
+    def __init__(self, capacity: int, obs_dim: int, goal_dim: int, act_dim: int) -> None:
+        self.capacity = capacity
+        self.o = np.zeros((capacity, obs_dim), np.float32)
+        self.g = np.zeros((capacity, goal_dim), np.float32)
+        self.u = np.zeros((capacity, act_dim), np.float32)
+        self.r = np.zeros(capacity, np.float32)
+        self.o2 = np.zeros((capacity, obs_dim), np.float32)
+        self.relabeled = np.zeros(capacity, bool)
+        self.variance = np.zeros(capacity, np.float64)
+        self.size = 0
+        self.next = 0
+
+    def push(self, tr: Transitions, variance: np.ndarray) -> None:
+        """Append transitions with their variances, dropping the oldest when full."""
+        n = tr.r.shape[0]
+        variance = np.asarray(variance, np.float64).reshape(-1)
+        if variance.shape != (n,) or not np.all(np.isfinite(variance)) or np.any(variance < 0):
+            raise ValueError("variances must be finite, non-negative, one per transition")
+        if n > self.capacity:  # only the newest fit
+            tr = Transitions(*(a[-self.capacity:] for a in tr))
+            variance, n = variance[-self.capacity:], self.capacity
+        slots = (self.next + np.arange(n)) % self.capacity
+        self.o[slots], self.g[slots], self.u[slots] = tr.o, tr.g, tr.u
+        self.r[slots], self.o2[slots], self.relabeled[slots] = tr.r, tr.o2, tr.relabeled
+        self.variance[slots] = variance
+        self.next = int((self.next + n) % self.capacity)
+        self.size = min(self.capacity, self.size + n)
+
+    def probs(self, mode: str, temperature: float, eps: float) -> np.ndarray:
+        return sampling_probs(self.variance[: self.size], mode, temperature, eps)
+
+    def sample(self, heads: int, batch_size: int, mode: str, temperature: float, eps: float,
+               rng: np.random.Generator, weighted: bool = True) -> Batch:
+        """One minibatch per head, each drawn independently by priority: [K, B, ...]."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty HER buffer")
+        p = self.probs(mode, temperature, eps)
+        idx = sample_indices(p, (heads, batch_size), rng)
+        tr = Transitions(o=self.o[idx], g=self.g[idx], u=self.u[idx], r=self.r[idx],
+                         o2=self.o2[idx], relabeled=self.relabeled[idx])
+        weights = loss_weights(p[idx]) if weighted else np.ones(idx.shape, np.float32)
+        return Batch(tr, weights)
+
+    def variance_by_origin(self) -> tuple[float, float]:
+        """Mean Q variance of relabeled and of original transitions now in B_h (nan if none)."""
+        v, m = self.variance[: self.size], self.relabeled[: self.size]
+        rel = float(v[m].mean()) if m.any() else float("nan")
+        orig = float(v[~m].mean()) if (~m).any() else float("nan")
+        return rel, orig

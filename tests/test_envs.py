@@ -1,0 +1,299 @@
+"""Tests of bher.common.envs: the GoalEnv interface, rewards versus is_success, seeding."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import pytest
+
+from bher.common.envs import (
+    PAPER_ENVS,
+    GoalEnv,
+    GymGoalEnv,
+    Point2DLargeEnv,
+    UnknownEnvironmentError,
+    canonical_name,
+    make_env,
+)
+
+ENVS = [*PAPER_ENVS, "FetchPush-v4", "PointMaze_UMaze-v3"]
+# Success threshold on ||ag - g|| (None: HandManipulatePenRotate, a rotation goal).
+THRESHOLDS: dict[str, float | None] = {
+    "Point2DLargeEnv": 1.0,
+    "Reacher": 0.02,
+    "FetchReach": 0.05,
+    "SawyerReach": 0.05,
+    "SawyerDoor": 0.08,
+    "HandReach": 0.01,
+    "HandManipulatePenRotate": None,
+    "FetchPush-v4": 0.05,
+    "PointMaze_UMaze-v3": 0.45,
+}
+T = 50
+
+
+class Rollout(NamedTuple):
+    env: GoalEnv
+    obs: list[dict[str, np.ndarray]]  # T + 1 observations
+    rewards: np.ndarray  # [T]
+    success: np.ndarray  # [T]
+    infos: list[dict[str, Any]]
+    terminated: list[bool]
+    truncated: list[bool]
+
+    def ag(self) -> np.ndarray:  # achieved goals after each step, [T, goal_dim]
+        return np.stack([o["achieved_goal"] for o in self.obs[1:]])
+
+    def g(self) -> np.ndarray:  # desired goals of each step, [T, goal_dim]
+        return np.stack([o["desired_goal"] for o in self.obs[1:]])
+
+
+@pytest.fixture(scope="module", params=ENVS)
+def rollout(request: pytest.FixtureRequest) -> Any:
+    env = make_env(request.param, seed=0)
+    rng = np.random.default_rng(0)
+    obs, rewards, infos, term, trunc = [env.reset()], [], [], [], []
+    for _ in range(env.max_episode_steps):
+        o, r, te, tr, info = env.step(rng.uniform(-env.max_u, env.max_u, env.action_dim))
+        obs.append(o)
+        rewards.append(r)
+        infos.append(info)
+        term.append(te)
+        trunc.append(tr)
+    success = np.array([info["is_success"] for info in infos])
+    yield Rollout(env, obs, np.array(rewards), success, infos, term, trunc)
+    env.close()
+
+
+def test_interface_and_shapes(rollout: Rollout) -> None:
+    env = rollout.env
+    assert isinstance(env, GoalEnv)
+    assert env.name == canonical_name(env.name)
+    assert env.max_episode_steps == T and env.max_u > 0
+    dims = {"observation": env.observation_dim, "achieved_goal": env.goal_dim,
+            "desired_goal": env.goal_dim}
+    for o in rollout.obs:
+        assert set(o) == set(dims)
+        for key, dim in dims.items():
+            assert o[key].shape == (dim,), key
+            assert o[key].dtype in (np.float32, np.float64), key
+
+
+def test_episode_has_exactly_T_steps(rollout: Rollout) -> None:
+    assert len(rollout.obs) == T + 1
+    assert rollout.truncated == [False] * (T - 1) + [True]
+    assert not any(rollout.terminated)
+
+
+def test_reward_agrees_with_is_success(rollout: Rollout) -> None:
+    env, ag, g = rollout.env, rollout.ag(), rollout.g()
+    assert set(np.unique(rollout.success)) <= {0.0, 1.0}
+    single = np.array([env.compute_reward(a, b) for a, b in zip(ag, g, strict=True)])
+    batched = env.compute_reward(ag, g)
+    assert batched.shape == (T,) and batched.dtype == np.float32
+    np.testing.assert_array_equal(batched, single)
+    np.testing.assert_array_equal(batched == 0.0, rollout.success == 1.0)
+    np.testing.assert_array_equal(batched, rollout.rewards.astype(np.float32))
+
+
+def test_success_case_is_rewarded(rollout: Rollout) -> None:
+    env, g = rollout.env, rollout.g()
+    np.testing.assert_array_equal(env.compute_reward(g, g.copy()), np.zeros(T, np.float32))
+    ag = rollout.ag()
+    np.testing.assert_array_equal(env.compute_reward(ag, ag.copy()), np.zeros(T, np.float32))
+    threshold = THRESHOLDS[rollout.env.name]
+    if threshold is None:
+        return  # rotation goal: see test_pen_rotation_goal
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=g.shape)
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    near = env.compute_reward(g + 0.5 * threshold * direction, g)
+    far = env.compute_reward(g + 2.0 * threshold * direction, g)
+    np.testing.assert_array_equal(near, np.zeros(T, np.float32))
+    np.testing.assert_array_equal(far, -np.ones(T, np.float32))
+
+
+def test_compute_reward_is_vectorized(rollout: Rollout) -> None:
+    env, ag, g = rollout.env, rollout.ag(), rollout.g()
+    rng = np.random.default_rng(2)
+    # mix of real pairs, identical pairs and goals swapped between steps: both outcomes occur
+    a = np.concatenate([ag[:4], g[:4], ag[rng.permutation(T)[:4]]])
+    b = np.concatenate([g[:4], g[:4], ag[:4]])
+    single = np.array([env.compute_reward(x, y) for x, y in zip(a, b, strict=True)])
+    flat = env.compute_reward(a, b)
+    grid = env.compute_reward(a.reshape(3, 4, -1), b.reshape(3, 4, -1))
+    assert flat.shape == (12,) and grid.shape == (3, 4)
+    assert flat.dtype == np.float32 and grid.dtype == np.float32
+    np.testing.assert_array_equal(flat, single)
+    np.testing.assert_array_equal(grid.reshape(-1), single)
+    assert set(np.unique(single)) <= {0.0, -1.0}
+
+
+def test_same_seed_same_first_observation(rollout: Rollout) -> None:
+    env = rollout.env
+    first, again = env.reset(seed=3), env.reset(seed=3)
+    envs = [make_env(env.name, seed=3), make_env(env.name)]
+    try:
+        fresh, fresh_too = envs[0].reset(), envs[1].reset(seed=3)
+    finally:
+        for other in envs:
+            other.close()
+    for key in first:
+        np.testing.assert_array_equal(fresh[key], fresh_too[key])
+        # re-resetting one instance: MuJoCo solver state carried over in gymnasium-robotics'
+        # hand-manipulation reset leaves ~1e-14 differences; fresh instances are exact
+        np.testing.assert_allclose(first[key], again[key], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(first[key], fresh[key], rtol=0, atol=1e-12)
+    assert not np.array_equal(env.reset(seed=4)["desired_goal"], first["desired_goal"])
+
+
+def test_unknown_name_lists_known_names() -> None:
+    with pytest.raises(UnknownEnvironmentError) as info:
+        make_env("NoSuchEnv-v0")
+    assert isinstance(info.value, ValueError)
+    for name in PAPER_ENVS:
+        assert name in str(info.value)
+    assert "gymnasium" in str(info.value)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "FetchReachDense-v4"])
+def test_non_goal_or_dense_gym_env_is_rejected(env_id: str) -> None:
+    with pytest.raises(ValueError, match="not a goal env|dense"):
+        make_env(env_id)
+
+
+def test_canonical_name() -> None:
+    assert canonical_name("FetchReach-v4") == "FetchReach"
+    assert canonical_name("HandReach-v3") == "HandReach"
+    assert canonical_name("HandManipulatePenRotate-v1") == "HandManipulatePenRotate"
+    assert canonical_name("Reacher-v5") == "Reacher"
+    assert canonical_name("FetchPush-v4") == "FetchPush-v4"
+    for name in PAPER_ENVS:
+        assert canonical_name(name) == name
+
+
+def test_point2d_rules_by_hand() -> None:
+    env = Point2DLargeEnv(seed=5)
+    obs = env.reset()
+    pos, goal = obs["observation"], obs["desired_goal"]
+    assert np.all(np.abs(pos) <= 4.0) and np.all(np.abs(goal) <= 4.0)
+    np.testing.assert_array_equal(obs["achieved_goal"], pos)
+    o, r, _, _, info = env.step(np.array([5.0, -0.25]))  # x clipped to +1
+    expected = np.clip(pos + np.array([1.0, -0.25]), -4.0, 4.0)
+    np.testing.assert_allclose(o["observation"], expected)
+    np.testing.assert_array_equal(o["desired_goal"], goal)
+    assert info["is_success"] == float(np.linalg.norm(expected - goal) < 1.0) == r + 1.0
+    for _ in range(8):
+        o, *_ = env.step(np.array([-3.0, 7.0]))
+    np.testing.assert_array_equal(o["observation"], [-4.0, 4.0])  # arena clip
+    g = np.zeros(2)
+    assert env.compute_reward(np.array([0.999, 0.0]), g) == 0.0
+    assert env.compute_reward(np.array([1.0, 0.0]), g) == -1.0
+    assert env.compute_reward(np.array([0.6, -0.8001]), g) == -1.0
+    # scripted policy reaches the goal: success is reported by step
+    obs = env.reset()
+    for _ in range(T):
+        obs, r, _, _, info = env.step(obs["desired_goal"] - obs["achieved_goal"])
+    assert info["is_success"] == 1.0 and r == 0.0
+
+
+def test_fetch_reach_scripted_success() -> None:
+    env = make_env("FetchReach", seed=0)
+    obs, successes = env.reset(), []
+    for _ in range(T):
+        action = np.zeros(env.action_dim)
+        action[:3] = np.clip(10.0 * (obs["desired_goal"] - obs["achieved_goal"]), -1, 1)
+        obs, r, _, _, info = env.step(action)
+        successes.append(info["is_success"])
+        assert (env.compute_reward(obs["achieved_goal"], obs["desired_goal"]) == 0) == (
+            info["is_success"] == 1.0)
+    env.close()
+    assert successes[-1] == 1.0
+
+
+def test_sawyer_reach_matches_meta_world() -> None:
+    env: Any = make_env("SawyerReach", seed=0)
+    first = env.reset()
+    mw = env._env
+    np.testing.assert_array_equal(first["desired_goal"], mw._target_pos)
+    assert not np.array_equal(env.reset()["desired_goal"], first["desired_goal"])  # resampled
+    obs, got = env.reset(), []
+    for _ in range(T):
+        action = np.zeros(4)
+        action[:3] = np.clip(100.0 * (obs["desired_goal"] - obs["achieved_goal"]), -1, 1)
+        obs, r, _, _, info = env.step(action)
+        np.testing.assert_array_equal(obs["achieved_goal"], mw.tcp_center)
+        assert info["is_success"] == info["success"] == r + 1.0
+        got.append(info["success"])
+    env.close()
+    assert got[-1] == 1.0  # Meta-World's own success fired
+
+
+def test_sawyer_door_matches_meta_world() -> None:
+    env: Any = make_env("SawyerDoor", seed=0)
+    obs, rng = env.reset(), np.random.default_rng(0)
+    np.testing.assert_array_equal(obs["desired_goal"], env._env._target_pos[:1])
+    for angle in (0.0, -0.5, -1.0, -1.3, -1.5, -1.6):  # open the door by hand
+        env._env._set_obj_xyz(np.array(angle))
+        obs, r, _, _, info = env.step(rng.uniform(-0.1, 0.1, 4))
+        assert info["is_success"] == info["success"] == r + 1.0
+        assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"]) == r
+    assert info["success"] == 1.0
+    env.close()
+
+
+@pytest.mark.parametrize("rollout", ["HandManipulatePenRotate"], indirect=True)
+def test_pen_rotation_goal(rollout: Rollout) -> None:
+    """Rotation goals (z ignored, 0.1 rad): batched reward equals the library's single-goal one."""
+    env: Any = rollout.env
+    own = env._env.unwrapped.compute_reward  # gymnasium-robotics, correct on single goals
+    g = rollout.g()
+    rng = np.random.default_rng(3)
+    pairs = []
+    for goal in g[:10]:
+        for angle in (0.02, 0.3, 1.5):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            delta = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+            w0, v0, w1, v1 = goal[3], goal[4:], delta[0], delta[1:]
+            quat = np.concatenate([[w0 * w1 - v0 @ v1], w0 * v1 + w1 * v0 + np.cross(v0, v1)])
+            pairs.append((np.concatenate([goal[:3], quat]), goal, angle))
+    a, b = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+    expected = np.array([own(x, y, {}) for x, y in zip(a, b, strict=True)], np.float32)
+    np.testing.assert_array_equal(env.compute_reward(a, b), expected)
+    small = np.array([p[2] == 0.02 for p in pairs])
+    assert np.all(expected[small] == 0.0) and np.any(expected[~small] == -1.0)
+    # a rotation about the euler z axis only is ignored: success (the library's own batched
+    # compute_reward gets this wrong, it overwrites batch row 2 instead of the z angle)
+    from gymnasium_robotics.utils import rotations
+
+    euler = rotations.quat2euler(g[:, 3:])
+    euler[:, 2] += 1.0
+    z_only = np.concatenate([g[:, :3], rotations.euler2quat(euler)], axis=1)
+    assert all(own(x, y, {}) == 0.0 for x, y in zip(z_only, g, strict=True))
+    np.testing.assert_array_equal(env.compute_reward(z_only, g), np.zeros(T, np.float32))
+    grid = env.compute_reward(z_only.reshape(5, 10, 7), g.reshape(5, 10, 7))
+    np.testing.assert_array_equal(grid, np.zeros((5, 10), np.float32))
+
+
+def test_terminated_env_keeps_T_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    env = make_env("PointMaze_UMaze-v3", seed=0)
+    assert isinstance(env, GymGoalEnv)
+    inner_step, calls = env._env.step, []
+
+    def step(action: np.ndarray) -> Any:
+        calls.append(1)
+        o, r, _, tr, info = inner_step(action)
+        return o, r, len(calls) == 3, tr, info
+
+    monkeypatch.setattr(env._env, "step", step)
+    env.reset()
+    steps = [env.step(np.zeros(2)) for _ in range(T)]
+    assert len(calls) == 3 and len(steps) == T
+    assert [s[2] for s in steps] == [False, False] + [True] * (T - 2)
+    assert [s[3] for s in steps] == [False] * (T - 1) + [True]
+    for s in steps[3:]:
+        np.testing.assert_array_equal(s[0]["observation"], steps[2][0]["observation"])
+        assert s[4]["is_success"] == steps[2][4]["is_success"] and s[1] == steps[2][1]
+    env.close()

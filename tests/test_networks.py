@@ -1,0 +1,99 @@
+"""Batched heads against K separate networks; the normalizer against numpy; the policy."""
+
+import numpy as np
+import torch
+from torch import nn
+
+from bher.common.config import AgentConfig
+from bher.common.networks import MultiHeadMLP
+from bher.common.normalizer import Normalizer
+from bher.common.policy import Policy
+from bher.common.types import EnvSpec
+
+
+def _separate_heads(net: MultiHeadMLP) -> list[nn.Sequential]:
+    """K ordinary networks: a copy of the trunk plus head k's two layers as nn.Linear."""
+    out = []
+    for k in range(net.heads):
+        hid, last = nn.Linear(*net.head_hidden.weight.shape[1:]), nn.Linear(
+            *net.head_out.weight.shape[1:])
+        with torch.no_grad():
+            hid.weight.copy_(net.head_hidden.weight[k].T)
+            hid.bias.copy_(net.head_hidden.bias[k, 0])
+            last.weight.copy_(net.head_out.weight[k].T)
+            last.bias.copy_(net.head_out.bias[k, 0])
+        trunk = nn.Sequential(*[m for m in net.trunk])
+        out.append(nn.Sequential(trunk, hid, nn.ReLU(), last).double())
+    return out
+
+
+def test_batched_heads_match_separate_networks_outputs_and_gradients() -> None:
+    torch.manual_seed(0)
+    k, b, n_in = 4, 16, 7
+    net = MultiHeadMLP(n_in, 3, heads=k, hidden=32, shared_layers=2).double()
+    x = torch.randn(k, b, n_in, dtype=torch.float64)
+    target = torch.randn(k, b, 3, dtype=torch.float64)
+    y = net(x)
+    loss = ((y - target) ** 2).mean(dim=(1, 2)).sum()
+    loss.backward()
+
+    # Reference: K separate networks (the trunk shared by reference), losses added up.
+    ref_net = MultiHeadMLP(n_in, 3, heads=k, hidden=32, shared_layers=2).double()
+    ref_net.load_state_dict(net.state_dict())
+    heads = _separate_heads(ref_net)
+    ref_loss = 0.0
+    for i, h in enumerate(heads):
+        yi = h(x[i])
+        torch.testing.assert_close(yi, y[i])
+        ref_loss = ref_loss + ((yi - target[i]) ** 2).mean()
+    ref_loss.backward()
+    for i, h in enumerate(heads):
+        torch.testing.assert_close(h[1].weight.grad, net.head_hidden.weight.grad[i].T)
+        torch.testing.assert_close(h[1].bias.grad, net.head_hidden.bias.grad[i, 0])
+        torch.testing.assert_close(h[3].weight.grad, net.head_out.weight.grad[i].T)
+        torch.testing.assert_close(h[3].bias.grad, net.head_out.bias.grad[i, 0])
+    for p, q in zip(net.trunk.parameters(), ref_net.trunk.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad)  # trunk: sum of every head's gradient
+
+
+def test_forward_all_equals_forward_with_repeated_input() -> None:
+    torch.manual_seed(1)
+    net = MultiHeadMLP(5, 1, heads=3, hidden=8, shared_layers=2)
+    x = torch.randn(10, 5)
+    torch.testing.assert_close(net.forward_all(x), net(x.expand(3, -1, -1)))
+
+
+def test_normalizer_against_numpy() -> None:
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, 2.0, size=(1000, 4))
+    data[:, 3] = 7.0  # constant column: std floors at eps
+    norm = Normalizer(4, eps=0.01, clip=5.0)
+    for chunk in np.array_split(data, 7):
+        norm.update(chunk)
+    np.testing.assert_allclose(norm.mean, data.mean(axis=0), rtol=1e-10)
+    std = np.maximum(data.std(axis=0), 0.01)
+    np.testing.assert_allclose(norm.std, std, rtol=1e-6)
+    x = rng.normal(3.0, 20.0, size=(50, 4))
+    np.testing.assert_allclose(norm.normalize(x), np.clip((x - data.mean(0)) / std, -5, 5),
+                               rtol=1e-6)
+    restored = Normalizer(4)
+    restored.load_state_dict(norm.state_dict())
+    np.testing.assert_array_equal(restored.mean, norm.mean)
+
+
+def test_policy_rows_use_their_own_heads() -> None:
+    torch.manual_seed(2)
+    spec = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=1.0, horizon=5)
+    cfg = AgentConfig(heads=4, hidden=16)
+    policy = Policy(spec, cfg)
+    o, g = np.random.rand(4, 3), np.random.rand(4, 2)
+    heads = np.array([3, 0, 2, 1])
+    u = policy.greedy(o, g, heads)
+    x = policy.norm(torch.tensor(o, dtype=torch.float32), torch.tensor(g, dtype=torch.float32))
+    all_heads = policy.actor(x.expand(4, -1, -1)).detach().numpy()  # [K, n, act]
+    for row, k in enumerate(heads):
+        np.testing.assert_allclose(u[row], all_heads[k, row], rtol=1e-5, atol=1e-6)
+    rng = np.random.default_rng(0)
+    noisy = policy.act(o, g, heads, explore=True, rng=rng)
+    assert noisy.shape == (4, 2) and np.all(np.abs(noisy) <= 1.0)
+    assert not np.allclose(noisy, u)
