@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from bher.common.config import ConfigError, add_arguments, build_config, overrides_from_args
+from bher.common.envs import UnknownEnvironmentError
 
 
 def _train_parser(sub: argparse._SubParsersAction) -> None:
@@ -56,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as exc:
         print(f"bher: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except UnknownEnvironmentError as exc:
+        print(f"bher: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("bher: interrupted", file=sys.stderr)

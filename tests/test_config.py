@@ -1,0 +1,74 @@
+"""Configuration: presets, TOML round trip, CLI overrides and clear errors."""
+
+import argparse
+
+import pytest
+
+from bher.common.config import (
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    add_arguments,
+    build_config,
+    field_docs,
+    load_toml,
+    overrides_from_args,
+    save_toml,
+)
+
+
+def test_presets_follow_the_paper_and_the_authors() -> None:
+    p2d, fetch, door, hand = (build_config(e) for e in
+                              ("Point2DLargeEnv", "FetchReach-v4", "SawyerDoor", "HandReach"))
+    assert (p2d.n_cycles, p2d.batch_size, p2d.n_batches, p2d.epochs) == (1, 64, 5, 30)
+    assert (fetch.n_cycles, fetch.replay.temperature) == (5, 9.0)
+    assert door.replay.temperature == 1.0 and door.epochs == 100
+    assert (hand.n_cycles, hand.batch_size, hand.n_batches, hand.epochs) == (50, 256, 40, 100)
+    assert build_config("SawyerReach").replay.temperature == 7.0
+    assert set(PRESETS) == {"Point2DLargeEnv", "Reacher", "FetchReach", "SawyerReach",
+                            "SawyerDoor", "HandReach", "HandManipulatePenRotate"}
+    assert p2d.her_buffer_size() == 64 * 5 * 8 and p2d.gamma(50) == pytest.approx(0.98)
+
+
+def test_every_field_has_a_docstring() -> None:
+    import dataclasses
+
+    from bher.common.config import AgentConfig, ReplayConfig
+
+    for cls in (TrainConfig, AgentConfig, ReplayConfig):
+        docs = field_docs(cls)
+        assert {f.name for f in dataclasses.fields(cls)} == set(docs), cls
+
+
+def test_toml_file_then_cli_override(tmp_path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text('env = "FetchReach"\nepochs = 3\n[agent]\nheads = 4\n[replay]\ntemperature = 5\n')
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--heads", "2", "--replay.priority", "uniform"])
+    cfg = build_config(file=f, overrides=overrides_from_args(args))
+    assert (cfg.env, cfg.epochs, cfg.agent.heads) == ("FetchReach", 3, 2)
+    assert cfg.replay.temperature == 5.0 and cfg.replay.priority == "uniform"
+    assert cfg.n_cycles == 5  # from the FetchReach preset
+    save_toml(cfg, tmp_path / "out.toml", {"versions": {"torch": "x"}})
+    assert load_toml(tmp_path / "out.toml") == cfg
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"agent": {"heads": 0}}, "heads"),
+    ({"replay": {"priority": "lowest"}}, "low-variance"),
+    ({"epochs": "many"}, "epochs"),
+    ({"bogus": 1}, "unknown option 'bogus'"),
+    ({"agent": {"polyak": 2.0}}, "polyak"),
+    ({"env": "NoSuchEnv-v0", "epochs": 1}, None),
+])
+def test_bad_options_fail_clearly(overrides, match) -> None:
+    if match is None:
+        from bher.common.envs import make_env
+
+        build_config(overrides=overrides)  # names are checked when the env is made
+        with pytest.raises(ValueError, match="Point2DLargeEnv"):
+            make_env(overrides["env"])
+        return
+    with pytest.raises(ConfigError, match=match):
+        build_config("Point2DLargeEnv", overrides=overrides)

@@ -1,0 +1,31 @@
+"""Learning tests: BHER must solve the tasks within a budget that a broken learner cannot meet."""
+
+import pytest
+
+from bher.common.config import build_config
+from bher.learner.trainer import SyncTrainer
+
+
+def _train(env: str, tmp_path, until: float | None = 0.9, **overrides) -> list[float]:
+    cfg = build_config(env, overrides={"out": str(tmp_path / env), **overrides})
+    return SyncTrainer(cfg, progress=False, verbose=True).run(until_success=until).success_rates
+
+
+@pytest.mark.slow
+def test_bher_solves_point2d_within_30_epochs(tmp_path) -> None:
+    # Seeds 0-4 reach 0.9 after 9-15 epochs on this machine; the paper's budget is 30.
+    rates = _train("Point2DLargeEnv", tmp_path, epochs=30, seed=0)
+    assert max(rates) >= 0.9, rates
+
+
+@pytest.mark.slow
+def test_heads_that_never_update_cannot_meet_the_point2d_budget(tmp_path) -> None:
+    rates = _train("Point2DLargeEnv", tmp_path, until=None, epochs=30, seed=0, n_batches=0)
+    assert max(rates) < 0.5, rates
+
+
+@pytest.mark.slow
+def test_bher_solves_fetch_reach_within_10_epochs(tmp_path) -> None:
+    # A random or frozen policy succeeds in ~3% of FetchReach episodes.
+    rates = _train("FetchReach", tmp_path, epochs=10, seed=0, n_test_rollouts=5)
+    assert max(rates) >= 0.9, rates
