@@ -207,7 +207,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.epochs >= 1, "epochs must be >= 1"),
         (cfg.n_cycles >= 1, "n_cycles must be >= 1"),
         (cfg.batch_size >= 1, "batch_size must be >= 1"),
-        (cfg.n_batches >= 0, "n_batches must be >= 0"),
+        (cfg.n_batches >= 1, "n_batches must be >= 1"),
+        (cfg.agent.actor_lr >= 0 and cfg.agent.critic_lr >= 0, "learning rates must be >= 0"),
         (cfg.n_test_rollouts >= 1, "n_test_rollouts must be >= 1"),
         (cfg.agent.heads >= 1, "agent.heads must be >= 1"),
         (cfg.agent.hidden >= 1, "agent.hidden must be >= 1"),
@@ -250,6 +251,7 @@ def build_config(
     if file is not None:
         try:
             from_file = tomllib.loads(Path(file).read_text())
+            from_file.pop("versions", None)  # written into run directories for the record
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"cannot read config file {file}: {exc}") from exc
     overrides = overrides or {}
@@ -294,18 +296,21 @@ ALIASES = {
 """Short flags for the options users change most."""
 
 
-def add_arguments(parser: Any, cls: type = TrainConfig, prefix: str = "") -> None:
-    """Add a `--section.field` option for every leaf field, its help from the field docstring."""
+def add_arguments(parser: Any, cls: type = TrainConfig, prefix: str = "",
+                  no_alias: tuple[str, ...] = ()) -> None:
+    """Add a `--section.field` option for every leaf field, its help from the field docstring
+    (plus the short ALIASES, except those in `no_alias`)."""
     docs = field_docs(cls)
     hints = get_type_hints(cls)
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
         if dataclasses.is_dataclass(kind):
-            add_arguments(parser, kind, f"{prefix}{f.name}.")  # type: ignore[arg-type]
+            add_arguments(parser, kind, f"{prefix}{f.name}.", no_alias)  # type: ignore[arg-type]
             continue
         default = f.default
         name = f"{prefix}{f.name}"
-        flags = [f"--{name}".replace("_", "-")] + ([ALIASES[name]] if name in ALIASES else [])
+        alias = [ALIASES[name]] if name in ALIASES and name not in no_alias else []
+        flags = [f"--{name}".replace("_", "-"), *alias]
         parser.add_argument(
             *flags,
             dest=f"cfg:{prefix}{f.name}",

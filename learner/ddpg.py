@@ -53,10 +53,21 @@ class MultiHeadDDPG:
         clip = self.cfg.clip_obs
         self.o_stats.update(np.clip(o, -clip, clip))
         self.g_stats.update(np.clip(g, -clip, clip))
+        self._push_norm()
+
+    def set_normalizer(self, o_state: dict, g_state: dict) -> None:
+        """Take the statistics the replay computed over the data it holds."""
+        self.o_stats.load_state_dict(o_state)
+        self.g_stats.load_state_dict(g_state)
+        self._push_norm()
+
+    def _push_norm(self) -> None:
         self.norm.set_stats(self.o_stats.torch_stats(self.device),
                             self.g_stats.torch_stats(self.device))
 
     def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        if not x.flags.writeable:  # decoded off the wire (np.frombuffer): torch wants a copy
+            x = np.array(x)
         return torch.as_tensor(x, dtype=torch.float32, device=self.device)
 
     def update(self, batch: Batch) -> UpdateStats:
@@ -125,6 +136,5 @@ class MultiHeadDDPG:
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.o_stats.load_state_dict(state["o_stats"])
         self.g_stats.load_state_dict(state["g_stats"])
-        self.norm.set_stats(self.o_stats.torch_stats(self.device),
-                            self.g_stats.torch_stats(self.device))
+        self._push_norm()
         self.updates = int(state["updates"])

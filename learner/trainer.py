@@ -8,7 +8,6 @@ versions), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
 from __future__ import annotations
 
 import copy
-import csv
 import importlib.metadata
 import platform
 import random
@@ -26,14 +25,9 @@ from bher.common.envs import GoalEnv, make_env
 from bher.common.policy import Policy
 from bher.common.types import EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG, resolve_device
+from bher.learner.metrics import MetricsLog
 from bher.replay.core import ReplayCore
-from bher.replay.relabel import episode_goals_for_normalizer
 
-METRIC_COLUMNS = [
-    "epoch", "env_steps", "updates", "success_rate", "wall_s", "train_success_rate",
-    "critic_loss", "actor_loss", "q_mean", "her_variance_relabeled", "her_variance_original",
-    "env_steps_per_s", "updates_per_s",
-]
 LIBRARIES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco",
              "eclipse-zenoh")
 
@@ -77,9 +71,10 @@ class RunResult:
 class SyncTrainer:
     """Holds the pieces of one synchronous run; `run()` executes Algorithm 2."""
 
-    def __init__(self, cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> None:
+    def __init__(self, cfg: TrainConfig, progress: bool = True, verbose: bool = True,
+                 tensorboard: bool = True) -> None:
         cfg = copy.deepcopy(cfg)
-        self.progress, self.verbose = progress, verbose
+        self.progress, self.verbose, self.tensorboard = progress, verbose, tensorboard
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         seed_everything(cfg.seed)
@@ -115,19 +110,18 @@ class SyncTrainer:
         cfg = self.cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_toml(cfg, self.run_dir / "config.toml", {"versions": library_versions()})
-        metrics_path = self.run_dir / "metrics.csv"
+        metrics = MetricsLog(self.run_dir, tensorboard=self.tensorboard)
         start = time.perf_counter()
         rates: list[float] = []
-        with metrics_path.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=METRIC_COLUMNS)
-            writer.writeheader()
+        try:
             for epoch in range(cfg.epochs):
                 row = self._epoch(epoch, start)
-                writer.writerow(row)
-                fh.flush()
+                metrics.write(row)
                 rates.append(row["success_rate"])
                 if until_success is not None and row["success_rate"] >= until_success:
                     break
+        finally:
+            metrics.close()
         self.save_checkpoint(self.run_dir / "checkpoint.pt")
         self.explorer.close()
         self.evaluator.close()
@@ -145,8 +139,7 @@ class SyncTrainer:
             episodes = self.explorer.generate(explore=True)
             train_success.append(float(episodes.success.mean()))
             self.replay.insert(episodes)
-            agent.update_normalizer(*episode_goals_for_normalizer(
-                episodes.o, episodes.ag, episodes.g, cfg.replay.replay_k, self.rng))
+            agent.set_normalizer(self.replay.o_stats.state_dict(), self.replay.g_stats.state_dict())
             # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h.
             self.replay.refill(self._score)
             # Lines 14-17: each head its own prioritized minibatch, all heads in one step.
@@ -172,7 +165,6 @@ class SyncTrainer:
             "env_steps_per_s": round((self.explorer.steps - steps0) / train_dt, 1),
             "updates_per_s": round((agent.updates - updates0) / train_dt, 2),
         }
-        row = {k: round(v, 6) if isinstance(v, float) else v for k, v in row.items()}
         if self.verbose:
             tqdm.write(f"epoch {epoch + 1}: success {success:.3f}  env steps {row['env_steps']}  "
                        f"updates {row['updates']}  {row['env_steps_per_s']:.0f} steps/s  "

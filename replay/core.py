@@ -11,10 +11,11 @@ from collections.abc import Callable
 import numpy as np
 
 from bher.common.config import TrainConfig
+from bher.common.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay.episodes import EpisodeBuffer
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.relabel import RewardFn, sample_future
+from bher.replay.relabel import RewardFn, episode_goals_for_normalizer, sample_future
 
 ScoreFn = Callable[[Transitions], np.ndarray]
 """Variance of Q(o, g, u) across the K critic heads, one per transition."""
@@ -28,9 +29,19 @@ class ReplayCore:
                                       spec.goal_dim, spec.act_dim)
         self.her = HERBuffer(cfg.her_buffer_size(), spec.obs_dim, spec.goal_dim, spec.act_dim)
         self.relabel_all = False  # the 'no original data' ablation sets it
+        # Input statistics come from the data, so the replay owns them and hands them out.
+        self.o_stats = Normalizer(spec.obs_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
+        self.g_stats = Normalizer(spec.goal_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
 
     def insert(self, episodes: Episodes) -> None:
+        """Store whole episodes in B_o and update the normalizer with them (as baselines: the
+        observations and hindsight-relabeled goals of the new episodes)."""
         self.original.store(episodes)
+        o, g = episode_goals_for_normalizer(episodes.o, episodes.ag, episodes.g,
+                                            self.cfg.replay.replay_k, self.rng)
+        clip = self.cfg.agent.clip_obs
+        self.o_stats.update(np.clip(o, -clip, clip))
+        self.g_stats.update(np.clip(g, -clip, clip))
 
     def refill(self, score: ScoreFn, n: int | None = None) -> Transitions:
         """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h."""

@@ -20,7 +20,8 @@ def test_bher_solves_point2d_within_30_epochs(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_heads_that_never_update_cannot_meet_the_point2d_budget(tmp_path) -> None:
-    rates = _train("Point2DLargeEnv", tmp_path, until=None, epochs=30, seed=0, n_batches=0)
+    frozen = {"actor_lr": 0.0, "critic_lr": 0.0}
+    rates = _train("Point2DLargeEnv", tmp_path, until=None, epochs=30, seed=0, agent=frozen)
     assert max(rates) < 0.5, rates
 
 

@@ -1,0 +1,209 @@
+"""Actors on the bus: play episodes for their heads with the latest weights and insert them;
+the evaluator plays every head without noise on the weights that close each epoch.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+
+import zenoh
+
+from bher.actor.rollout import RolloutWorker
+from bher.common import bus
+from bher.common.codec import ProtocolError
+from bher.common.config import TrainConfig
+from bher.common.envs import make_env
+from bher.common.keys import Keys
+from bher.common.messages import (
+    Weights,
+    decode_control,
+    decode_weights,
+    encode_insert,
+    encode_metrics,
+)
+from bher.common.policy import Policy
+from bher.common.types import EnvSpec, Episodes
+
+log = logging.getLogger("bher.actor")
+
+
+class _WeightsClient:
+    """Keeps the newest policy weights: from the subscription, or asked for when joining."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, policy: Policy, role: str,
+                 ident: str) -> None:
+        self.session, self.keys, self.policy = session, keys, policy
+        self.inbox = bus.Inbox(session)
+        self.inbox.subscriber("weights", keys.policy_weights)
+        self.inbox.subscriber("control", keys.control)
+        self.token = session.liveliness().declare_token(keys.alive(role, ident))
+        self.stop_requested = threading.Event()
+        self.errors = 0
+        self.epoch_weights: deque[Weights] = deque()  # the evaluator's queue of epoch ends
+
+    def _accept(self, payload: bytes) -> None:
+        w = decode_weights(payload, "policy", self.policy.actor.state_dict(),
+                           self.policy.norm.state_dict())
+        if w.version > self.policy.version:
+            self.policy.load_weights(w.params, w.norm, w.version)
+        if w.epoch >= 0:
+            self.epoch_weights.append(w)
+
+    def poll(self, timeout: float = 0.0) -> None:
+        """Take whatever arrived (waiting up to `timeout` for the first item)."""
+        item = self.inbox.get(timeout)
+        while item is not None:
+            name, payload = item
+            try:
+                if name == "weights":
+                    self._accept(payload)
+                elif name == "control" and decode_control(payload) == "stop":
+                    self.stop_requested.set()
+            except ProtocolError as exc:
+                self.errors += 1
+                log.warning("ignored bad %s message: %s", name, exc)
+            item = self.inbox.get(0.0)
+
+    def join(self, stop: threading.Event) -> None:
+        """Wait for the first weights: ask the learner's queryable, or wait for a publication."""
+        warned = False
+        while self.policy.version < 0 and not (stop.is_set() or self.stop_requested.is_set()):
+            try:
+                self._accept(bus.request(self.session, self.keys.policy_weights, None, 2.0))
+            except (bus.NoReply, bus.RemoteError):
+                if not warned:
+                    log.warning("waiting for the learner's weights on %s",
+                                self.keys.policy_weights)
+                    warned = True
+            except ProtocolError as exc:
+                log.warning("bad weights from the learner: %s", exc)
+            self.poll(timeout=0.5)
+        if self.policy.version >= 0:
+            log.info("weights version %d received", self.policy.version)
+
+    def wait_newer(self, version: int, stop: threading.Event) -> None:
+        while self.policy.version <= version and not (stop.is_set()
+                                                      or self.stop_requested.is_set()):
+            self.poll(timeout=0.2)
+
+    def close(self) -> None:
+        self.inbox.close()
+        bus.undeclare_all([self.token])
+
+
+class ActorServer:
+    """Hosts `heads`: one env per head, stepped in lock-step with one batched policy call."""
+
+    def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
+                 heads: list[int], *, ident: str, sync: bool,
+                 request_timeout_s: float = 10.0) -> None:
+        bad = [h for h in heads if not 0 <= h < cfg.agent.heads]
+        if bad or not heads:
+            raise ValueError(f"heads {bad or heads} not in [0, {cfg.agent.heads})")
+        self.cfg, self.keys, self.session, self.heads = cfg, keys, session, heads
+        self.ident, self.sync, self.request_timeout_s = ident, sync, request_timeout_s
+        self.policy = Policy(spec, cfg.agent)
+        self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
+        envs = [make_env(cfg.env) for _ in heads]
+        seed = cfg.seed * 7919 + 1 + min(heads)  # distinct per actor, fixed per head set
+        self.worker = RolloutWorker(envs, self.policy, heads, seed=seed)
+        self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
+        self.unacked: deque[tuple[int, Episodes, int]] = deque()  # resent until acknowledged
+        self.seq = 0
+        self.inserted = 0
+
+    def _insert(self, stop: threading.Event) -> float:
+        waited = 0.0
+        while self.unacked:
+            seq, episodes, version = self.unacked[0]
+            payload = encode_insert(self.ident, seq, self.heads, episodes, version)
+            msg, w = bus.request_until_served(self.session, self.keys.insert, payload,
+                                              self.request_timeout_s, stop, "replay", log)
+            waited += w + float(msg.get("waited_s", 0.0))
+            self.unacked.popleft()
+            self.inserted += episodes.n_episodes
+        return waited
+
+    def run(self, stop: threading.Event) -> None:
+        stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
+        self.weights.join(stop_any)
+        log.info("actor %s playing heads %s (%s)", self.ident, self.heads,
+                 "lock-step" if self.sync else "asynchronous")
+        try:
+            while not stop_any.is_set():
+                self.weights.poll()
+                version = self.policy.version
+                t0 = time.perf_counter()
+                episodes = self.worker.generate(explore=True)
+                play_s = time.perf_counter() - t0
+                self.unacked.append((self.seq, episodes, version))
+                self.seq += 1
+                waited = self._insert(stop_any)
+                self.pub_metrics.put(encode_metrics(f"actor-{self.ident}", "episodes", {
+                    "episodes": self.inserted, "env_steps": self.worker.steps,
+                    "steps_per_s": episodes.n_episodes * episodes.horizon / play_s,
+                    "train_success": float(episodes.success.mean()), "version": version,
+                    "insert_wait_s": waited}))
+                if self.sync:  # Algorithm 2: the next cycle's episodes use the next weights
+                    self.weights.wait_newer(version, stop_any)
+        except InterruptedError:
+            pass
+        log.info("actor %s stops after %d episodes (%d unacknowledged)", self.ident,
+                 self.inserted, sum(e.n_episodes for _, e, _ in self.unacked))
+
+    def close(self) -> None:
+        self.worker.close()
+        self.weights.close()
+        bus.undeclare_all([self.pub_metrics])
+
+
+class EvaluatorServer:
+    """After each epoch: every head, no noise, n_test_rollouts episodes; success at the end."""
+
+    def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
+                 *, ident: str = "0") -> None:
+        self.cfg = cfg
+        self.policy = Policy(spec, cfg.agent)
+        self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident)
+        k = cfg.agent.heads
+        self.worker = RolloutWorker([make_env(cfg.env) for _ in range(k)], self.policy,
+                                    list(range(k)), seed=cfg.seed + 10_000)
+        self.pub = bus.publisher(session, keys.metrics("evaluator"))
+
+    def run(self, stop: threading.Event) -> None:
+        stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
+        log.info("evaluator waiting for the end of each epoch")
+        while not stop_any.is_set():
+            self.weights.poll(timeout=0.2)
+            while self.weights.epoch_weights and not stop_any.is_set():
+                w = self.weights.epoch_weights.popleft()
+                self.policy.load_weights(w.params, w.norm, w.version)
+                t0 = time.perf_counter()
+                success = self.worker.evaluate(self.cfg.n_test_rollouts)
+                self.pub.put(encode_metrics("evaluator", "eval", {
+                    "epoch": w.epoch, "version": w.version, "success_rate": success,
+                    "eval_s": time.perf_counter() - t0}))
+                log.info("epoch %d (weights %d): success %.3f", w.epoch + 1, w.version, success)
+
+    def close(self) -> None:
+        self.worker.close()
+        self.weights.close()
+        bus.undeclare_all([self.pub])
+
+
+def parse_heads(text: str, n_heads: int) -> list[int]:
+    """'3' -> [3]; '0-3' -> [0, 1, 2, 3]; '0,2,5-6' -> [0, 2, 5, 6]."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            out.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ValueError(f"heads {text!r}: expected N, N-M or a comma list of them") from None
+    if not out or len(set(out)) != len(out) or not all(0 <= h < n_heads for h in out):
+        raise ValueError(f"heads {text!r} must be distinct heads in [0, {n_heads})")
+    return sorted(out)
+

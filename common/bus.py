@@ -1,0 +1,221 @@
+"""Zenoh session helpers: opening sessions and routers, requests with retries, inboxes.
+
+Zenoh callbacks only hand their query or sample to a `queue.Queue`; the component's own thread
+does the work (blocking or calling Zenoh inside a callback stalls the session). Data goes with
+CongestionControl.BLOCK: the default DROP silently loses large messages.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import socket
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from bher.common.codec import ProtocolError, decode
+
+log = logging.getLogger("bher.bus")
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+@dataclass
+class BusOptions:
+    """How a component joins the Zenoh network."""
+
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    multicast: bool = True
+    shm: bool | None = None  # None: Zenoh's default (on)
+    user: str | None = None
+    password: str | None = None
+
+
+def make_config(opts: BusOptions) -> zenoh.Config:
+    cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    if opts.mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, not {opts.mode!r}")
+    cfg.insert_json5("mode", json.dumps(opts.mode))
+    if opts.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(opts.connect))
+    if opts.listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(opts.listen))
+    if not opts.multicast:
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+    if opts.shm is not None:
+        cfg.insert_json5("transport/shared_memory/enabled", json.dumps(opts.shm))
+    if opts.user is not None:
+        auth = {"user": opts.user, "password": opts.password or ""}
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    return cfg
+
+
+def open_session(opts: BusOptions) -> zenoh.Session:
+    return zenoh.open(make_config(opts))
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def open_router(listen: str | None = None, config_file: str | None = None,
+                shm: bool | None = None) -> tuple[zenoh.Session, str]:
+    """An in-process Zenoh router (a Python session in mode 'router') and its endpoint."""
+    endpoint = listen or free_tcp_endpoint()
+    opts = BusOptions(mode="router", listen=[endpoint], config_file=config_file,
+                      multicast=False, shm=shm)
+    return open_session(opts), endpoint
+
+
+class RemoteError(RuntimeError):
+    """The other side answered with an error."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+class NoReply(TimeoutError):
+    """Nobody answered (the server is not there, or took longer than the timeout)."""
+
+
+def request(session: zenoh.Session, key: str, payload: bytes | None,
+            timeout: float) -> bytes:
+    """One query; the first reply's payload. Error replies raise RemoteError."""
+    replies = session.get(key, payload=zenoh.ZBytes(payload) if payload is not None else None,
+                          timeout=timeout, congestion_control=BLOCK)
+    for reply in replies:
+        if reply.ok is not None:
+            return bytes(reply.ok.payload.to_bytes())
+        raw = bytes(reply.err.payload.to_bytes())
+        try:
+            msg = decode(raw, "error")
+            raise RemoteError(str(msg.get("code")), str(msg.get("error")))
+        except ProtocolError:
+            raise RemoteError("error", raw[:200].decode("utf-8", "replace")) from None
+    raise NoReply(f"no reply on {key} within {timeout:.0f} s")
+
+
+def request_until_served(session: zenoh.Session, key: str, payload: bytes, timeout: float,
+                         stop: Any, what: str, logger: logging.Logger,
+                         retry_s: float = 1.0) -> tuple[dict[str, Any], float]:
+    """Repeat a query while the server is absent or answers 'busy' (backpressure).
+
+    Returns the decoded reply and the seconds spent waiting. `stop` is a threading.Event; when
+    it is set, raises InterruptedError. Waiting is logged once per change of reason.
+    """
+    t0, last_reason = time.monotonic(), ""
+    while not stop.is_set():
+        try:
+            msg = decode(request(session, key, payload, timeout))
+        except NoReply:
+            reason = f"waiting for the {what} (no reply on {key})"
+        else:
+            if msg.get("type") != "busy":
+                if last_reason:
+                    logger.info("%s answered again after %.1f s", what, time.monotonic() - t0)
+                return msg, time.monotonic() - t0
+            reason = ""  # backpressure is normal; not logged
+        if reason and reason != last_reason:
+            logger.warning(reason)
+        last_reason = reason or last_reason
+        if reason:
+            stop.wait(retry_s)
+    raise InterruptedError(f"stopped while waiting for the {what}")
+
+
+class Inbox:
+    """Queryables and subscribers whose callbacks only enqueue (name, query-or-payload)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._entities: list[Any] = []
+
+    def queryable(self, name: str, key: str) -> None:
+        self._entities.append(self.session.declare_queryable(
+            key, lambda q, name=name: self.queue.put((name, q))))
+
+    def subscriber(self, name: str, key: str) -> None:
+        def on_sample(sample: zenoh.Sample, name: str = name) -> None:
+            self.queue.put((name, bytes(sample.payload.to_bytes())))
+
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def liveliness(self, name: str, key: str) -> None:
+        def on_change(sample: zenoh.Sample, name: str = name) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self.queue.put((name, (str(sample.key_expr), alive)))
+
+        self._entities.append(self.session.liveliness().declare_subscriber(
+            key, on_change, history=True))
+
+    def get(self, timeout: float) -> tuple[str, Any] | None:
+        try:
+            return self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._entities.clear()
+
+
+def reply(query: zenoh.Query, payload: bytes) -> None:
+    try:
+        query.reply(query.key_expr, zenoh.ZBytes(payload), congestion_control=BLOCK)
+    finally:
+        query.drop()
+
+
+def reply_error(query: zenoh.Query, payload: bytes) -> None:
+    try:
+        query.reply_err(zenoh.ZBytes(payload))
+    finally:
+        query.drop()
+
+
+def query_payload(query: zenoh.Query) -> bytes:
+    return bytes(query.payload.to_bytes()) if query.payload is not None else b""
+
+
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    return session.declare_publisher(key, congestion_control=BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+def undeclare_all(entities: Iterable[Any]) -> None:
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except Exception:
+            pass
+
+
+class AnyEvent:
+    """`is_set` / `wait` over several threading.Events: set when any of them is."""
+
+    def __init__(self, *events: Any) -> None:
+        self.events = events
+
+    def is_set(self) -> bool:
+        return any(e.is_set() for e in self.events)
+
+    def wait(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while not self.is_set() and time.monotonic() < end:
+            time.sleep(min(0.05, max(0.0, end - time.monotonic())))
+        return self.is_set()

@@ -1,0 +1,79 @@
+"""Every Zenoh key expression of the service, in one place. All live under `bher/<run>/`.
+
+| key                              | kind                 | who serves / publishes            |
+|----------------------------------|----------------------|-----------------------------------|
+| replay/insert                    | queryable            | replay (actors query)             |
+| replay/sample                    | queryable            | replay (the learner queries)      |
+| replay/stats                     | queryable            | replay (anyone)                   |
+| weights/policy                   | publisher, queryable | learner: actor network + normalizer |
+| weights/critic                   | publisher, queryable | learner: critic network + normalizer |
+| metrics/<who>                    | publisher            | every component; `bher run` gathers |
+| control                          | publisher            | learner or `bher run`: stop       |
+| alive/<role>/<id>                | liveliness token     | every component                   |
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+ROLES = ("replay", "learner", "actor", "evaluator", "run")
+
+
+def check_name(value: str, what: str) -> str:
+    """Run names and ids become key chunks: no '/', '*', '$', '?', '#' or spaces."""
+    if not _NAME.match(value):
+        raise ValueError(f"{what} {value!r} must match {_NAME.pattern} (letters, digits, _ . -)")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    run: str
+
+    def __post_init__(self) -> None:
+        check_name(self.run, "run name")
+
+    @property
+    def root(self) -> str:
+        return f"bher/{self.run}"
+
+    @property
+    def insert(self) -> str:
+        return f"{self.root}/replay/insert"
+
+    @property
+    def sample(self) -> str:
+        return f"{self.root}/replay/sample"
+
+    @property
+    def stats(self) -> str:
+        return f"{self.root}/replay/stats"
+
+    @property
+    def policy_weights(self) -> str:
+        return f"{self.root}/weights/policy"
+
+    @property
+    def critic_weights(self) -> str:
+        return f"{self.root}/weights/critic"
+
+    def metrics(self, who: str) -> str:
+        return f"{self.root}/metrics/{check_name(who, 'metrics source')}"
+
+    @property
+    def all_metrics(self) -> str:
+        return f"{self.root}/metrics/*"
+
+    @property
+    def control(self) -> str:
+        return f"{self.root}/control"
+
+    def alive(self, role: str, ident: str) -> str:
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; known: {', '.join(ROLES)}")
+        return f"{self.root}/alive/{role}/{check_name(ident, 'id')}"
+
+    def all_alive(self, role: str = "*") -> str:
+        return f"{self.root}/alive/{role}/*"

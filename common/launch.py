@@ -1,0 +1,212 @@
+"""`bher run`: the embedded default. An in-process Zenoh router on a free loopback port, and the
+replay, the learner, the actors and the evaluator as separate processes connected to it; shows
+progress, writes the run directory, and stops every process at the end or on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from bher.common import bus
+from bher.common.codec import ProtocolError
+from bher.common.config import TrainConfig, save_toml
+from bher.common.keys import Keys
+from bher.common.messages import decode_metrics, encode_control
+
+log = logging.getLogger("bher.run")
+
+
+@dataclass
+class Child:
+    name: str
+    cmd: list[str]
+    proc: subprocess.Popen | None = None
+    log_path: Path | None = None
+
+
+@dataclass
+class RunOutcome:
+    run_dir: Path
+    success_rates: list[float]
+    returncodes: dict[str, int | None] = field(default_factory=dict)
+    interrupted: bool = False
+    evals: dict[int, float] = field(default_factory=dict)  # epoch (1-based) -> success, live
+
+
+def split_heads(k: int, actors: int) -> list[list[int]]:
+    """K heads over `actors` processes, as evenly as possible, contiguous."""
+    actors = max(1, min(actors, k))
+    bounds = [round(i * k / actors) for i in range(actors + 1)]
+    return [list(range(bounds[i], bounds[i + 1])) for i in range(actors)]
+
+
+def run_name(run_dir: Path) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "-", run_dir.resolve().name)[:60] or "run"
+
+
+class Launcher:
+    def __init__(self, cfg: TrainConfig, *, actors: int = 2, sync: bool = False,
+                 tolerance: float = 1.0, shm: bool = True, progress: bool = True,
+                 child_args: list[str] | None = None,
+                 until_success: float | None = None) -> None:
+        from bher.common.envs import make_env
+        from bher.learner.trainer import library_versions, resolve
+
+        env = make_env(cfg.env)  # fails early, with the list of names, if unknown
+        horizon = env.max_episode_steps
+        env.close()
+        self.cfg = resolve(cfg, horizon)
+        self.run_dir = cfg.run_dir()
+        self.cfg.out = str(self.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "logs").mkdir(exist_ok=True)
+        self.config_path = self.run_dir / "config.toml"
+        save_toml(self.cfg, self.config_path, {"versions": library_versions()})
+        self.keys = Keys(run_name(self.run_dir))
+        self.actors, self.sync, self.tolerance = actors, sync, tolerance
+        self.shm, self.progress = shm, progress
+        self.child_args = child_args or []
+        self.until_success = until_success  # tests: stop once an evaluation reaches it
+        self.stop = threading.Event()
+        self.evals: dict[int, float] = {}
+
+    def _children(self, endpoint: str) -> list[Child]:
+        common = ["--connect", endpoint, "--no-multicast", "--run", self.keys.run,
+                  "--config", str(self.config_path), "--threads", "1", *self.child_args]
+        if not self.shm:
+            common.append("--no-shm")
+        sync = ["--sync"] if self.sync else []
+        py = [sys.executable, "-m"]
+        children = [
+            Child("replay", [*py, "bher.replay.main", *common, *sync,
+                             "--tolerance", str(self.tolerance)]),
+            Child("learner", [*py, "bher.learner.main", *common]),
+            Child("evaluator", [*py, "bher.actor.main", *common, "--eval"]),
+        ]
+        for heads in split_heads(self.cfg.agent.heads, self.actors):
+            spec = f"{heads[0]}-{heads[-1]}"
+            children.append(Child(f"actor-{spec}", [*py, "bher.actor.main", *common, *sync,
+                                                     "--heads", spec]))
+        return children
+
+    def run(self) -> RunOutcome:
+        router, endpoint = bus.open_router(shm=None if self.shm else False)
+        monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
+                                                  multicast=False))
+        inbox = bus.Inbox(monitor)
+        inbox.subscriber("metrics", self.keys.all_metrics)
+        control = bus.publisher(monitor, self.keys.control)
+        children = self._children(endpoint)
+        previous = signal.signal(signal.SIGINT, lambda *_: self.stop.set())
+        outcome = RunOutcome(self.run_dir, [])
+        try:
+            for child in children:
+                child.log_path = self.run_dir / "logs" / f"{child.name}.log"
+                fh = child.log_path.open("w")
+                # own session: Ctrl-C reaches us only, and we stop the children in order
+                child.proc = subprocess.Popen(child.cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                              start_new_session=True)
+                fh.close()
+            print(f"bher run: router {endpoint}, run {self.keys.run}, "
+                  f"{len(children) - 3} actor processes, logs in {self.run_dir / 'logs'}",
+                  flush=True)
+            self._watch(children, inbox)
+            outcome.interrupted = self.stop.is_set()
+            outcome.evals = dict(self.evals)
+        finally:
+            control.put(encode_control("stop"))
+            self._shutdown(children)
+            signal.signal(signal.SIGINT, previous)
+            inbox.close()
+            bus.undeclare_all([control])
+            monitor.close()
+            router.close()
+        outcome.returncodes = {c.name: c.proc.returncode if c.proc else None for c in children}
+        metrics = self.run_dir / "metrics.csv"
+        if metrics.exists():
+            from bher.common.plotting import plot_success
+            from bher.learner.metrics import read_metrics
+
+            outcome.success_rates = [r["success_rate"] for r in read_metrics(metrics)]
+            if outcome.success_rates:
+                plot_success(metrics, self.run_dir / "success_rate.png",
+                             f"{self.cfg.env} ({self.cfg.replay.priority})")
+        return outcome
+
+    def _watch(self, children: list[Child], inbox: bus.Inbox) -> None:
+        cfg = self.cfg
+        learner = next(c for c in children if c.name == "learner")
+        bar: Any = None
+        steps: dict[str, float] = {}
+        epoch_shown = -1
+        while not self.stop.is_set():
+            for child in children:
+                code = child.proc.poll() if child.proc else 0
+                if code is not None and child is not learner and code != 0:
+                    raise RuntimeError(f"{child.name} exited with code {code}; "
+                                       f"see {child.log_path}")
+            if learner.proc is not None and learner.proc.poll() is not None:
+                if learner.proc.returncode != 0:
+                    raise RuntimeError(f"learner exited with code {learner.proc.returncode}; "
+                                       f"see {learner.log_path}")
+                break
+            item = inbox.get(timeout=0.2)
+            while item is not None:
+                try:
+                    who, event, values = decode_metrics(item[1])
+                except ProtocolError:
+                    item = inbox.get(0.0)
+                    continue
+                if who.startswith("actor-"):
+                    steps[who] = float(values.get("steps_per_s", 0.0))
+                elif who == "learner" and event == "cycle":
+                    epoch = int(values["epoch"])
+                    if epoch != epoch_shown:
+                        if bar is not None:
+                            bar.close()
+                        bar = tqdm(total=cfg.n_cycles, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                                   unit="cycle", disable=None if self.progress else True,
+                                   leave=False,
+                                   dynamic_ncols=True)
+                        epoch_shown = epoch
+                    bar.update(1)
+                    bar.set_postfix(steps_s=f"{sum(steps.values()):.0f}",
+                                    updates=int(values["updates"]))
+                elif who == "evaluator" and event == "eval":
+                    rate = float(values["success_rate"])
+                    self.evals[int(values["epoch"]) + 1] = rate
+                    if self.until_success is not None and rate >= self.until_success:
+                        self.stop.set()
+                    tqdm.write(f"epoch {int(values['epoch']) + 1}: success "
+                               f"{float(values['success_rate']):.3f}  actor steps/s "
+                               f"{sum(steps.values()):.0f}")
+                item = inbox.get(0.0)
+        if bar is not None:
+            bar.close()
+
+    def _shutdown(self, children: list[Child], grace_s: float = 10.0) -> None:
+        """SIGTERM every child still running (they checkpoint and close), then SIGKILL."""
+        for child in reversed(children):
+            if child.proc is not None and child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for child in children:
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s: killed", child.name, grace_s)
+                child.proc.kill()
+                child.proc.wait()

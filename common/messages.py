@@ -1,0 +1,181 @@
+"""Message schemas of the bus: one encode/decode pair per message, every input validated.
+
+Decoders take what the receiver already knows (the environment's dimensions, K) and reject
+anything that does not fit with `ProtocolError`, before any state is touched.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from bher.common.codec import ProtocolError, array, decode, encode, field
+from bher.common.types import Batch, EnvSpec, Episodes, Transitions
+
+MAX_EPISODES_PER_INSERT = 256
+MAX_BATCH = 65_536
+
+
+class InsertRequest(NamedTuple):
+    actor: str
+    seq: int
+    heads: list[int]
+    episodes: Episodes
+    version: int
+
+
+def encode_insert(actor: str, seq: int, heads: list[int], ep: Episodes, version: int) -> bytes:
+    return encode("insert", {"actor": actor, "seq": seq, "heads": heads, "version": version,
+                             "o": ep.o, "ag": ep.ag, "g": ep.g, "u": ep.u,
+                             "success": ep.success})
+
+
+def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int) -> InsertRequest:
+    msg = decode(payload, "insert")
+    actor = field(msg, "actor", str)
+    seq, version = field(msg, "seq", int), field(msg, "version", int)
+    heads = field(msg, "heads", list)
+    if not 1 <= len(heads) <= MAX_EPISODES_PER_INSERT:
+        raise ProtocolError("bad_field", f"an insert carries 1..{MAX_EPISODES_PER_INSERT} "
+                            f"episodes, got {len(heads)}")
+    if not all(isinstance(h, int) and not isinstance(h, bool) and 0 <= h < n_heads
+               for h in heads):
+        raise ProtocolError("bad_field", f"heads must be integers in [0, {n_heads})")
+    e, t = len(heads), spec.horizon
+    ep = Episodes(
+        o=array(msg, "o", (e, t + 1, spec.obs_dim)),
+        ag=array(msg, "ag", (e, t + 1, spec.goal_dim)),
+        g=array(msg, "g", (e, t, spec.goal_dim)),
+        u=array(msg, "u", (e, t, spec.act_dim)),
+        success=array(msg, "success", (e,)),
+    )
+    if np.any(np.abs(ep.u) > spec.max_u * (1 + 1e-5)):
+        raise ProtocolError("out_of_range", f"actions outside [-{spec.max_u}, {spec.max_u}]")
+    return InsertRequest(actor, seq, heads, ep, version)
+
+
+class SampleRequest(NamedTuple):
+    learner: str
+    heads: int
+    batch_size: int
+
+
+def encode_sample_request(learner: str, heads: int, batch_size: int) -> bytes:
+    return encode("sample", {"learner": learner, "heads": heads, "batch_size": batch_size})
+
+
+def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
+    msg = decode(payload, "sample")
+    req = SampleRequest(field(msg, "learner", str), field(msg, "heads", int),
+                        field(msg, "batch_size", int))
+    if req.heads != n_heads:
+        raise ProtocolError("bad_field", f"heads {req.heads}, this replay serves {n_heads}")
+    if not 1 <= req.batch_size <= MAX_BATCH:
+        raise ProtocolError("bad_field", f"batch_size must be in [1, {MAX_BATCH}]")
+    return req
+
+
+NORM_KEYS = ("o_sum", "o_sumsq", "g_sum", "g_sumsq")
+
+
+def encode_batch(batch: Batch, norm: dict[str, Any], info: dict[str, Any]) -> bytes:
+    tr = batch.transitions
+    return encode("batch", {"o": tr.o, "g": tr.g, "u": tr.u, "r": tr.r, "o2": tr.o2,
+                            "relabeled": tr.relabeled, "weights": batch.weights,
+                            "norm": norm, **info})
+
+
+def decode_batch(payload: bytes | dict[str, Any], spec: EnvSpec, heads: int,
+                 batch_size: int) -> tuple[Batch, dict[str, Any], dict[str, Any]]:
+    msg = decode(payload, "batch")
+    k, b = heads, batch_size
+    tr = Transitions(o=array(msg, "o", (k, b, spec.obs_dim)),
+                     g=array(msg, "g", (k, b, spec.goal_dim)),
+                     u=array(msg, "u", (k, b, spec.act_dim)), r=array(msg, "r", (k, b)),
+                     o2=array(msg, "o2", (k, b, spec.obs_dim)),
+                     relabeled=array(msg, "relabeled", (k, b), dtype="|b1"))
+    weights = array(msg, "weights", (k, b))
+    norm = decode_norm(field(msg, "norm", dict), spec)
+    info = {key: v for key, v in msg.items() if isinstance(v, int | float | str)}
+    return Batch(tr, weights), norm, info
+
+
+def encode_norm(o_state: dict, g_state: dict) -> dict[str, Any]:
+    return {"o_sum": o_state["sum"], "o_sumsq": o_state["sumsq"], "o_count": o_state["count"],
+            "g_sum": g_state["sum"], "g_sumsq": g_state["sumsq"], "g_count": g_state["count"]}
+
+
+def decode_norm(norm: dict[str, Any], spec: EnvSpec) -> dict[str, Any]:
+    o = {"sum": array(norm, "o_sum", (spec.obs_dim,), "<f8"),
+         "sumsq": array(norm, "o_sumsq", (spec.obs_dim,), "<f8"),
+         "count": float(field(norm, "o_count", (int, float)))}
+    g = {"sum": array(norm, "g_sum", (spec.goal_dim,), "<f8"),
+         "sumsq": array(norm, "g_sumsq", (spec.goal_dim,), "<f8"),
+         "count": float(field(norm, "g_count", (int, float)))}
+    if o["count"] < 0 or g["count"] < 0:
+        raise ProtocolError("bad_field", "normalizer counts must be >= 0")
+    return {"o": o, "g": g}
+
+
+class Weights(NamedTuple):
+    kind: str  # "policy" or "critic"
+    version: int  # completed learner cycles
+    epoch: int  # the epoch this publication completes, or -1
+    params: dict[str, torch.Tensor]
+    norm: dict[str, torch.Tensor]
+
+
+def encode_weights(kind: str, version: int, epoch: int, params: dict[str, torch.Tensor],
+                   norm: dict[str, torch.Tensor]) -> bytes:
+    def arrays(d: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        return {k: v.detach().cpu().numpy() for k, v in d.items()}
+
+    return encode("weights", {"kind": kind, "version": version, "epoch": epoch,
+                              "params": arrays(params), "norm": arrays(norm)})
+
+
+def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tensor],
+                   norm_like: dict[str, torch.Tensor]) -> Weights:
+    """Check every tensor against the receiver's own network (names, shapes, finite)."""
+    msg = decode(payload, "weights")
+    if field(msg, "kind", str) != kind:
+        raise ProtocolError("wrong_type", f"weights of kind {msg['kind']!r}, expected {kind!r}")
+    version, epoch = field(msg, "version", int), field(msg, "epoch", int)
+
+    def tensors(name: str, like: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        given = field(msg, name, dict)
+        if set(given) != set(like):
+            raise ProtocolError("bad_field", f"{name} names differ from this network's: "
+                                f"missing {sorted(set(like) - set(given))}, "
+                                f"unexpected {sorted(set(given) - set(like))[:5]}")
+        return {k: torch.from_numpy(array(given, k, tuple(v.shape)).copy())
+                for k, v in like.items()}
+
+    return Weights(kind, version, epoch, tensors("params", params_like),
+                   tensors("norm", norm_like))
+
+
+def encode_metrics(who: str, event: str, values: dict[str, Any]) -> bytes:
+    return encode("metrics", {"who": who, "event": event, "values": values})
+
+
+def decode_metrics(payload: bytes) -> tuple[str, str, dict[str, float | int | str]]:
+    msg = decode(payload, "metrics")
+    values = field(msg, "values", dict)
+    for k, v in values.items():
+        if not isinstance(k, str) or not isinstance(v, int | float | str) or isinstance(v, bool):
+            raise ProtocolError("bad_field", f"metric {k!r} must be a number or a string")
+    return field(msg, "who", str), field(msg, "event", str), values
+
+
+def encode_control(command: str) -> bytes:
+    return encode("control", {"command": command})
+
+
+def decode_control(payload: bytes) -> str:
+    command = field(decode(payload, "control"), "command", str)
+    if command not in ("stop",):
+        raise ProtocolError("bad_field", f"unknown control command {command!r}")
+    return command

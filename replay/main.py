@@ -1,0 +1,44 @@
+"""bher-replay: the replay server process."""
+
+from __future__ import annotations
+
+import sys
+import threading
+from typing import Any
+
+from bher.common.process import Context, add_config_arguments, base_parser, run_process
+
+
+def make_parser():
+    p = base_parser("bher-replay", "The BHER replay server: the original buffer B_o, 'future' "
+                    "relabeling, Q-variance scoring with the learner's critic, the prioritized "
+                    "HER buffer B_h and the samples-per-insert rate limiter, served over Zenoh.")
+    p.add_argument("--sync", action="store_true",
+                   help="lock-step Algorithm 2 (rate tolerance 0)")
+    p.add_argument("--tolerance", type=float, default=1.0,
+                   help="how many cycles actors or learner may run ahead of each other")
+    p.add_argument("--id", default="0", help="this replay's id in liveliness tokens")
+    add_config_arguments(p)
+    return p
+
+
+def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
+    from bher.learner.ddpg import resolve_device
+    from bher.replay.service import ReplayServer
+
+    tolerance = 0.0 if ctx.args.sync else ctx.args.tolerance
+    server = ReplayServer(ctx.cfg, ctx.spec, ctx.env.compute_reward, session, ctx.keys,
+                          tolerance=tolerance, ident=ctx.args.id,
+                          device=str(resolve_device(ctx.cfg.agent.device)))
+    try:
+        server.serve(stop)
+    finally:
+        server.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_process("bher-replay", make_parser(), argv, _start)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,38 @@
+"""The replay's copy of the critic, used only to score Q variance across heads (Algorithm 1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from bher.common.config import AgentConfig
+from bher.common.networks import Critic, InputNorm, q_variance
+from bher.common.types import EnvSpec, Transitions
+
+
+class VarianceScorer:
+    def __init__(self, spec: EnvSpec, cfg: AgentConfig, device: torch.device | str = "cpu") -> None:
+        self.device = torch.device(device)
+        self.critic = Critic(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_u, cfg.heads,
+                             cfg.hidden, cfg.shared_layers).to(self.device)
+        self.norm = InputNorm(spec.obs_dim, spec.goal_dim, cfg.clip_obs, cfg.norm_clip).to(
+            self.device)
+        self.version = -1  # no critic from the learner yet: scores come from a random critic
+
+    def params_like(self) -> dict[str, torch.Tensor]:
+        return self.critic.state_dict()
+
+    def norm_like(self) -> dict[str, torch.Tensor]:
+        return self.norm.state_dict()
+
+    def load(self, params: dict[str, torch.Tensor], norm: dict[str, torch.Tensor],
+             version: int) -> None:
+        self.critic.load_state_dict(params)
+        self.norm.load_state_dict(norm)
+        self.version = version
+
+    def __call__(self, tr: Transitions) -> np.ndarray:
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(a, dtype=torch.float32, device=self.device)
+
+        return q_variance(self.critic, self.norm, t(tr.o), t(tr.g), t(tr.u)).cpu().numpy()
