@@ -176,7 +176,8 @@ class Inbox:
 
 def reply(query: zenoh.Query, payload: bytes) -> None:
     try:
-        query.reply(query.key_expr, zenoh.ZBytes(payload), congestion_control=BLOCK)
+        # a reply travels with the congestion control of its query (BLOCK, see `request`)
+        query.reply(query.key_expr, zenoh.ZBytes(payload))
     finally:
         query.drop()
 

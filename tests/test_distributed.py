@@ -1,0 +1,124 @@
+"""Integration: the service as separate processes behind an in-process Zenoh router."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bher.common import bus
+from bher.common.codec import decode
+from bher.common.config import build_config
+from bher.common.keys import Keys
+from bher.common.launch import Launcher
+from bher.learner.metrics import read_metrics
+from bher.learner.trainer import SyncTrainer
+
+
+def _launch(env: str, out: Path, *, sync: bool, epochs: int, until: float | None = 0.9,
+            actors: int = 2, **overrides):
+    cfg = build_config(env, overrides={"out": str(out), "epochs": epochs, **overrides})
+    return Launcher(cfg, actors=actors, sync=sync, progress=False, until_success=until).run()
+
+
+@pytest.mark.slow
+def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path) -> None:
+    out = _launch("Point2DLargeEnv", tmp_path / "run", sync=True, epochs=30)
+    assert max(out.evals.values()) >= 0.9, out.evals
+    rows = read_metrics(tmp_path / "run" / "metrics.csv")
+    assert rows, "the learner wrote no metrics"
+    for r in rows:  # lock-step: exactly one cycle (8 episodes, 5 updates) per epoch
+        assert r["env_steps"] == r["epoch"] * 8 * 50 and r["updates"] == r["epoch"] * 5
+    for name in ("config.toml", "checkpoint.pt", "success_rate.png"):
+        assert (tmp_path / "run" / name).exists(), name
+    assert any((tmp_path / "run" / "tensorboard").iterdir())
+    assert all(code is not None for code in out.returncodes.values()), "a process was left"
+
+
+@pytest.mark.slow
+def test_distributed_and_synchronous_runs_are_comparable(tmp_path) -> None:
+    """Same preset and seed: bher train and an asynchronous bher run see the same number of
+    updates per epoch and data within the rate limiter's tolerance, and learn alike."""
+    cfg = build_config("Point2DLargeEnv", overrides={"out": str(tmp_path / "train"),
+                                                     "epochs": 30, "seed": 1})
+    sync_rates = SyncTrainer(cfg, progress=False).run(until_success=0.9).success_rates
+    out = _launch("Point2DLargeEnv", tmp_path / "run", sync=False, epochs=30, seed=1)
+    dist = [out.evals[e] for e in sorted(out.evals)]
+    assert max(sync_rates) >= 0.9 and max(dist) >= 0.9, (sync_rates, dist)
+    # both cross 0.9 within a few epochs of each other
+    first = [next(i for i, r in enumerate(rs) if r >= 0.9) for rs in (sync_rates, dist)]
+    assert abs(first[0] - first[1]) <= 8, (sync_rates, dist)
+    for r in read_metrics(tmp_path / "run" / "metrics.csv"):
+        assert r["updates"] == r["epoch"] * 5
+        cycles_in = r["env_steps"] / (8 * 50)
+        assert abs(cycles_in - r["epoch"]) <= 2.0 + 1e-9, r  # tolerance 1 cycle each way
+
+
+@pytest.mark.slow
+def test_distributed_fetch_reach_reaches_0_9(tmp_path) -> None:
+    out = _launch("FetchReach", tmp_path / "run", sync=False, epochs=10, n_test_rollouts=5)
+    assert max(out.evals.values()) >= 0.9, out.evals
+
+
+def _spawn(module: str, endpoint: str, log: Path, *args: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", module, "--connect", endpoint, "--no-multicast", "--run", "lj",
+           "--env", "Point2DLargeEnv", "--epochs", "40", "--threads", "1", *args]
+    return subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def _wait_for(pred, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.mark.slow
+def test_late_actor_gets_current_weights_and_bad_messages_do_not_stop_training(
+        tmp_path, router, client) -> None:
+    keys = Keys("lj")
+    s = client()
+    procs = [
+        _spawn("bher.replay.main", router, tmp_path / "replay.log"),
+        _spawn("bher.learner.main", router, tmp_path / "learner.log",
+               "--out", str(tmp_path / "run"), "--no-tensorboard"),
+        _spawn("bher.actor.main", router, tmp_path / "a.log", "--heads", "0-3"),
+    ]
+    late = None
+    try:
+        def stats() -> dict | None:
+            try:
+                return decode(bus.request(s, keys.stats, None, timeout=2.0))
+            except (bus.NoReply, bus.RemoteError):
+                return None
+
+        _wait_for(lambda: (st := stats()) and st["sampled_batches"] >= 10, 120, "training")
+        # bad messages while training runs: each refused with an error reply
+        for payload in (b"junk", b"\x81\xa1v\x01", b"\x93\x01\x02\x03"):
+            with pytest.raises(bus.RemoteError):
+                bus.request(s, keys.insert, payload, timeout=5.0)
+        late = _spawn("bher.actor.main", router, tmp_path / "late.log", "--heads", "4-7")
+        st = _wait_for(lambda: (x := stats()) and x["inserts_by_actor"].get("h4-7", 0) >= 8
+                       and x, 120, "the late actor's episodes")
+        assert st["errors_total"] >= 3 and st["errors"].get("malformed", 0) >= 1
+        before = st["sampled_batches"]
+        _wait_for(lambda: (x := stats()) and x["sampled_batches"] > before + 10, 60,
+                  "training to go on")
+        log = (tmp_path / "late.log").read_text()
+        joined = [int(line.rsplit("version", 1)[1].split()[0]) for line in log.splitlines()
+                  if "weights version" in line]
+        assert joined and joined[0] >= 2, log  # the current weights, not the initial ones
+    finally:
+        for p in [*procs, *([late] if late else [])]:
+            p.terminate()
+        for p in [*procs, *([late] if late else [])]:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()

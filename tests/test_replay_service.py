@@ -1,0 +1,132 @@
+"""The replay server over a real Zenoh router: inserts, samples, backpressure, bad messages."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import msgpack
+import numpy as np
+import pytest
+
+from bher.common import bus
+from bher.common.codec import decode, encode
+from bher.common.config import build_config
+from bher.common.envs import make_env
+from bher.common.keys import Keys
+from bher.common.messages import (
+    decode_batch,
+    encode_insert,
+    encode_sample_request,
+)
+from bher.common.types import EnvSpec, Episodes
+from bher.learner.trainer import resolve
+from bher.replay.service import ReplayServer
+
+K, T = 2, 50
+
+
+@pytest.fixture
+def replay(client) -> Iterator[tuple[ReplayServer, object, EnvSpec]]:
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+                                                             "n_batches": 2}), T)
+    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=0.0,
+                          park_s=0.3, stats_every_s=0.5)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield server, client(), spec
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
+
+
+def _episodes(spec: EnvSpec, e: int, seed: int = 0) -> Episodes:
+    rng = np.random.default_rng(seed)
+    return Episodes(
+        o=rng.uniform(-4, 4, (e, T + 1, spec.obs_dim)).astype(np.float32),
+        ag=rng.uniform(-4, 4, (e, T + 1, spec.goal_dim)).astype(np.float32),
+        g=np.repeat(rng.uniform(-4, 4, (e, 1, spec.goal_dim)), T, axis=1).astype(np.float32),
+        u=rng.uniform(-1, 1, (e, T, spec.act_dim)).astype(np.float32),
+        success=np.zeros(e, np.float32))
+
+
+def _ask(session, key: str, payload: bytes | None) -> dict:
+    return decode(bus.request(session, key, payload, timeout=5.0))
+
+
+def _stats(session) -> dict:
+    return _ask(session, Keys("t").stats, None)
+
+
+def test_insert_sample_and_lock_step_backpressure(replay) -> None:
+    server, s, spec = replay
+    keys = Keys("t")
+    sample_req = encode_sample_request("L", K, 16)
+    assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # no data yet: held, then busy
+    ack = _ask(s, keys.insert, encode_insert("a", 0, [0, 1], _episodes(spec, 2), 0))
+    assert ack["type"] == "insert_ok" and ack["stored"] == 2
+    # sync: the next cycle's episodes wait until the learner drew this cycle's 2 minibatches
+    assert _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+        "type"] == "busy"
+    for _ in range(2):
+        batch, norm, info = decode_batch(_ask(s, keys.sample, sample_req), spec, K, 16)
+        assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
+        assert norm["o"]["count"] > 0 and info["her_size"] > 0
+    assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # learner may not run ahead
+    assert _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+        "stored"] == 2
+    # a resend of an acknowledged insert is acknowledged again but not stored twice
+    dup = _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))
+    assert dup["duplicate"] is True and dup["stored"] == 0
+    st = _stats(s)
+    assert st["inserted_episodes"] == 4 and st["original_episodes"] == 4
+    assert st["sampled_batches"] == 2 and st["duplicate_inserts"] == 1
+    assert st["errors_total"] == 0 and st["inserts_by_actor"] == {"a": 4}
+
+
+def _bad_inserts(spec: EnvSpec) -> dict[str, bytes]:
+    ep = _episodes(spec, 1)
+    nan = ep.o.copy()
+    nan[0, 3, 0] = np.nan
+    big_u = ep.u * 3
+    good = msgpack.unpackb(encode_insert("a", 0, [0], ep, 0))
+    return {
+        "malformed": b"\x00\xffnot msgpack",
+        "version": msgpack.packb({**good, "v": 99}),
+        "wrong_type": encode("sample", {"learner": "x", "heads": K, "batch_size": 4}),
+        "bad_shape": encode_insert("a", 0, [0], ep._replace(o=ep.o[:, :-1]), 0),
+        "not_finite": encode_insert("a", 0, [0], ep._replace(o=nan), 0),
+        "out_of_range": encode_insert("a", 0, [0], ep._replace(u=big_u), 0),
+        "bad_field": encode_insert("a", 0, [K + 3], ep, 0),
+        "missing_field": msgpack.packb({k: v for k, v in good.items() if k != "seq"}),
+        "bad_array": msgpack.packb({**good, "o": {"__nd__": 1, "dtype": "<f4",
+                                                  "shape": [1, 51, 2], "data": b"\x00" * 7}}),
+    }
+
+
+def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -> None:
+    server, s, spec = replay
+    keys = Keys("t")
+    for code, payload in _bad_inserts(spec).items():
+        with pytest.raises(bus.RemoteError) as info:
+            bus.request(s, keys.insert, payload, timeout=5.0)
+        assert info.value.code == code, (code, str(info.value))
+    for payload in (encode_sample_request("L", K + 1, 16), encode_sample_request("L", K, 0),
+                    b"garbage"):
+        with pytest.raises(bus.RemoteError):
+            bus.request(s, keys.sample, payload, timeout=5.0)
+    s.put(keys.critic_weights, b"not weights")  # a bad publication is counted, not applied
+    time.sleep(0.3)
+    st = _stats(s)
+    assert st["inserted_episodes"] == 0 and st["original_episodes"] == 0
+    assert st["her_size"] == 0 and st["critic_version"] == -1
+    assert st["errors_total"] == len(_bad_inserts(spec)) + 3 + 1
+    # and the replay still serves good requests
+    ack = _ask(s, keys.insert, encode_insert("a", 0, [0, 1], _episodes(spec, 2), 0))
+    assert ack["stored"] == 2
