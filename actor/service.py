@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import uuid
 from collections import deque
 
 import zenoh
@@ -26,6 +27,7 @@ from bher.common.messages import (
 )
 from bher.common.policy import Policy
 from bher.common.types import EnvSpec, Episodes
+from bher.learner.trainer import rows_for
 
 log = logging.getLogger("bher.actor")
 
@@ -34,7 +36,7 @@ class _WeightsClient:
     """Keeps the newest policy weights: from the subscription, or asked for when joining."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, policy: Policy, role: str,
-                 ident: str) -> None:
+                 ident: str, keep_epoch_weights: bool = False) -> None:
         self.session, self.keys, self.policy = session, keys, policy
         self.inbox = bus.Inbox(session)
         self.inbox.subscriber("weights", keys.policy_weights)
@@ -42,14 +44,15 @@ class _WeightsClient:
         self.token = session.liveliness().declare_token(keys.alive(role, ident))
         self.stop_requested = threading.Event()
         self.errors = 0
-        self.epoch_weights: deque[Weights] = deque()  # the evaluator's queue of epoch ends
+        self.keep_epoch_weights = keep_epoch_weights  # only the evaluator queues them
+        self.epoch_weights: deque[Weights] = deque()
 
     def _accept(self, payload: bytes) -> None:
         w = decode_weights(payload, "policy", self.policy.actor.state_dict(),
                            self.policy.norm.state_dict())
         if w.version > self.policy.version:
             self.policy.load_weights(w.params, w.norm, w.version)
-        if w.epoch >= 0:
+        if w.epoch > 0 and self.keep_epoch_weights:
             self.epoch_weights.append(w)
 
     def poll(self, timeout: float = 0.0) -> None:
@@ -107,22 +110,32 @@ class ActorServer:
         self.ident, self.sync, self.request_timeout_s = ident, sync, request_timeout_s
         self.policy = Policy(spec, cfg.agent)
         self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
-        envs = [make_env(cfg.env) for _ in heads]
+        self.rows = rows_for(heads, cfg)  # the head of each env (HER-style: one head, 8 envs)
+        envs = [make_env(cfg.env) for _ in self.rows]
         seed = cfg.seed * 7919 + 1 + min(heads)  # distinct per actor, fixed per head set
-        self.worker = RolloutWorker(envs, self.policy, heads, seed=seed)
+        self.worker = RolloutWorker(envs, self.policy, self.rows, seed=seed)
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
         self.unacked: deque[tuple[int, Episodes, int]] = deque()  # resent until acknowledged
+        self.instance = uuid.uuid4().hex[:12]  # a restart is a new instance: seq from 0
         self.seq = 0
         self.inserted = 0
+        self.refused = 0
 
     def _insert(self, stop: threading.Event) -> float:
         waited = 0.0
         while self.unacked:
             seq, episodes, version = self.unacked[0]
-            payload = encode_insert(self.ident, seq, self.heads, episodes, version)
-            msg, w = bus.request_until_served(self.session, self.keys.insert, payload,
-                                              self.request_timeout_s, stop, "replay", log)
-            waited += w + float(msg.get("waited_s", 0.0))
+            payload = encode_insert(self.ident, self.instance, seq, self.rows, episodes,
+                                    version)
+            try:
+                msg, w = bus.request_until_served(self.session, self.keys.insert, payload,
+                                                  self.request_timeout_s, stop, "replay", log)
+            except bus.RemoteError as exc:  # refused for good: resending cannot help
+                log.error("the replay refused episodes %d: %s (dropped)", seq, exc)
+                self.unacked.popleft()
+                self.refused += episodes.n_episodes
+                continue
+            waited += w  # includes the replay's parking of the final attempt
             self.unacked.popleft()
             self.inserted += episodes.n_episodes
         return waited
@@ -167,10 +180,11 @@ class EvaluatorServer:
                  *, ident: str = "0") -> None:
         self.cfg = cfg
         self.policy = Policy(spec, cfg.agent)
-        self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident)
-        k = cfg.agent.heads
-        self.worker = RolloutWorker([make_env(cfg.env) for _ in range(k)], self.policy,
-                                    list(range(k)), seed=cfg.seed + 10_000)
+        self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
+                                      keep_epoch_weights=True)
+        rows = rows_for(list(range(cfg.agent.heads)), cfg)
+        self.worker = RolloutWorker([make_env(cfg.env) for _ in rows], self.policy, rows,
+                                    seed=cfg.seed + 10_000)
         self.pub = bus.publisher(session, keys.metrics("evaluator"))
 
     def run(self, stop: threading.Event) -> None:
@@ -186,7 +200,7 @@ class EvaluatorServer:
                 self.pub.put(encode_metrics("evaluator", "eval", {
                     "epoch": w.epoch, "version": w.version, "success_rate": success,
                     "eval_s": time.perf_counter() - t0}))
-                log.info("epoch %d (weights %d): success %.3f", w.epoch + 1, w.version, success)
+                log.info("epoch %d (weights %d): success %.3f", w.epoch, w.version, success)
 
     def close(self) -> None:
         self.worker.close()

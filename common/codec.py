@@ -8,6 +8,7 @@ short `code` for anything else.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -28,7 +29,7 @@ class ProtocolError(ValueError):
 
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = np.ascontiguousarray(obj).reshape(obj.shape)  # keeps 0-d arrays 0-d
         dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
         arr = arr.astype(dtype, copy=False)
         return {"__nd__": 1, "dtype": arr.dtype.str, "shape": list(arr.shape),
@@ -42,17 +43,18 @@ def _hook(obj: dict) -> Any:
     if obj.get("__nd__") != 1:
         return obj
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
-    if dtype not in ALLOWED_DTYPES:
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
         raise ProtocolError("bad_array", f"array dtype {dtype!r} not allowed")
     if (not isinstance(shape, list) or len(shape) > 8
-            or not all(isinstance(d, int) and 0 <= d < 2**31 for d in shape)):
+            or not all(type(d) is int and 0 <= d < 2**31 for d in shape)):
         raise ProtocolError("bad_array", f"array shape {shape!r} is not a list of sizes")
     if not isinstance(data, bytes):
         raise ProtocolError("bad_array", "array data must be bytes")
     dt = np.dtype(dtype)
-    if len(data) != int(np.prod(shape, dtype=np.int64)) * dt.itemsize:
-        raise ProtocolError("bad_array", f"array of shape {shape} {dtype} needs "
-                            f"{int(np.prod(shape)) * dt.itemsize} bytes, got {len(data)}")
+    need = math.prod(shape) * dt.itemsize  # Python ints: no overflow
+    if len(data) != need:
+        raise ProtocolError("bad_array", f"array of shape {shape} {dtype} needs {need} bytes, "
+                            f"got {len(data)}")
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 
@@ -80,12 +82,13 @@ def decode(payload: bytes | dict[str, Any],
 def _check(msg: Any, expect_type: str | tuple[str, ...] | None) -> dict[str, Any]:
     if not isinstance(msg, dict):
         raise ProtocolError("malformed", "message must be a map")
-    if msg.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError("version", f"protocol version {msg.get('v')!r}, "
+    v = msg.get("v")
+    if type(v) is not int or v != PROTOCOL_VERSION:  # True == 1 and 1.0 == 1 are not versions
+        raise ProtocolError("version", f"protocol version {v!r}, "
                             f"this side speaks {PROTOCOL_VERSION}")
     if expect_type is not None:
         want = (expect_type,) if isinstance(expect_type, str) else expect_type
-        if msg.get("type") not in want:
+        if not isinstance(msg.get("type"), str) or msg["type"] not in want:
             raise ProtocolError("wrong_type", f"message type {msg.get('type')!r}, "
                                 f"expected {' or '.join(want)}")
     return msg

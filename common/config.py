@@ -20,6 +20,8 @@ from typing import Any, get_type_hints
 import tomli_w
 
 PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
+EPISODE_PRIORITIES = ("uniform", "energy")
+MINIBATCH_SELECTIONS = ("priority", "cher")
 
 
 @dataclass
@@ -76,12 +78,32 @@ class ReplayConfig:
     """Relabeled transitions scored and pushed into B_h per cycle; 0 means her_buffer_size."""
     weight_by_priority: bool = True
     """Weight each sample's losses by its priority, normalized to mean 1 in its minibatch."""
+    relabel_all: bool = False
+    """Relabel every transition drawn from B_o (the 'BHER w/o original data' ablation)."""
+    episode_priority: str = "uniform"
+    """How episodes are drawn from B_o: uniform, or energy (HEREBP, Zhao & Tresp 2018)."""
+    energy_dt: float = 0.04
+    """HEREBP: seconds per environment step, for velocities (Fetch: 0.04)."""
+    energy_clip: float = 0.5
+    """HEREBP: each step's energy increase is clipped to [0, energy_clip]."""
+    minibatch: str = "priority"
+    """How a head's minibatch is chosen: priority (from B_h, eq. 2 or its ablations) or cher
+    (curriculum selection of Fang et al. 2019 from relabeled candidates of B_o)."""
+    cher_candidates: int = 3
+    """CHER: candidates per selected transition (the candidate set is this times the batch)."""
+    cher_lambda0: float = 1.0
+    """CHER: initial weight of the proximity term against diversity."""
+    cher_lambda_growth: float = 0.01
+    """CHER: the proximity weight grows as lambda0 * (1 + growth) ** cycles."""
 
 
 @dataclass
 class TrainConfig:
     """One training run of Algorithm 2."""
 
+    variant: str = "bher"
+    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original, her, herebp, cher
+    (see bher.common.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
     HandReach, HandManipulatePenRotate) or any gymnasium goal-env id."""
@@ -93,6 +115,8 @@ class TrainConfig:
     """Minibatch size of each head."""
     n_batches: int = 5
     """Updates per cycle (each update steps every head on its own minibatch)."""
+    rollouts_per_cycle: int = 0
+    """Episodes per cycle; 0 means one per head (K). HER-style baselines play 8 with one head."""
     n_test_rollouts: int = 10
     """Evaluation rollouts per epoch; in each rollout every head plays one noise-free episode."""
     seed: int = 0
@@ -106,6 +130,9 @@ class TrainConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     """Buffer and priority settings."""
 
+    def cycle_episodes(self) -> int:
+        return self.rollouts_per_cycle or self.agent.heads
+
     def her_buffer_size(self) -> int:
         return self.replay.her_buffer_size or self.batch_size * self.n_batches * self.agent.heads
 
@@ -116,7 +143,7 @@ class TrainConfig:
         return self.agent.gamma or 1.0 - 1.0 / episode_steps
 
     def run_dir(self) -> Path:
-        return Path(self.out or f"runs/{self.env}-{self.replay.priority}-s{self.seed}")
+        return Path(self.out or f"runs/{self.env}-{self.variant}-s{self.seed}")
 
 
 # The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches (DESIGN.md §1).
@@ -225,6 +252,16 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.replay.her_buffer_size >= 0, "replay.her_buffer_size must be >= 0"),
         (cfg.replay.refill >= 0, "replay.refill must be >= 0"),
         (cfg.torch_threads >= 0, "torch_threads must be >= 0"),
+        (cfg.rollouts_per_cycle >= 0, "rollouts_per_cycle must be >= 0"),
+        (cfg.agent.heads < 1 or cfg.cycle_episodes() % cfg.agent.heads == 0,
+         "rollouts_per_cycle must be a multiple of agent.heads (every head plays alike)"),
+        (cfg.replay.episode_priority in EPISODE_PRIORITIES,
+         f"replay.episode_priority must be one of {', '.join(EPISODE_PRIORITIES)}"),
+        (cfg.replay.minibatch in MINIBATCH_SELECTIONS,
+         f"replay.minibatch must be one of {', '.join(MINIBATCH_SELECTIONS)}"),
+        (cfg.replay.cher_candidates >= 1, "replay.cher_candidates must be >= 1"),
+        (cfg.replay.energy_dt > 0 and cfg.replay.energy_clip > 0,
+         "replay.energy_dt and replay.energy_clip must be > 0"),
     ]
     for ok, message in checks:
         if not ok:
@@ -256,8 +293,12 @@ def build_config(
             raise ConfigError(f"cannot read config file {file}: {exc}") from exc
     overrides = overrides or {}
     name = overrides.get("env") or env or from_file.get("env") or TrainConfig.env
+    variant = overrides.get("variant") or from_file.get("variant") or TrainConfig.variant
+    from bher.common.variants import variant_settings
+
     cfg = TrainConfig()
     _merge(cfg, preset_for(name), "preset.")
+    _merge(cfg, variant_settings(variant), "variant.")
     _merge(cfg, from_file, "")
     _merge(cfg, overrides, "")
     cfg.env = name
@@ -292,6 +333,7 @@ ALIASES = {
     "replay.priority": "--priority",
     "replay.temperature": "--temperature",
     "agent.device": "--device",
+    "variant": "--variant",
 }
 """Short flags for the options users change most."""
 

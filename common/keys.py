@@ -23,7 +23,7 @@ ROLES = ("replay", "learner", "actor", "evaluator", "run")
 
 def check_name(value: str, what: str) -> str:
     """Run names and ids become key chunks: no '/', '*', '$', '?', '#' or spaces."""
-    if not _NAME.match(value):
+    if not isinstance(value, str) or not _NAME.fullmatch(value):
         raise ValueError(f"{what} {value!r} must match {_NAME.pattern} (letters, digits, _ . -)")
     return value
 

@@ -42,6 +42,7 @@ class RunOutcome:
     returncodes: dict[str, int | None] = field(default_factory=dict)
     interrupted: bool = False
     evals: dict[int, float] = field(default_factory=dict)  # epoch (1-based) -> success, live
+    actor_steps_per_s: dict[str, list[float]] = field(default_factory=dict)  # per episode batch
 
 
 def split_heads(k: int, actors: int) -> list[list[int]]:
@@ -52,7 +53,8 @@ def split_heads(k: int, actors: int) -> list[list[int]]:
 
 
 def run_name(run_dir: Path) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]", "-", run_dir.resolve().name)[:60] or "run"
+    name = re.sub(r"[^A-Za-z0-9_.-]", "-", run_dir.resolve().name)[:60].lstrip("-.")
+    return name or "run"
 
 
 class Launcher:
@@ -80,6 +82,7 @@ class Launcher:
         self.until_success = until_success  # tests: stop once an evaluation reaches it
         self.stop = threading.Event()
         self.evals: dict[int, float] = {}
+        self.actor_rates: dict[str, list[float]] = {}
 
     def _children(self, endpoint: str) -> list[Child]:
         common = ["--connect", endpoint, "--no-multicast", "--run", self.keys.run,
@@ -124,6 +127,7 @@ class Launcher:
             self._watch(children, inbox)
             outcome.interrupted = self.stop.is_set()
             outcome.evals = dict(self.evals)
+            outcome.actor_steps_per_s = {k: list(v) for k, v in self.actor_rates.items()}
         finally:
             control.put(encode_control("stop"))
             self._shutdown(children)
@@ -145,55 +149,56 @@ class Launcher:
         return outcome
 
     def _watch(self, children: list[Child], inbox: bus.Inbox) -> None:
-        cfg = self.cfg
         learner = next(c for c in children if c.name == "learner")
-        bar: Any = None
-        steps: dict[str, float] = {}
-        epoch_shown = -1
-        while not self.stop.is_set():
-            for child in children:
-                code = child.proc.poll() if child.proc else 0
-                if code is not None and child is not learner and code != 0:
-                    raise RuntimeError(f"{child.name} exited with code {code}; "
-                                       f"see {child.log_path}")
-            if learner.proc is not None and learner.proc.poll() is not None:
-                if learner.proc.returncode != 0:
-                    raise RuntimeError(f"learner exited with code {learner.proc.returncode}; "
-                                       f"see {learner.log_path}")
-                break
-            item = inbox.get(timeout=0.2)
-            while item is not None:
-                try:
-                    who, event, values = decode_metrics(item[1])
-                except ProtocolError:
+        self._bar: Any = None
+        self._epoch_shown = 0
+        self._steps: dict[str, float] = {}
+        try:
+            while not self.stop.is_set():
+                for child in children:
+                    code = child.proc.poll() if child.proc else 0
+                    if code is not None and child is not learner and code != 0:
+                        raise RuntimeError(f"{child.name} exited with code {code}; "
+                                           f"see {child.log_path}")
+                if learner.proc is not None and learner.proc.poll() is not None:
+                    if learner.proc.returncode != 0:
+                        raise RuntimeError(f"learner exited with code "
+                                           f"{learner.proc.returncode}; see {learner.log_path}")
+                    break
+                item = inbox.get(timeout=0.2)
+                while item is not None:
+                    try:
+                        self._on_metrics(*decode_metrics(item[1]))
+                    except (ProtocolError, KeyError, ValueError, TypeError) as exc:
+                        log.warning("ignored a metrics message: %s", exc)
                     item = inbox.get(0.0)
-                    continue
-                if who.startswith("actor-"):
-                    steps[who] = float(values.get("steps_per_s", 0.0))
-                elif who == "learner" and event == "cycle":
-                    epoch = int(values["epoch"])
-                    if epoch != epoch_shown:
-                        if bar is not None:
-                            bar.close()
-                        bar = tqdm(total=cfg.n_cycles, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                                   unit="cycle", disable=None if self.progress else True,
-                                   leave=False,
-                                   dynamic_ncols=True)
-                        epoch_shown = epoch
-                    bar.update(1)
-                    bar.set_postfix(steps_s=f"{sum(steps.values()):.0f}",
-                                    updates=int(values["updates"]))
-                elif who == "evaluator" and event == "eval":
-                    rate = float(values["success_rate"])
-                    self.evals[int(values["epoch"]) + 1] = rate
-                    if self.until_success is not None and rate >= self.until_success:
-                        self.stop.set()
-                    tqdm.write(f"epoch {int(values['epoch']) + 1}: success "
-                               f"{float(values['success_rate']):.3f}  actor steps/s "
-                               f"{sum(steps.values()):.0f}")
-                item = inbox.get(0.0)
-        if bar is not None:
-            bar.close()
+        finally:
+            if self._bar is not None:
+                self._bar.close()
+
+    def _on_metrics(self, who: str, event: str, values: dict[str, Any]) -> None:
+        if who.startswith("actor-"):
+            self._steps[who] = float(values.get("steps_per_s", 0.0))
+            self.actor_rates.setdefault(who, []).append(self._steps[who])
+        elif who == "learner" and event == "cycle":
+            epoch = int(values["epoch"])
+            if epoch != self._epoch_shown:
+                if self._bar is not None:
+                    self._bar.close()
+                self._bar = tqdm(total=self.cfg.n_cycles, desc=f"epoch {epoch}/{self.cfg.epochs}",
+                                 unit="cycle", disable=None if self.progress else True,
+                                 leave=False, dynamic_ncols=True)
+                self._epoch_shown = epoch
+            self._bar.update(1)
+            self._bar.set_postfix(steps_s=f"{sum(self._steps.values()):.0f}",
+                                  updates=int(values["updates"]))
+        elif who == "evaluator" and event == "eval":
+            epoch, rate = int(values["epoch"]), float(values["success_rate"])
+            self.evals[epoch] = rate
+            if self.until_success is not None and rate >= self.until_success:
+                self.stop.set()
+            tqdm.write(f"epoch {epoch}: success {rate:.3f}  actor steps/s "
+                       f"{sum(self._steps.values()):.0f}")
 
     def _shutdown(self, children: list[Child], grace_s: float = 10.0) -> None:
         """SIGTERM every child still running (they checkpoint and close), then SIGKILL."""

@@ -6,6 +6,7 @@ anything that does not fit with `ProtocolError`, before any state is touched.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -14,32 +15,40 @@ import torch
 from bher.common.codec import ProtocolError, array, decode, encode, field
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 
-MAX_EPISODES_PER_INSERT = 256
 MAX_BATCH = 65_536
 
 
 class InsertRequest(NamedTuple):
-    actor: str
-    seq: int
+    actor: str  # the actor's id (its heads by default)
+    instance: str  # one per actor process: a restarted actor's seq restarts at 0
+    seq: int  # 0, 1, 2, ... per (actor, instance); a resend repeats it
     heads: list[int]
     episodes: Episodes
     version: int
 
 
-def encode_insert(actor: str, seq: int, heads: list[int], ep: Episodes, version: int) -> bytes:
-    return encode("insert", {"actor": actor, "seq": seq, "heads": heads, "version": version,
+def encode_insert(actor: str, instance: str, seq: int, heads: list[int], ep: Episodes,
+                  version: int) -> bytes:
+    return encode("insert", {"actor": actor, "instance": instance, "seq": seq, "heads": heads,
+                             "version": version,
                              "o": ep.o, "ag": ep.ag, "g": ep.g, "u": ep.u,
                              "success": ep.success})
 
 
-def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int) -> InsertRequest:
+def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
+                  max_episodes: int) -> InsertRequest:
+    """`heads` names the head that played each episode; at most one cycle's episodes."""
     msg = decode(payload, "insert")
-    actor = field(msg, "actor", str)
+    actor, instance = field(msg, "actor", str), field(msg, "instance", str)
+    if not 1 <= len(actor) <= 64 or not 1 <= len(instance) <= 64:
+        raise ProtocolError("bad_field", "actor and instance must be 1..64 characters")
     seq, version = field(msg, "seq", int), field(msg, "version", int)
+    if seq < 0:
+        raise ProtocolError("bad_field", f"seq must be >= 0, got {seq}")
     heads = field(msg, "heads", list)
-    if not 1 <= len(heads) <= MAX_EPISODES_PER_INSERT:
-        raise ProtocolError("bad_field", f"an insert carries 1..{MAX_EPISODES_PER_INSERT} "
-                            f"episodes, got {len(heads)}")
+    if not 1 <= len(heads) <= max_episodes:
+        raise ProtocolError("bad_field", f"an insert carries 1..{max_episodes} episodes (one "
+                            f"cycle), got {len(heads)}")
     if not all(isinstance(h, int) and not isinstance(h, bool) and 0 <= h < n_heads
                for h in heads):
         raise ProtocolError("bad_field", f"heads must be integers in [0, {n_heads})")
@@ -53,7 +62,7 @@ def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int) 
     )
     if np.any(np.abs(ep.u) > spec.max_u * (1 + 1e-5)):
         raise ProtocolError("out_of_range", f"actions outside [-{spec.max_u}, {spec.max_u}]")
-    return InsertRequest(actor, seq, heads, ep, version)
+    return InsertRequest(actor, instance, seq, heads, ep, version)
 
 
 class SampleRequest(NamedTuple):
@@ -114,15 +123,15 @@ def decode_norm(norm: dict[str, Any], spec: EnvSpec) -> dict[str, Any]:
     g = {"sum": array(norm, "g_sum", (spec.goal_dim,), "<f8"),
          "sumsq": array(norm, "g_sumsq", (spec.goal_dim,), "<f8"),
          "count": float(field(norm, "g_count", (int, float)))}
-    if o["count"] < 0 or g["count"] < 0:
-        raise ProtocolError("bad_field", "normalizer counts must be >= 0")
+    if not all(math.isfinite(c) and c >= 0 for c in (o["count"], g["count"])):
+        raise ProtocolError("bad_field", "normalizer counts must be finite and >= 0")
     return {"o": o, "g": g}
 
 
 class Weights(NamedTuple):
     kind: str  # "policy" or "critic"
     version: int  # completed learner cycles
-    epoch: int  # the epoch this publication completes, or -1
+    epoch: int  # the epoch (1-based) this publication completes, or 0
     params: dict[str, torch.Tensor]
     norm: dict[str, torch.Tensor]
 
@@ -147,9 +156,9 @@ def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tenso
     def tensors(name: str, like: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         given = field(msg, name, dict)
         if set(given) != set(like):
+            extra = sorted(repr(k) for k in set(given) - set(like))[:5]
             raise ProtocolError("bad_field", f"{name} names differ from this network's: "
-                                f"missing {sorted(set(like) - set(given))}, "
-                                f"unexpected {sorted(set(given) - set(like))[:5]}")
+                                f"missing {sorted(set(like) - set(given))}, unexpected {extra}")
         return {k: torch.from_numpy(array(given, k, tuple(v.shape)).copy())
                 for k, v in like.items()}
 

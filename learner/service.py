@@ -97,7 +97,8 @@ class LearnerServer:
 
     # -- weights ------------------------------------------------------------------------------
 
-    def publish_weights(self, epoch: int = -1) -> None:
+    def publish_weights(self, epoch: int = 0) -> None:
+        """Publish policy and critic; `epoch` (1-based) when this publication closes one."""
         a = self.agent
         norm = a.norm_state()
         policy = encode_weights("policy", self.version, epoch, a.actor_state(), norm)
@@ -110,8 +111,11 @@ class LearnerServer:
 
     def _sample(self, stop: threading.Event) -> tuple[Any, dict[str, Any]]:
         req = encode_sample_request(self.ident, self.cfg.agent.heads, self.cfg.batch_size)
-        msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
-                                          self.request_timeout_s, stop, "replay", log)
+        try:
+            msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
+                                              self.request_timeout_s, stop, "replay", log)
+        except bus.RemoteError as exc:  # e.g. a replay configured with another K
+            raise ValueError(f"the replay refused the sample request: {exc}") from exc
         batch, norm, info = decode_batch(msg, self.spec, self.cfg.agent.heads,
                                          self.cfg.batch_size)
         self.agent.set_normalizer(norm["o"], norm["g"])
@@ -139,9 +143,9 @@ class LearnerServer:
                     self.agent.update_targets()
                     self.version += 1
                     last = cycle == cfg.n_cycles - 1
-                    self.publish_weights(self.epoch if last else -1)
+                    self.publish_weights(self.epoch + 1 if last else 0)
                     self.pub_metrics.put(encode_metrics("learner", "cycle", {
-                        "epoch": self.epoch, "cycle": cycle, "version": self.version,
+                        "epoch": self.epoch + 1, "cycle": cycle + 1, "version": self.version,
                         "updates": self.agent.updates}))
                 dt = time.perf_counter() - t0
                 env_steps = int(info.get("inserted", 0)) * self.spec.horizon
@@ -158,9 +162,9 @@ class LearnerServer:
                     "env_steps_per_s": round(epoch_steps / dt, 1),
                     "updates_per_s": round((self.agent.updates - updates0) / dt, 2),
                 }
-                pending[self.epoch] = row
+                pending[self.epoch + 1] = row
                 self.pub_metrics.put(encode_metrics("learner", "epoch", {
-                    k: v for k, v in row.items() if isinstance(v, int | float)}))
+                    k: v for k, v in row.items() if k != "success_rate"}))
                 self.epoch += 1
                 self.save_checkpoint()
                 self._flush(pending, metrics, written, wait_s=0.0)

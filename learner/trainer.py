@@ -47,6 +47,12 @@ def env_spec(env: GoalEnv) -> EnvSpec:
                    env.max_episode_steps)
 
 
+def rows_for(heads: list[int], cfg: TrainConfig) -> list[int]:
+    """The head of each environment row: every head `cycle_episodes / K` times."""
+    per_head = cfg.cycle_episodes() // cfg.agent.heads
+    return [h for h in heads for _ in range(per_head)]
+
+
 def resolve(cfg: TrainConfig, horizon: int) -> TrainConfig:
     """Replace the 'derived' zeros (gamma, B_h size, refill) by the values used, in place."""
     cfg.agent.gamma = cfg.gamma(horizon)
@@ -78,15 +84,15 @@ class SyncTrainer:
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         seed_everything(cfg.seed)
-        k = cfg.agent.heads
-        envs = [make_env(cfg.env) for _ in range(k)]
-        eval_envs = [make_env(cfg.env) for _ in range(k)]
+        # one row per episode of a cycle: every head plays cycle_episodes / K of them
+        heads = rows_for(list(range(cfg.agent.heads)), cfg)
+        envs = [make_env(cfg.env) for _ in heads]
+        eval_envs = [make_env(cfg.env) for _ in heads]
         self.spec = env_spec(envs[0])
         self.cfg = cfg = resolve(cfg, self.spec.horizon)
         device = resolve_device(cfg.agent.device)
         self.agent = MultiHeadDDPG(self.spec, cfg.agent, cfg.gamma(self.spec.horizon), device)
         self.policy = Policy(self.spec, cfg.agent)
-        heads = list(range(k))
         self.explorer = RolloutWorker(envs, self.policy, heads, seed=cfg.seed)
         self.evaluator = RolloutWorker(eval_envs, self.policy, heads, seed=cfg.seed + 10_000)
         self.rng = np.random.default_rng(cfg.seed)

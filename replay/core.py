@@ -13,9 +13,16 @@ import numpy as np
 from bher.common.config import TrainConfig
 from bher.common.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
+from bher.replay import cher
+from bher.replay.energy import episode_probs, goal_layout, trajectory_energy
 from bher.replay.episodes import EpisodeBuffer
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.relabel import RewardFn, episode_goals_for_normalizer, sample_future
+from bher.replay.relabel import (
+    RewardFn,
+    episode_goals_for_normalizer,
+    sample_future,
+    sample_future_indexed,
+)
 
 ScoreFn = Callable[[Transitions], np.ndarray]
 """Variance of Q(o, g, u) across the K critic heads, one per transition."""
@@ -28,7 +35,10 @@ class ReplayCore:
         self.original = EpisodeBuffer(cfg.replay.buffer_size, spec.horizon, spec.obs_dim,
                                       spec.goal_dim, spec.act_dim)
         self.her = HERBuffer(cfg.her_buffer_size(), spec.obs_dim, spec.goal_dim, spec.act_dim)
-        self.relabel_all = False  # the 'no original data' ablation sets it
+        self.relabel_all = cfg.replay.relabel_all
+        self.energy = np.zeros(self.original.capacity)  # HEREBP: per stored episode
+        self.layout = goal_layout(cfg.env, spec.goal_dim)
+        self.sampled = 0  # minibatch draws, for CHER's curriculum
         # Input statistics come from the data, so the replay owns them and hands them out.
         self.o_stats = Normalizer(spec.obs_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
         self.g_stats = Normalizer(spec.goal_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
@@ -36,7 +46,11 @@ class ReplayCore:
     def insert(self, episodes: Episodes) -> None:
         """Store whole episodes in B_o and update the normalizer with them (as baselines: the
         observations and hindsight-relabeled goals of the new episodes)."""
-        self.original.store(episodes)
+        slots = self.original.store(episodes)
+        if self.cfg.replay.episode_priority == "energy":
+            r = self.cfg.replay
+            self.energy[slots] = trajectory_energy(episodes.ag, self.layout, r.energy_dt,
+                                                   r.energy_clip)
         o, g = episode_goals_for_normalizer(episodes.o, episodes.ag, episodes.g,
                                             self.cfg.replay.replay_k, self.rng)
         clip = self.cfg.agent.clip_obs
@@ -47,12 +61,34 @@ class ReplayCore:
         """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h."""
         n = self.cfg.refill() if n is None else n
         tr = sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn, self.rng,
-                           relabel_all=self.relabel_all)
+                           relabel_all=self.relabel_all, episode_p=self._episode_p())
         # Scored in every mode, uniform included, so the ablations record the same variances.
         self.her.push(tr, score(tr))
         return tr
 
+    def _episode_p(self) -> np.ndarray | None:
+        if self.cfg.replay.episode_priority != "energy":
+            return None
+        return episode_probs(self.energy[: self.original.size])
+
     def sample(self, heads: int, batch_size: int) -> Batch:
+        """One minibatch per head: by priority from B_h, or CHER's selection from B_o."""
         rc = self.cfg.replay
+        self.sampled += 1
+        if rc.minibatch == "cher":
+            return self._sample_cher(heads, batch_size)
         return self.her.sample(heads, batch_size, rc.priority, rc.temperature, rc.priority_eps,
                                self.rng, weighted=rc.weight_by_priority)
+
+    def _sample_cher(self, heads: int, batch_size: int) -> Batch:
+        rc = self.cfg.replay
+        lam = rc.cher_lambda0 * (1.0 + rc.cher_lambda_growth) ** (self.sampled / self.cfg.n_batches)
+        parts = []
+        for _ in range(heads):
+            tr, ep, t = sample_future_indexed(
+                self.original, rc.cher_candidates * batch_size, rc.replay_k, self.reward_fn,
+                self.rng, self.relabel_all, self._episode_p())
+            idx = cher.select(tr.g, self.original.g[ep, t], batch_size, lam)
+            parts.append(Transitions(*(a[idx] for a in tr)))
+        stacked = Transitions(*(np.stack(arrays) for arrays in zip(*parts, strict=True)))
+        return Batch(stacked, np.ones((heads, batch_size), np.float32))

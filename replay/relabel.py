@@ -22,12 +22,25 @@ def future_p(replay_k: int) -> float:
 
 
 def sample_future(buf: EpisodeBuffer, n: int, replay_k: int, reward_fn: RewardFn,
-                  rng: np.random.Generator, relabel_all: bool = False) -> Transitions:
-    """Sample `n` transitions from `buf`, relabeling a future_p share (all if `relabel_all`)."""
+                  rng: np.random.Generator, relabel_all: bool = False,
+                  episode_p: np.ndarray | None = None) -> Transitions:
+    """Sample `n` transitions from `buf`, relabeling a future_p share (all if `relabel_all`);
+    episodes uniformly, or by `episode_p` (one probability per stored episode)."""
+    return sample_future_indexed(buf, n, replay_k, reward_fn, rng, relabel_all, episode_p)[0]
+
+
+def sample_future_indexed(buf: EpisodeBuffer, n: int, replay_k: int, reward_fn: RewardFn,
+                          rng: np.random.Generator, relabel_all: bool = False,
+                          episode_p: np.ndarray | None = None,
+                          ) -> tuple[Transitions, np.ndarray, np.ndarray]:
+    """`sample_future`, also returning each transition's episode slot and step."""
     if buf.size == 0:
         raise ValueError("cannot sample from an empty original buffer")
     t_max = buf.horizon
-    ep = rng.integers(0, buf.size, size=n)
+    if episode_p is None:
+        ep = rng.integers(0, buf.size, size=n)
+    else:
+        ep = rng.choice(buf.size, size=n, p=episode_p)
     t = rng.integers(0, t_max, size=n)
     p = 1.0 if relabel_all else future_p(replay_k)
     relabeled = rng.random(n) < p
@@ -37,8 +50,9 @@ def sample_future(buf: EpisodeBuffer, n: int, replay_k: int, reward_fn: RewardFn
     g[relabeled] = buf.ag[ep[relabeled], future_t[relabeled]]
     ag_next = buf.ag[ep, t + 1]
     r = np.asarray(reward_fn(ag_next, g), np.float32).reshape(n)
-    return Transitions(o=buf.o[ep, t], g=g, u=buf.u[ep, t], r=r, o2=buf.o[ep, t + 1],
-                       relabeled=relabeled)
+    tr = Transitions(o=buf.o[ep, t], g=g, u=buf.u[ep, t], r=r, o2=buf.o[ep, t + 1],
+                     relabeled=relabeled)
+    return tr, ep, t
 
 
 def episode_goals_for_normalizer(o: np.ndarray, ag: np.ndarray, g: np.ndarray, replay_k: int,

@@ -47,12 +47,12 @@ class ReplayServer:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
         self.core = ReplayCore(cfg, spec, reward_fn, np.random.default_rng(cfg.seed + 1))
         self.scorer = VarianceScorer(spec, cfg.agent, device)
-        self.limiter = RateLimiter(cfg.agent.heads, cfg.n_batches, tolerance)
+        self.limiter = RateLimiter(cfg.cycle_episodes(), cfg.n_batches, tolerance)
         self.park_s, self.stats_every_s = park_s, stats_every_s
         self.errors: Counter[str] = Counter()
         self.counts: Counter[str] = Counter()
         self.wait_s: Counter[str] = Counter()
-        self.last_seq: dict[str, int] = {}  # per actor: the last acknowledged insert
+        self.last_seq: dict[tuple[str, str], int] = {}  # (actor, instance): last acknowledged
         self.inserts_by_actor: Counter[str] = Counter()
         self._refill_due = 0.0
         self.parked: deque[tuple[str, zenoh.Query, Any, float]] = deque()
@@ -76,7 +76,8 @@ class ReplayServer:
 
     def _try_insert(self, query: zenoh.Query, req: InsertRequest, since: float) -> bool:
         n = req.episodes.n_episodes
-        if req.seq <= self.last_seq.get(req.actor, -1):  # a resend of an acknowledged insert
+        who = (req.actor, req.instance)
+        if req.seq <= self.last_seq.get(who, -1):  # a resend of an acknowledged insert
             self.counts["duplicate_inserts"] += 1
             bus.reply(query, encode("insert_ok", {"stored": 0, "duplicate": True, "seq": req.seq,
                                                   "total_episodes": self.limiter.inserted,
@@ -87,8 +88,8 @@ class ReplayServer:
         self.core.insert(req.episodes)
         self.limiter.insert(n)
         self.inserts_by_actor[req.actor] += n
-        self.last_seq[req.actor] = req.seq
-        self._refill_due += n * self.cfg.refill() / self.cfg.agent.heads
+        self.last_seq[who] = req.seq
+        self._refill_due += n * self.cfg.refill() / self.cfg.cycle_episodes()
         if self._refill_due >= self.cfg.refill() - 1e-6:  # one cycle's worth of episodes is in
             self.core.refill(self.scorer)
             self._refill_due -= self.cfg.refill()
@@ -136,7 +137,8 @@ class ReplayServer:
             bus.reply(item, encode("stats", self.stats()))
         elif name == "insert":
             try:
-                req = decode_insert(bus.query_payload(item), self.spec, self.cfg.agent.heads)
+                req = decode_insert(bus.query_payload(item), self.spec, self.cfg.agent.heads,
+                                    self.cfg.cycle_episodes())
             except ProtocolError as exc:
                 return self._fault(item, exc, "insert")
             if not self._try_insert(item, req, now):
@@ -200,9 +202,11 @@ class ReplayServer:
             if item is not None:
                 try:
                     self._handle(*item)
-                except Exception:  # one bad request must never take the replay down
+                except Exception as exc:  # one bad request must never take the replay down
                     log.exception("error while handling %s", item[0])
                     self.errors["internal"] += 1
+                    if isinstance(item[1], zenoh.Query):
+                        bus.reply_error(item[1], error_reply("internal", repr(exc)[:500]))
             if self.parked:
                 self._retry_parked()
             if time.monotonic() >= next_stats:

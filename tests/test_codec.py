@@ -31,15 +31,13 @@ def raises(code: str, fn, *args, **kwargs) -> ProtocolError:
 
 
 def bug(reason: str, *values: object):
-    return pytest.param(*values, marks=pytest.mark.xfail(strict=True, reason=reason))
+    """A case that once exposed a bug (fixed); `reason` says which."""
+    return pytest.param(*values)
 
 
 def sample(dtype: str, shape: tuple[int, ...]) -> np.ndarray:
     x = np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape) - 2
-    return (x % 2 == 0) if dtype == "|b1" else (x % 200).astype(dtype)
-
-
-# -- round trips ------------------------------------------------------------------------------
+    return np.asarray((x % 2 == 0) if dtype == "|b1" else (x % 200).astype(dtype))
 
 
 @pytest.mark.parametrize("shape", SHAPES)
@@ -56,8 +54,6 @@ def test_round_trip_every_dtype_and_shape(dtype: str, shape: tuple[int, ...]) ->
         y[...] = 0
 
 
-@pytest.mark.xfail(strict=True, reason="codec._default: np.ascontiguousarray makes 0-d arrays "
-                   "1-d, so a 0-d array arrives with shape (1,)")
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_round_trip_zero_dim(dtype: str) -> None:
     x = sample(dtype, ())
@@ -97,9 +93,6 @@ def test_unencodable_object_is_not_pickled() -> None:
         encode("t", {"a": {1, 2}})
 
 
-# -- array headers ----------------------------------------------------------------------------
-
-
 @pytest.mark.parametrize("x", [np.array([1, "a"], dtype=object), np.zeros(2, np.complex64),
                                np.zeros(2, np.complex128), np.array(["abc"], "<U3"),
                                np.zeros(2, np.float16), np.zeros(2, np.uint16),
@@ -127,7 +120,7 @@ def test_byte_length_must_match_shape(dtype: str, shape: list, nbytes: int) -> N
 @pytest.mark.parametrize("shape,nbytes", [
     *[(s, 8) for s in [[-1], [2, -3], [2**31], [2**40, 0], [1.5], [2.0], ["2"], [None], [[2]],
                        [1] * 9, "2", 2, None, {"a": 1}]],
-    ([2**31 - 1, 2**31 - 1], 0),
+    ([2**31 - 1, 2**31 - 1], 0), ([-1, 0], 0), ([-2, -2], 16),  # lengths that would match
     bug("codec._hook: isinstance(d, int) accepts bool; reshape then fails -> 'malformed'",
         [True, 2], 8),
     bug("codec._hook: np.prod(shape, dtype=int64) wraps to 0 for [2**30]*3, the length check "
@@ -149,9 +142,6 @@ def test_other_markers_are_plain_maps() -> None:
     assert out["a"] == {"__nd__": 2, "dtype": "|O"}
 
 
-# -- envelope ---------------------------------------------------------------------------------
-
-
 def test_garbage_truncated_and_non_map() -> None:
     good = encode("t", {"a": np.arange(5, dtype=np.float32), "s": "text"})
     for cut in range(1, len(good)):
@@ -164,12 +154,15 @@ def test_garbage_truncated_and_non_map() -> None:
 
 
 @pytest.mark.parametrize("body", [
-    {}, {"v": 2}, {"v": 0}, {"v": "1"}, {"v": None}, {"v": [1]}, {"v": b"\x01"},
-    bug("codec._check: msg.get('v') != 1 is False for True", {"v": True}),
-    bug("codec._check: msg.get('v') != 1 is False for 1.0", {"v": 1.0})])
+    {}, {"v": 2}, {"v": 0}, {"v": "1"}, {"v": None}, {"v": [1]}, {"v": b"\x01"}, {"v": True},
+    {"v": 1.0}, {"v": nd("<f4", [2])}, {"v": nd("<i8", [1], np.int64(1).tobytes())}])
 def test_version(body: dict) -> None:
     raises("version", decode, pack({"type": "t", **body}))
     raises("version", decode, {"type": "t", **body})
+
+
+def test_array_valued_type() -> None:
+    raises("wrong_type", decode, pack({"v": 1, "type": nd("<f4", [2])}), "t")
 
 
 def test_message_type() -> None:
@@ -195,9 +188,6 @@ def test_too_large(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_error_reply() -> None:
     out = decode(error_reply("bad_field", "why"), "error")
     assert (out["code"], out["error"]) == ("bad_field", "why")
-
-
-# -- field / array ----------------------------------------------------------------------------
 
 
 def test_field() -> None:
@@ -235,9 +225,6 @@ def test_array_not_finite(bad: float, dtype: str) -> None:
     assert array(m, "x", (2, 3), dtype, finite=False).shape == (2, 3)
 
 
-# -- keys -------------------------------------------------------------------------------------
-
-
 @pytest.mark.parametrize("name", ["a", "run1", "Z9", "my-run_2.b", "0", "x" * 64, "a.."])
 def test_valid_names(name: str) -> None:
     k = Keys(name)
@@ -246,6 +233,8 @@ def test_valid_names(name: str) -> None:
     assert all(key.startswith(f"bher/{name}/") for key in keys) and k.root == f"bher/{name}"
     assert len(set(keys)) == len(keys)
     assert check_name(name, "x") == name
+    with pytest.raises(ValueError):
+        k.alive("boss", "1")  # not a role
 
 
 @pytest.mark.parametrize("name", ["", "a/b", "/a", "a*", "**", "$x", "a$b", "a b", " a", "a?",
@@ -260,7 +249,3 @@ def test_invalid_names(name: str) -> None:
     with pytest.raises(ValueError):
         Keys("ok").alive("actor", name)
 
-
-def test_unknown_role() -> None:
-    with pytest.raises(ValueError):
-        Keys("ok").alive("boss", "1")

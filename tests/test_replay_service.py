@@ -69,51 +69,58 @@ def test_insert_sample_and_lock_step_backpressure(replay) -> None:
     keys = Keys("t")
     sample_req = encode_sample_request("L", K, 16)
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # no data yet: held, then busy
-    ack = _ask(s, keys.insert, encode_insert("a", 0, [0, 1], _episodes(spec, 2), 0))
+    ack = _ask(s, keys.insert, encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
     assert ack["type"] == "insert_ok" and ack["stored"] == 2
     # sync: the next cycle's episodes wait until the learner drew this cycle's 2 minibatches
-    assert _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+    assert _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
         "type"] == "busy"
     for _ in range(2):
         batch, norm, info = decode_batch(_ask(s, keys.sample, sample_req), spec, K, 16)
         assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
         assert norm["o"]["count"] > 0 and info["her_size"] > 0
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # learner may not run ahead
-    assert _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+    assert _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
         "stored"] == 2
     # a resend of an acknowledged insert is acknowledged again but not stored twice
-    dup = _ask(s, keys.insert, encode_insert("a", 1, [0, 1], _episodes(spec, 2, 1), 0))
+    dup = _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))
     assert dup["duplicate"] is True and dup["stored"] == 0
+    # a restarted actor (new instance) starts again at seq 0, and is stored
+    assert _ask(s, keys.sample, sample_req)["type"] == "batch"
+    assert _ask(s, keys.sample, sample_req)["type"] == "batch"
+    fresh = _ask(s, keys.insert, encode_insert("a", "i2", 0, [0, 1], _episodes(spec, 2, 2), 0))
+    assert fresh["stored"] == 2
     st = _stats(s)
-    assert st["inserted_episodes"] == 4 and st["original_episodes"] == 4
-    assert st["sampled_batches"] == 2 and st["duplicate_inserts"] == 1
-    assert st["errors_total"] == 0 and st["inserts_by_actor"] == {"a": 4}
+    assert st["inserted_episodes"] == 6 and st["original_episodes"] == 6
+    assert st["sampled_batches"] == 4 and st["duplicate_inserts"] == 1
+    assert st["errors_total"] == 0 and st["inserts_by_actor"] == {"a": 6}
 
 
-def _bad_inserts(spec: EnvSpec) -> dict[str, bytes]:
+def _bad_inserts(spec: EnvSpec) -> list[tuple[str, bytes]]:
+    """(the error code the replay must answer, a bad insert payload)"""
     ep = _episodes(spec, 1)
     nan = ep.o.copy()
     nan[0, 3, 0] = np.nan
     big_u = ep.u * 3
-    good = msgpack.unpackb(encode_insert("a", 0, [0], ep, 0))
-    return {
-        "malformed": b"\x00\xffnot msgpack",
-        "version": msgpack.packb({**good, "v": 99}),
-        "wrong_type": encode("sample", {"learner": "x", "heads": K, "batch_size": 4}),
-        "bad_shape": encode_insert("a", 0, [0], ep._replace(o=ep.o[:, :-1]), 0),
-        "not_finite": encode_insert("a", 0, [0], ep._replace(o=nan), 0),
-        "out_of_range": encode_insert("a", 0, [0], ep._replace(u=big_u), 0),
-        "bad_field": encode_insert("a", 0, [K + 3], ep, 0),
-        "missing_field": msgpack.packb({k: v for k, v in good.items() if k != "seq"}),
-        "bad_array": msgpack.packb({**good, "o": {"__nd__": 1, "dtype": "<f4",
-                                                  "shape": [1, 51, 2], "data": b"\x00" * 7}}),
-    }
+    good = msgpack.unpackb(encode_insert("a", "i1", 0, [0], ep, 0))
+    return [
+        ("malformed", b"\x00\xffnot msgpack"),
+        ("version", msgpack.packb({**good, "v": 99})),
+        ("wrong_type", encode("sample", {"learner": "x", "heads": K, "batch_size": 4})),
+        ("bad_shape", encode_insert("a", "i1", 0, [0], ep._replace(o=ep.o[:, :-1]), 0)),
+        ("not_finite", encode_insert("a", "i1", 0, [0], ep._replace(o=nan), 0)),
+        ("out_of_range", encode_insert("a", "i1", 0, [0], ep._replace(u=big_u), 0)),
+        ("bad_field", encode_insert("a", "i1", 0, [K + 3], ep, 0)),
+        ("version", msgpack.packb({**good, "v": True})),
+        ("missing_field", msgpack.packb({k: v for k, v in good.items() if k != "seq"})),
+        ("bad_array", msgpack.packb({**good, "o": {"__nd__": 1, "dtype": "<f4",
+                                                  "shape": [1, 51, 2], "data": b"\x00" * 7}})),
+    ]
 
 
 def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -> None:
     server, s, spec = replay
     keys = Keys("t")
-    for code, payload in _bad_inserts(spec).items():
+    for code, payload in _bad_inserts(spec):
         with pytest.raises(bus.RemoteError) as info:
             bus.request(s, keys.insert, payload, timeout=5.0)
         assert info.value.code == code, (code, str(info.value))
@@ -128,5 +135,5 @@ def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -
     assert st["her_size"] == 0 and st["critic_version"] == -1
     assert st["errors_total"] == len(_bad_inserts(spec)) + 3 + 1
     # and the replay still serves good requests
-    ack = _ask(s, keys.insert, encode_insert("a", 0, [0, 1], _episodes(spec, 2), 0))
+    ack = _ask(s, keys.insert, encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
     assert ack["stored"] == 2

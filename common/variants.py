@@ -1,0 +1,49 @@
+"""The algorithms the paper compares, as settings of the same code (applied over the env preset,
+under the TOML file and the command line).
+
+- `bher` (default): K = 8 heads, B_h sampled low-variance first (eq. 2), temperature from the
+  preset (paper Table 1). Bootstrapped Hindsight Experience Replay with Counterintuitive
+  Prioritization.
+- `bher-uniform`: BHER without prioritization (uniform over B_h) — paper Fig. 5.
+- `bher-high-variance`: BHER with higher variance first, p ~ (s2 - s2_min + eps)^T — Fig. 5.
+- `bher-no-original`: BHER without original data: every transition relabeled — Appendix C.
+- `her`: Hindsight Experience Replay (Andrychowicz et al. 2017) as in OpenAI baselines: one
+  head, 'future' relabeling with replay_k = 4, uniform sampling, no loss weights; 8 episodes per
+  cycle (the paper runs baselines on 8 parallel environments so they see as much data as BHER's
+  8 heads), the preset's batch size and updates per cycle.
+- `herebp`: Energy-Based Hindsight Experience Prioritization (Zhao & Tresp 2018): `her`, with
+  episodes drawn from B_o in proportion to their trajectory energy (bher.replay.energy).
+- `cher`: Curriculum-guided HER (Fang et al. 2019): `her`, with each minibatch selected greedily
+  from a larger relabeled candidate set by goal diversity plus a proximity term whose weight
+  grows with training (bher.replay.cher).
+
+Temperatures {1, 3, 5, 7, 9} (paper Appendix B) are `--temperature T` on any bher variant.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+_HER: dict[str, Any] = {
+    "agent": {"heads": 1},
+    "rollouts_per_cycle": 8,
+    "replay": {"priority": "uniform", "weight_by_priority": False},
+}
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "bher": {},
+    "bher-uniform": {"replay": {"priority": "uniform", "weight_by_priority": False}},
+    "bher-high-variance": {"replay": {"priority": "high-variance"}},
+    "bher-no-original": {"replay": {"relabel_all": True}},
+    "her": _HER,
+    "herebp": {**_HER, "replay": {**_HER["replay"], "episode_priority": "energy"}},
+    "cher": {**_HER, "replay": {**_HER["replay"], "minibatch": "cher"}},
+}
+
+
+def variant_settings(name: str) -> dict[str, Any]:
+    from bher.common.config import ConfigError
+
+    if name not in VARIANTS:
+        raise ConfigError(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
+    return {"variant": name, **VARIANTS[name]}
