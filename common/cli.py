@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from bher.common.config import ConfigError, add_arguments, build_config, overrides_from_args
 from bher.common.envs import UnknownEnvironmentError
@@ -92,6 +93,86 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment_parser(sub: argparse._SubParsersAction) -> None:
+    from bher.common.variants import VARIANTS
+
+    p = sub.add_parser(
+        "experiment", help="run a grid of environments x variants x seeds (resumable)",
+        description="Run `bher train` for every environment, variant, seed (and temperature), "
+        "JOBS at a time with one torch thread each, into OUT/<env>/<variant>/seed<k>/. Runs "
+        "already finished (a DONE marker) are kept, so an interrupted grid resumes. Other "
+        "configuration flags (e.g. --epochs, --n-test-rollouts) apply to every run. Variants: "
+        + ", ".join(VARIANTS) + ".",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--env", nargs="+", required=True, dest="envs", help="environment names")
+    p.add_argument("--variants", default="bher,her",
+                   help="comma-separated variants: " + ", ".join(VARIANTS))
+    p.add_argument("--seeds", type=int, default=5, help="seeds per (env, variant)")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--temperatures", type=float, nargs="+", default=None,
+                   help="run each variant at each temperature, e.g. 1 3 5 7 9 (Appendix B)")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time (at most the cores)")
+    p.add_argument("--out", required=True, help="grid directory")
+    p.set_defaults(func=_experiment)
+
+
+def _experiment(args: argparse.Namespace, extra: list[str]) -> int:
+    import os
+
+    from bher.common.experiment import grid, run_grid
+    from bher.common.variants import VARIANTS
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ConfigError(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    if args.seeds < 1 or args.jobs < 1:
+        raise ConfigError("--seeds and --jobs must be >= 1")
+    for env in args.envs:  # fail before starting anything
+        build_config(env, overrides={"variant": variants[0]})
+        from bher.common.envs import make_env
+
+        make_env(env).close()
+    jobs = min(args.jobs, os.cpu_count() or 1)
+    runs = grid(args.envs, variants, args.seeds, Path(args.out), args.temperatures,
+                args.first_seed)
+    counts = run_grid(runs, jobs, extra)
+    print(f"bher experiment: {counts['done']} done, {counts['kept']} kept, "
+          f"{counts['failed']} failed; plot with: bher plot {args.out}")
+    return 1 if counts["failed"] else 0
+
+
+def _plot_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "plot", help="paper-style figures and a table from run directories",
+        description="Success rate per epoch (mean line, +-1 std band over seeds), one line per "
+        "variant, one panel per environment; prints a markdown table of final success and the "
+        "epoch at which 0.9 was first reached. With --variance: the Q variance of hindsight "
+        "and of original transitions in the HER buffer per epoch (paper Fig. 2).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("dirs", nargs="+", help="run or grid directories (searched recursively)")
+    p.add_argument("--out", default=None, help="PNG file (default: success.png or variance.png "
+                   "in the first directory)")
+    p.add_argument("--variance", action="store_true", help="draw Fig. 2 instead")
+    p.set_defaults(func=_plot)
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from bher.common.plotting import find_runs, plot_runs, table
+
+    runs = find_runs([Path(d) for d in args.dirs])
+    if not runs:
+        print(f"bher plot: no run directories (config.toml + metrics.csv) under {args.dirs}",
+              file=sys.stderr)
+        return 2
+    out = Path(args.out or Path(args.dirs[0]) / ("variance.png" if args.variance
+                                                 else "success.png"))
+    plot_runs(runs, out, variance=args.variance)
+    print(table(runs))
+    print(f"\nfigure: {out}")
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bher",
@@ -101,12 +182,24 @@ def make_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _train_parser(sub)
     _run_parser(sub)
+    _experiment_parser(sub)
+    _plot_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = make_parser().parse_args(argv)
+    parser = make_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "experiment":  # the rest are configuration flags for every run
+        if extra:
+            check = argparse.ArgumentParser(prog="bher experiment", add_help=False)
+            add_arguments(check)
+            check.parse_args(extra)  # unknown or malformed flags fail here, before any run
+    elif extra:
+        parser.parse_args(argv)  # reports the unknown arguments and exits
     try:
+        if args.command == "experiment":
+            return int(args.func(args, extra) or 0)
         return int(args.func(args) or 0)
     except ConfigError as exc:
         print(f"bher: configuration error: {exc}", file=sys.stderr)

@@ -1,0 +1,121 @@
+"""What distinguishes each variant: settings, HEREBP's energy, CHER's selection, ablations."""
+
+import numpy as np
+import pytest
+
+from bher.common.config import ConfigError, build_config
+from bher.common.types import EnvSpec, Episodes
+from bher.common.variants import VARIANTS
+from bher.learner.trainer import resolve
+from bher.replay import cher
+from bher.replay.core import ReplayCore
+from bher.replay.energy import GRAVITY, episode_probs, goal_layout, trajectory_energy
+
+
+def test_variant_settings() -> None:
+    her = build_config("FetchReach", overrides={"variant": "her"})
+    assert her.agent.heads == 1 and her.cycle_episodes() == 8
+    assert her.replay.priority == "uniform" and not her.replay.weight_by_priority
+    assert build_config("FetchReach", overrides={"variant": "herebp"}).replay.episode_priority \
+        == "energy"
+    assert build_config("FetchReach", overrides={"variant": "cher"}).replay.minibatch == "cher"
+    assert build_config("FetchReach", overrides={"variant": "bher-high-variance"}) \
+        .replay.priority == "high-variance"
+    assert build_config("FetchReach", overrides={"variant": "bher-no-original"}).replay.relabel_all
+    bher = build_config("FetchReach")
+    assert bher.variant == "bher" and bher.agent.heads == 8 and bher.cycle_episodes() == 8
+    # the command line still wins over the variant
+    assert build_config("FetchReach", overrides={"variant": "her", "agent": {"heads": 2}}) \
+        .agent.heads == 2
+    with pytest.raises(ConfigError, match="her"):
+        build_config("FetchReach", overrides={"variant": "dqn"})
+    assert set(VARIANTS) >= {"bher", "her", "herebp", "cher", "bher-uniform",
+                             "bher-high-variance", "bher-no-original"}
+
+
+def test_herebp_energy_of_a_known_trajectory() -> None:
+    dt = 0.5
+    # a point rising 0.1 per step for 3 steps, then resting: z = 0, .1, .2, .3, .3
+    z = np.array([0.0, 0.1, 0.2, 0.3, 0.3])
+    ag = np.zeros((1, 5, 3))
+    ag[0, :, 2] = z
+    # step energies E_t (t = 0..3): potential g*(z_t - z_0) + kinetic 0.5*(dz/dt)^2
+    v = np.diff(z) / dt
+    e = GRAVITY * z[:-1] + 0.5 * v**2
+    inc = np.clip(np.diff(e, prepend=0.0), 0, 10.0)
+    np.testing.assert_allclose(trajectory_energy(ag, "points3", dt, 10.0), [inc.sum()])
+    # the clip caps every step's increase
+    assert trajectory_energy(ag, "points3", dt, 0.01)[0] == pytest.approx(0.01 * (inc > 0).sum())
+    # a planar goal has no height: the same motion in x has kinetic energy only
+    flat = np.zeros((1, 5, 2))
+    flat[0, :, 0] = z
+    kin = np.clip(np.diff(0.5 * v**2, prepend=0.0), 0, 10.0).sum()
+    np.testing.assert_allclose(trajectory_energy(flat, "planar", dt, 10.0), [kin])
+    # a still trajectory has none, yet stays drawable
+    still = trajectory_energy(np.zeros((2, 5, 3)), "points3", dt, 1.0)
+    assert np.all(still == 0) and np.all(episode_probs(still) == 0.5)
+
+
+def test_herebp_rotational_energy_and_layouts() -> None:
+    dt, angle = 1.0, 0.2  # a pen turning 0.2 rad per step about z
+    quats = [[np.cos(a / 2), 0, 0, np.sin(a / 2)] for a in angle * np.arange(3)]
+    ag = np.zeros((1, 3, 7))
+    ag[0, :, 3:] = quats
+    # E_0 = E_1 = 0.5 * 0.2^2: only the first step's increase counts
+    assert trajectory_energy(ag, "pose7", dt, 10.0)[0] == pytest.approx(0.5 * angle**2)
+    assert goal_layout("SawyerDoor", 1) == "vector" and goal_layout("Reacher", 2) == "planar"
+    assert goal_layout("HandManipulatePenRotate", 7) == "pose7"
+    assert goal_layout("FetchPush-v4", 3) == "points3"
+
+
+def test_herebp_draws_energetic_episodes_more_often() -> None:
+    spec = EnvSpec(3, 3, 2, 1.0, 4)
+    cfg = resolve(build_config("FetchReach", overrides={"variant": "herebp"}), 4)
+    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32),
+                      np.random.default_rng(0))
+    ag = np.zeros((2, 5, 3), np.float32)
+    ag[1, :, 2] = np.linspace(0, 0.4, 5)  # episode 1 lifts its goal; episode 0 stays put
+    o = np.concatenate([np.arange(2, dtype=np.float32)[:, None, None].repeat(5, 1),
+                        np.zeros((2, 5, 2), np.float32)], axis=-1)
+    core.insert(Episodes(o=o, ag=ag, g=np.zeros((2, 4, 3), np.float32),
+                         u=np.zeros((2, 4, 2), np.float32), success=np.zeros(2, np.float32)))
+    tr = core.refill(lambda t: np.zeros(t.r.shape[0]), n=2000)
+    assert (tr.o[:, 0] == 1).mean() > 0.95
+
+
+def test_cher_prefers_diverse_goals_then_proximity() -> None:
+    rng = np.random.default_rng(0)
+    centers = np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0], [5.0, 5.0]])
+    # 40 candidates near the first centre, 2 near each of the others
+    goals = np.concatenate([centers[0] + 0.05 * rng.normal(size=(40, 2))] +
+                           [c + 0.05 * rng.normal(size=(2, 2)) for c in centers[1:]])
+    desired = np.zeros_like(goals)  # every episode wanted the origin
+    picked = cher.select(goals, desired, 4, lam=0.0)
+    cluster = np.argmin(np.linalg.norm(goals[picked, None] - centers[None], axis=-1), axis=1)
+    assert sorted(cluster) == [0, 1, 2, 3], "diversity must cover every cluster"
+    near = cher.select(goals, desired, 4, lam=100.0)
+    assert np.all(np.linalg.norm(goals[near], axis=-1) < 1.0), "proximity must win late"
+    assert len(set(picked)) == 4
+
+
+def test_no_original_relabels_everything_and_high_variance_samples_high() -> None:
+    spec = EnvSpec(2, 2, 2, 1.0, 5)
+    rng = np.random.default_rng(0)
+    e = 4
+    ep = Episodes(o=rng.normal(size=(e, 6, 2)).astype(np.float32),
+                  ag=rng.normal(size=(e, 6, 2)).astype(np.float32),
+                  g=rng.normal(size=(e, 5, 2)).astype(np.float32),
+                  u=np.zeros((e, 5, 2), np.float32), success=np.zeros(e, np.float32))
+    for variant, want in (("bher-no-original", 1.0), ("bher", 0.8)):
+        cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": variant}), 5)
+        core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), rng)
+        core.insert(ep)
+        tr = core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64), n=4000)
+        assert tr.relabeled.mean() == pytest.approx(want, abs=0.03)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": "bher-high-variance"}),
+                  5)
+    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), rng)
+    core.insert(ep)
+    core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64))
+    drawn = np.abs(core.sample(2, 256).transitions.o[..., 0])
+    assert drawn.mean() > np.abs(core.her.o[: core.her.size, 0]).mean()
