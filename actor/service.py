@@ -9,6 +9,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from typing import Any
 
 import zenoh
 
@@ -46,12 +47,19 @@ class _WeightsClient:
         self.errors = 0
         self.keep_epoch_weights = keep_epoch_weights  # only the evaluator queues them
         self.epoch_weights: deque[Weights] = deque()
+        self.instance = ""  # the learner process the current weights came from
+        self.received = 0  # weights taken so far
 
     def _accept(self, payload: bytes) -> None:
         w = decode_weights(payload, "policy", self.policy.actor.state_dict(),
                            self.policy.norm.state_dict())
-        if w.version > self.policy.version:
+        # newer, or from a restarted learner (which resumes at its checkpoint's version)
+        if w.version > self.policy.version or w.instance != self.instance:
+            if self.instance and w.instance != self.instance:
+                log.info("weights from a new learner process (version %d)", w.version)
             self.policy.load_weights(w.params, w.norm, w.version)
+            self.instance = w.instance
+            self.received += 1
         if w.epoch > 0 and self.keep_epoch_weights:
             self.epoch_weights.append(w)
 
@@ -87,9 +95,9 @@ class _WeightsClient:
         if self.policy.version >= 0:
             log.info("weights version %d received", self.policy.version)
 
-    def wait_newer(self, version: int, stop: threading.Event) -> None:
-        while self.policy.version <= version and not (stop.is_set()
-                                                      or self.stop_requested.is_set()):
+    def wait_newer(self, received: int, stop: Any) -> None:
+        """Until weights newer than the `received`-th arrive (Algorithm 2's lock-step)."""
+        while self.received <= received and not (stop.is_set() or self.stop_requested.is_set()):
             self.poll(timeout=0.2)
 
     def close(self) -> None:
@@ -148,7 +156,7 @@ class ActorServer:
         try:
             while not stop_any.is_set():
                 self.weights.poll()
-                version = self.policy.version
+                version, received = self.policy.version, self.weights.received
                 t0 = time.perf_counter()
                 episodes = self.worker.generate(explore=True)
                 play_s = time.perf_counter() - t0
@@ -161,7 +169,7 @@ class ActorServer:
                     "train_success": float(episodes.success.mean()), "version": version,
                     "insert_wait_s": waited}))
                 if self.sync:  # Algorithm 2: the next cycle's episodes use the next weights
-                    self.weights.wait_newer(version, stop_any)
+                    self.weights.wait_newer(received, stop_any)
         except InterruptedError:
             pass
         log.info("actor %s stops after %d episodes (%d unacknowledged)", self.ident,

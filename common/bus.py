@@ -136,25 +136,36 @@ def request_until_served(session: zenoh.Session, key: str, payload: bytes, timeo
 class Inbox:
     """Queryables and subscribers whose callbacks only enqueue (name, query-or-payload)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, maxsize: int = 1024) -> None:
         self.session = session
-        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue()
+        # bounded: a flood of requests cannot grow memory; what does not fit is dropped (a
+        # query then gets no reply and its client asks again)
+        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize)
+        self.dropped = 0
         self._entities: list[Any] = []
+
+    def _put(self, item: tuple[str, Any]) -> None:
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+            if isinstance(item[1], zenoh.Query):
+                item[1].drop()
 
     def queryable(self, name: str, key: str) -> None:
         self._entities.append(self.session.declare_queryable(
-            key, lambda q, name=name: self.queue.put((name, q))))
+            key, lambda q, name=name: self._put((name, q))))
 
     def subscriber(self, name: str, key: str) -> None:
         def on_sample(sample: zenoh.Sample, name: str = name) -> None:
-            self.queue.put((name, bytes(sample.payload.to_bytes())))
+            self._put((name, bytes(sample.payload.to_bytes())))
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
     def liveliness(self, name: str, key: str) -> None:
         def on_change(sample: zenoh.Sample, name: str = name) -> None:
             alive = sample.kind == zenoh.SampleKind.PUT
-            self.queue.put((name, (str(sample.key_expr), alive)))
+            self._put((name, (str(sample.key_expr), alive)))
 
         self._entities.append(self.session.liveliness().declare_subscriber(
             key, on_change, history=True))

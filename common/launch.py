@@ -23,6 +23,7 @@ from bher.common.codec import ProtocolError
 from bher.common.config import TrainConfig, save_toml
 from bher.common.keys import Keys
 from bher.common.messages import decode_metrics, encode_control
+from bher.common.shm import prune_orphans
 
 log = logging.getLogger("bher.run")
 
@@ -33,6 +34,7 @@ class Child:
     cmd: list[str]
     proc: subprocess.Popen | None = None
     log_path: Path | None = None
+    restarts: int = 0
 
 
 @dataclass
@@ -79,6 +81,7 @@ class Launcher:
         self.actors, self.sync, self.tolerance = actors, sync, tolerance
         self.shm, self.progress = shm, progress
         self.child_args = child_args or []
+        self.max_restarts = 3
         self.until_success = until_success  # tests: stop once an evaluation reaches it
         self.stop = threading.Event()
         self.evals: dict[int, float] = {}
@@ -93,7 +96,8 @@ class Launcher:
         py = [sys.executable, "-m"]
         children = [
             Child("replay", [*py, "bher.replay.main", *common, *sync,
-                             "--tolerance", str(self.tolerance)]),
+                             "--tolerance", str(self.tolerance),
+                             "--data-dir", str(self.run_dir / "replay")]),
             Child("learner", [*py, "bher.learner.main", *common]),
             Child("evaluator", [*py, "bher.actor.main", *common, "--eval"]),
         ]
@@ -103,7 +107,28 @@ class Launcher:
                                                      "--heads", spec]))
         return children
 
+    def _start(self, child: Child, extra: tuple[str, ...] = ()) -> None:
+        child.log_path = self.run_dir / "logs" / f"{child.name}.log"
+        fh = child.log_path.open("a")
+        # own session: Ctrl-C reaches us only, and we stop the children in order
+        child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh, stderr=subprocess.STDOUT,
+                                      start_new_session=True)
+        fh.close()
+
+    def _supervise(self, child: Child) -> None:
+        """A child that died is started again (the learner resumes from its checkpoint, the
+        replay restores from its log); the others wait for it meanwhile."""
+        code = child.proc.returncode if child.proc else None
+        if child.restarts >= self.max_restarts:
+            raise RuntimeError(f"{child.name} exited with code {code} "
+                               f"{child.restarts + 1} times; see {child.log_path}")
+        child.restarts += 1
+        tqdm.write(f"bher run: {child.name} exited with code {code}; starting it again "
+                   f"({child.restarts}/{self.max_restarts})")
+        self._start(child, ("--resume",) if child.name == "learner" else ())
+
     def run(self) -> RunOutcome:
+        prune_orphans()  # segments left by crashed runs
         router, endpoint = bus.open_router(shm=None if self.shm else False)
         monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                                   multicast=False))
@@ -115,12 +140,7 @@ class Launcher:
         outcome = RunOutcome(self.run_dir, [])
         try:
             for child in children:
-                child.log_path = self.run_dir / "logs" / f"{child.name}.log"
-                fh = child.log_path.open("w")
-                # own session: Ctrl-C reaches us only, and we stop the children in order
-                child.proc = subprocess.Popen(child.cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                              start_new_session=True)
-                fh.close()
+                self._start(child)
             print(f"bher run: router {endpoint}, run {self.keys.run}, "
                   f"{len(children) - 3} actor processes, logs in {self.run_dir / 'logs'}",
                   flush=True)
@@ -136,6 +156,7 @@ class Launcher:
             bus.undeclare_all([control])
             monitor.close()
             router.close()
+            prune_orphans()
         outcome.returncodes = {c.name: c.proc.returncode if c.proc else None for c in children}
         metrics = self.run_dir / "metrics.csv"
         if metrics.exists():
@@ -157,13 +178,12 @@ class Launcher:
             while not self.stop.is_set():
                 for child in children:
                     code = child.proc.poll() if child.proc else 0
-                    if code is not None and child is not learner and code != 0:
-                        raise RuntimeError(f"{child.name} exited with code {code}; "
-                                           f"see {child.log_path}")
-                if learner.proc is not None and learner.proc.poll() is not None:
-                    if learner.proc.returncode != 0:
-                        raise RuntimeError(f"learner exited with code "
-                                           f"{learner.proc.returncode}; see {learner.log_path}")
+                    if code is not None and code != 0 and code != 2:
+                        self._supervise(child)  # crashed or killed: start it again
+                    elif code == 2:  # a usage or configuration error: restarting cannot help
+                        raise RuntimeError(f"{child.name} refused to start; see "
+                                           f"{child.log_path}")
+                if learner.proc is not None and learner.proc.poll() == 0:
                     break
                 item = inbox.get(timeout=0.2)
                 while item is not None:

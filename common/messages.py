@@ -134,15 +134,17 @@ class Weights(NamedTuple):
     epoch: int  # the epoch (1-based) this publication completes, or 0
     params: dict[str, torch.Tensor]
     norm: dict[str, torch.Tensor]
+    instance: str = ""  # the learner process; a resumed learner restarts from its checkpoint
 
 
 def encode_weights(kind: str, version: int, epoch: int, params: dict[str, torch.Tensor],
-                   norm: dict[str, torch.Tensor]) -> bytes:
+                   norm: dict[str, torch.Tensor], instance: str = "") -> bytes:
     def arrays(d: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         return {k: v.detach().cpu().numpy() for k, v in d.items()}
 
     return encode("weights", {"kind": kind, "version": version, "epoch": epoch,
-                              "params": arrays(params), "norm": arrays(norm)})
+                              "instance": instance, "params": arrays(params),
+                              "norm": arrays(norm)})
 
 
 def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tensor],
@@ -162,8 +164,9 @@ def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tenso
         return {k: torch.from_numpy(array(given, k, tuple(v.shape)).copy())
                 for k, v in like.items()}
 
+    instance = field(msg, "instance", str) if "instance" in msg else ""
     return Weights(kind, version, epoch, tensors("params", params_like),
-                   tensors("norm", norm_like))
+                   tensors("norm", norm_like), instance)
 
 
 def encode_metrics(who: str, event: str, values: dict[str, Any]) -> bytes:

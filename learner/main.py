@@ -18,6 +18,11 @@ def make_parser():
     p.add_argument("--eval-wait", type=float, default=300.0,
                    help="seconds to wait for the last epoch's evaluation before exiting")
     p.add_argument("--no-tensorboard", action="store_true", help="metrics.csv only")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the run directory's checkpoint.pt (if there is one)")
+    p.add_argument("--checkpoint-every", type=int, default=1000, metavar="UPDATES",
+                   help="also checkpoint every this many updates (always at each epoch's end "
+                   "and on SIGTERM/SIGINT)")
     add_config_arguments(p)
     return p
 
@@ -31,11 +36,16 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     args = ctx.args
     run_dir = Path(ctx.cfg.out or f"runs/{args.run}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    save_toml(ctx.cfg, run_dir / "config.toml", {"versions": library_versions()})
+    if not (args.resume and (run_dir / "config.toml").exists()):
+        save_toml(ctx.cfg, run_dir / "config.toml", {"versions": library_versions()})
     device = resolve_device(ctx.cfg.agent.device)
     server = LearnerServer(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
                            device=str(device), eval_wait_s=args.eval_wait,
-                           tensorboard=not args.no_tensorboard)
+                           tensorboard=not args.no_tensorboard,
+                           checkpoint_every=args.checkpoint_every)
+    checkpoint = run_dir / "checkpoint.pt"
+    if args.resume and checkpoint.exists():
+        server.load_checkpoint(checkpoint)
     try:
         server.run(stop)
         if not stop.is_set():

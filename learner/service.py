@@ -9,6 +9,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,7 @@ class LearnerServer:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
                  eval_wait_s: float = 300.0, request_timeout_s: float = 10.0,
-                 tensorboard: bool = True) -> None:
+                 tensorboard: bool = True, checkpoint_every: int = 1000) -> None:
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
         self.eval_wait_s, self.request_timeout_s = eval_wait_s, request_timeout_s
@@ -48,8 +49,13 @@ class LearnerServer:
         torch.manual_seed(cfg.seed)
         self.agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon), device)
         self.version = 0  # completed cycles; the weights published after cycle c carry c
-        self.epoch = 0  # completed epochs
+        self.batches_done = 0  # updates done in the current cycle
         self._env_steps = 0  # as the replay counted them at the end of the last epoch
+        self.pending: dict[int, dict[str, Any]] = {}  # epoch rows waiting for their evaluation
+        self.wall_offset = 0.0
+        self.resumed = False
+        self.checkpoint_every = checkpoint_every
+        self.instance = uuid.uuid4().hex[:12]
         self._latest: dict[str, bytes] = {}
         self._evals: dict[int, float] = {}
         self._lock = threading.Lock()
@@ -101,8 +107,10 @@ class LearnerServer:
         """Publish policy and critic; `epoch` (1-based) when this publication closes one."""
         a = self.agent
         norm = a.norm_state()
-        policy = encode_weights("policy", self.version, epoch, a.actor_state(), norm)
-        critic = encode_weights("critic", self.version, epoch, a.critic_state(), norm)
+        policy = encode_weights("policy", self.version, epoch, a.actor_state(), norm,
+                                self.instance)
+        critic = encode_weights("critic", self.version, epoch, a.critic_state(), norm,
+                                self.instance)
         self._latest = {"policy": policy, "critic": critic}
         self.pub_policy.put(policy)
         self.pub_critic.put(critic)
@@ -121,60 +129,95 @@ class LearnerServer:
         self.agent.set_normalizer(norm["o"], norm["g"])
         return batch, info
 
-    def run(self, stop: threading.Event) -> list[float]:
-        """Train cfg.epochs epochs (from self.epoch); returns the success rate per epoch."""
+    @property
+    def epoch(self) -> int:
+        """Completed epochs."""
+        return self.version // self.cfg.n_cycles
+
+    def _cycle(self, stop: Any) -> None:
+        """The rest of the current cycle: n_batches updates, targets, publish version + 1."""
         cfg = self.cfg
+        while self.batches_done < cfg.n_batches:
+            batch, self._info = self._sample(stop)
+            self._stats.append(self.agent.update(batch))
+            self.batches_done += 1
+        self.agent.update_targets()
+        self.version += 1
+        self.batches_done = 0
+        closes = self.version % cfg.n_cycles == 0
+        self.publish_weights(self.epoch if closes else 0)
+        self.pub_metrics.put(encode_metrics("learner", "cycle", {
+            "epoch": self.epoch + (0 if closes else 1),
+            "cycle": (self.version - 1) % cfg.n_cycles + 1, "version": self.version,
+            "updates": self.agent.updates}))
+
+    def _end_epoch(self, start: float) -> None:
+        info, stats = self._info, self._stats
+        dt = max(time.perf_counter() - self._epoch_t0, 1e-9)
+        env_steps = int(info.get("inserted", 0)) * self.spec.horizon
+        epoch_steps, self._env_steps = env_steps - self._env_steps, env_steps
+
+        def mean(name: str) -> float:
+            return float(np.mean([getattr(s, name) for s in stats])) if stats else math.nan
+
+        row = {
+            "epoch": self.epoch, "env_steps": env_steps, "updates": self.agent.updates,
+            "success_rate": math.nan, "wall_s": round(time.perf_counter() - start, 3),
+            "critic_loss": mean("critic_loss"), "actor_loss": mean("actor_loss"),
+            "q_mean": mean("q_mean"),
+            "her_variance_relabeled": info.get("her_variance_relabeled", math.nan),
+            "her_variance_original": info.get("her_variance_original", math.nan),
+            "env_steps_per_s": round(epoch_steps / dt, 1),
+            "updates_per_s": round((self.agent.updates - self._epoch_updates0) / dt, 2),
+        }
+        self.pending[self.epoch] = row
+        self.pub_metrics.put(encode_metrics("learner", "epoch", {
+            k: v for k, v in row.items() if k != "success_rate"}))
+        self._stats, self._epoch_t0 = [], time.perf_counter()
+        self._epoch_updates0 = self.agent.updates
+
+    def run(self, stop: threading.Event) -> list[float]:
+        """Train up to cfg.epochs epochs (continuing a resumed run); returns the success rate
+        of each epoch written. Leaves a checkpoint however it ends."""
+        cfg = self.cfg
+        total = cfg.epochs * cfg.n_cycles
         stop_any = bus.AnyEvent(stop, self.stop_requested)
-        metrics = MetricsLog(self.run_dir, self.tensorboard, append=self.epoch > 0)
-        pending: dict[int, dict[str, Any]] = {}
+        metrics = MetricsLog(self.run_dir, self.tensorboard, append=self.resumed)
         written: list[float] = []
-        start = time.perf_counter()
+        start = time.perf_counter() - self.wall_offset
+        self._stats, self._info = [], {}
+        self._epoch_t0, self._epoch_updates0 = time.perf_counter(), self.agent.updates
         self.publish_weights()
         log.info("learner publishing weights on %s; training %d epochs x %d cycles x %d "
-                 "updates", self.keys.policy_weights, cfg.epochs, cfg.n_cycles, cfg.n_batches)
+                 "updates%s", self.keys.policy_weights, cfg.epochs, cfg.n_cycles, cfg.n_batches,
+                 f" from epoch {self.epoch}, version {self.version}" if self.resumed else "")
+        last_ckpt = self.agent.updates
+        finished = False
         try:
-            while self.epoch < cfg.epochs and not stop_any.is_set():
-                t0, updates0 = time.perf_counter(), self.agent.updates
-                stats, info = [], {}
-                for cycle in range(cfg.n_cycles):
-                    for _ in range(cfg.n_batches):
-                        batch, info = self._sample(stop_any)
-                        stats.append(self.agent.update(batch))
-                    self.agent.update_targets()
-                    self.version += 1
-                    last = cycle == cfg.n_cycles - 1
-                    self.publish_weights(self.epoch + 1 if last else 0)
-                    self.pub_metrics.put(encode_metrics("learner", "cycle", {
-                        "epoch": self.epoch + 1, "cycle": cycle + 1, "version": self.version,
-                        "updates": self.agent.updates}))
-                dt = time.perf_counter() - t0
-                env_steps = int(info.get("inserted", 0)) * self.spec.horizon
-                epoch_steps, self._env_steps = env_steps - self._env_steps, env_steps
-                row = {
-                    "epoch": self.epoch + 1, "env_steps": env_steps,
-                    "updates": self.agent.updates, "success_rate": math.nan,
-                    "wall_s": round(time.perf_counter() - start, 3),
-                    "critic_loss": float(np.mean([s.critic_loss for s in stats])),
-                    "actor_loss": float(np.mean([s.actor_loss for s in stats])),
-                    "q_mean": float(np.mean([s.q_mean for s in stats])),
-                    "her_variance_relabeled": info.get("her_variance_relabeled", math.nan),
-                    "her_variance_original": info.get("her_variance_original", math.nan),
-                    "env_steps_per_s": round(epoch_steps / dt, 1),
-                    "updates_per_s": round((self.agent.updates - updates0) / dt, 2),
-                }
-                pending[self.epoch + 1] = row
-                self.pub_metrics.put(encode_metrics("learner", "epoch", {
-                    k: v for k, v in row.items() if k != "success_rate"}))
-                self.epoch += 1
-                self.save_checkpoint()
-                self._flush(pending, metrics, written, wait_s=0.0)
-            self._flush(pending, metrics, written,
-                        wait_s=self.eval_wait_s if self._evaluator_alive() else 0.0,
-                        stop=stop)
+            while self.version < total and not stop_any.is_set():
+                self._cycle(stop_any)
+                if self.version % cfg.n_cycles == 0:
+                    self._end_epoch(start)
+                self._flush(metrics, written, wait_s=0.0)  # rows whose evaluation is in
+                if (self.version % cfg.n_cycles == 0
+                        or self.agent.updates - last_ckpt >= self.checkpoint_every):
+                    self.save_checkpoint(start)
+                    last_ckpt = self.agent.updates
+            finished = self.version >= total
+            if finished:
+                alive = self._evaluator_alive()
+                self._flush(metrics, written, wait_s=self.eval_wait_s if alive else 0.0,
+                            stop=stop)
         except InterruptedError:
-            log.info("learner stopped at epoch %d, version %d", self.epoch, self.version)
+            pass
         finally:
-            self._flush(pending, metrics, written, wait_s=0.0, final=True)
+            self._flush(metrics, written, wait_s=0.0)
+            self.save_checkpoint(start)  # holds the rows still waiting for an evaluation
+            if finished:
+                self._flush(metrics, written, wait_s=0.0, final=True)
+            else:
+                log.info("learner stopped at epoch %d, version %d (checkpoint saved)",
+                         self.epoch, self.version)
             metrics.close()
         return written
 
@@ -186,11 +229,11 @@ class LearnerServer:
             return False
         return any(r.ok is not None for r in replies)
 
-    def _flush(self, pending: dict[int, dict[str, Any]], metrics: MetricsLog,
-               written: list[float], wait_s: float, final: bool = False,
-               stop: threading.Event | None = None) -> None:
+    def _flush(self, metrics: MetricsLog, written: list[float], wait_s: float,
+               final: bool = False, stop: threading.Event | None = None) -> None:
         """Write epoch rows in order as their evaluations arrive (or blank ones at the end)."""
         deadline = time.monotonic() + wait_s
+        pending = self.pending
         while pending:
             epoch = min(pending)
             with self._lock:
@@ -208,14 +251,37 @@ class LearnerServer:
                      "%.1f updates/s", row["epoch"], row["success_rate"], row["env_steps"],
                      row["updates"], row["env_steps_per_s"], row["updates_per_s"])
 
-    def save_checkpoint(self) -> Path:
+    def save_checkpoint(self, start: float | None = None) -> Path:
+        """Everything to continue exactly: networks, targets, optimizers, normalizer, counters,
+        weights version, pending metrics rows, RNG state. Written then renamed (atomic)."""
         path = self.run_dir / "checkpoint.pt"
         tmp = path.with_suffix(".tmp")
+        wall = time.perf_counter() - start if start is not None else self.wall_offset
+        with self._lock:
+            evals = dict(self._evals)
         torch.save({"agent": self.agent.state_dict(), "config": to_dict(self.cfg),
-                    "spec": self.spec._asdict(), "version": self.version, "epoch": self.epoch,
-                    "torch_rng": torch.get_rng_state()}, tmp)
-        tmp.replace(path)  # atomic: never half a checkpoint
+                    "spec": self.spec._asdict(), "version": self.version,
+                    "batches_done": self.batches_done, "epoch": self.epoch,
+                    "env_steps": self._env_steps, "pending": self.pending, "evals": evals,
+                    "wall_s": wall, "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(path)
         return path
+
+    def load_checkpoint(self, path: Path) -> None:
+        state = torch.load(path, map_location=self.agent.device, weights_only=False)
+        if state["spec"] != self.spec._asdict():
+            raise ValueError(f"checkpoint {path} is for env dims {state['spec']}, "
+                             f"not {self.spec._asdict()}")
+        self.agent.load_state_dict(state["agent"])
+        self.version, self.batches_done = int(state["version"]), int(state["batches_done"])
+        self._env_steps = int(state["env_steps"])
+        self.pending = dict(state["pending"])
+        self._evals.update(state["evals"])
+        self.wall_offset = float(state["wall_s"])
+        torch.set_rng_state(state["torch_rng"])
+        self.resumed = True
+        log.info("resumed from %s: epoch %d, version %d, %d updates", path, self.epoch,
+                 self.version, self.agent.updates)
 
     def announce_stop(self) -> None:
         self.pub_control.put(encode_control("stop"))

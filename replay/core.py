@@ -92,3 +92,32 @@ class ReplayCore:
             parts.append(Transitions(*(a[idx] for a in tr)))
         stacked = Transitions(*(np.stack(arrays) for arrays in zip(*parts, strict=True)))
         return Batch(stacked, np.ones((heads, batch_size), np.float32))
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        h = self.her
+        return {
+            "original": self.original.state_dict(),
+            "her": {"o": h.o[: h.size], "g": h.g[: h.size], "u": h.u[: h.size],
+                    "r": h.r[: h.size], "o2": h.o2[: h.size], "relabeled": h.relabeled[: h.size],
+                    "variance": h.variance[: h.size], "size": h.size, "next": h.next},
+            "energy": self.energy[: self.original.size],
+            "o_stats": self.o_stats.state_dict(), "g_stats": self.g_stats.state_dict(),
+            "rng": self.rng.bit_generator.state, "sampled": self.sampled,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.original.load_state_dict(state["original"])
+        h, s = self.her, state["her"]
+        n = int(s["size"])
+        if n > h.capacity:
+            raise ValueError(f"checkpoint holds {n} HER transitions, this B_h holds {h.capacity}")
+        for name in ("o", "g", "u", "r", "o2", "relabeled", "variance"):
+            getattr(h, name)[:n] = s[name]
+        h.size, h.next = n, int(s["next"])
+        self.energy[: self.original.size] = state["energy"]
+        self.o_stats.load_state_dict(state["o_stats"])
+        self.g_stats.load_state_dict(state["g_stats"])
+        self.rng.bit_generator.state = state["rng"]
+        self.sampled = int(state["sampled"])

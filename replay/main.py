@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from bher.common.process import Context, add_config_arguments, base_parser, run_process
@@ -18,6 +19,13 @@ def make_parser():
     p.add_argument("--tolerance", type=float, default=1.0,
                    help="how many cycles actors or learner may run ahead of each other")
     p.add_argument("--id", default="0", help="this replay's id in liveliness tokens")
+    p.add_argument("--data-dir", default=None,
+                   help="episode log and checkpoints (default runs/<run>/replay); a restart "
+                   "with the same directory restores everything acknowledged")
+    p.add_argument("--no-persist", action="store_true",
+                   help="keep nothing on disk (an acknowledged episode dies with the process)")
+    p.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
+                   help="seconds between replay checkpoints (the log covers the time between)")
     add_config_arguments(p)
     return p
 
@@ -26,10 +34,13 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     from bher.learner.ddpg import resolve_device
     from bher.replay.service import ReplayServer
 
-    tolerance = 0.0 if ctx.args.sync else ctx.args.tolerance
+    args = ctx.args
+    tolerance = 0.0 if args.sync else args.tolerance
+    data_dir = None if args.no_persist else Path(args.data_dir or f"runs/{args.run}/replay")
     server = ReplayServer(ctx.cfg, ctx.spec, ctx.env.compute_reward, session, ctx.keys,
                           tolerance=tolerance, ident=ctx.args.id,
-                          device=str(resolve_device(ctx.cfg.agent.device)))
+                          device=str(resolve_device(ctx.cfg.agent.device)),
+                          data_dir=data_dir, checkpoint_s=args.checkpoint_every)
     try:
         server.serve(stop)
     finally:

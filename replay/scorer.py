@@ -18,6 +18,7 @@ class VarianceScorer:
         self.norm = InputNorm(spec.obs_dim, spec.goal_dim, cfg.clip_obs, cfg.norm_clip).to(
             self.device)
         self.version = -1  # no critic from the learner yet: scores come from a random critic
+        self.instance = ""
 
     def params_like(self) -> dict[str, torch.Tensor]:
         return self.critic.state_dict()

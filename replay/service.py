@@ -3,21 +3,29 @@
 One thread owns all state. Zenoh callbacks only enqueue; requests that the rate limiter holds
 back are parked and retried after every change, and answered 'busy' after `park_s` so the
 client asks again (its query never times out while it is merely being held back).
+
+Durability (with a data directory): every accepted insert is appended to an episode log and the
+log is fsynced once per batch of inserts *before* they are acknowledged; a checkpoint of B_o,
+B_h, the rate limiter and the dedup table is written every `checkpoint_s` and at shutdown. On
+start the replay loads the checkpoint and replays the log past it, so nothing acknowledged is
+lost, even to SIGKILL.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
 from collections import Counter, deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from bher.common import bus
-from bher.common.codec import ProtocolError, encode, error_reply
+from bher.common.codec import ProtocolError, decode, encode, error_reply
 from bher.common.config import TrainConfig
 from bher.common.keys import Keys
 from bher.common.messages import (
@@ -32,7 +40,9 @@ from bher.common.messages import (
     encode_norm,
 )
 from bher.common.types import EnvSpec
+from bher.replay import snapshot
 from bher.replay.core import ReplayCore
+from bher.replay.episode_log import EpisodeLog, LogPosition
 from bher.replay.rate_limiter import RateLimiter
 from bher.replay.relabel import RewardFn
 from bher.replay.scorer import VarianceScorer
@@ -43,7 +53,9 @@ log = logging.getLogger("bher.replay")
 class ReplayServer:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn,
                  session: zenoh.Session, keys: Keys, *, tolerance: float, ident: str = "0",
-                 park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0) -> None:
+                 park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
+                 data_dir: Path | None = None, checkpoint_s: float = 60.0,
+                 max_parked: int = 4096) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
         self.core = ReplayCore(cfg, spec, reward_fn, np.random.default_rng(cfg.seed + 1))
         self.scorer = VarianceScorer(spec, cfg.agent, device)
@@ -56,7 +68,15 @@ class ReplayServer:
         self.inserts_by_actor: Counter[str] = Counter()
         self._refill_due = 0.0
         self.parked: deque[tuple[str, zenoh.Query, Any, float]] = deque()
+        self.max_parked = max_parked
+        self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
         self.stopped = threading.Event()
+        self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
+        self.log: EpisodeLog | None = None
+        self.restored = {"checkpoint_episodes": 0, "log_episodes": 0}
+        if data_dir is not None:
+            self.log = EpisodeLog(Path(data_dir) / "log")
+            self._restore()
         self.inbox = bus.Inbox(session)
         self.inbox.queryable("insert", keys.insert)
         self.inbox.queryable("sample", keys.sample)
@@ -74,32 +94,56 @@ class ReplayServer:
         if query is not None:
             bus.reply_error(query, error_reply(exc.code, str(exc)))
 
-    def _try_insert(self, query: zenoh.Query, req: InsertRequest, since: float) -> bool:
+    def _apply_insert(self, req: InsertRequest) -> None:
+        """Store an accepted insert (also when replaying the log after a restart)."""
         n = req.episodes.n_episodes
-        who = (req.actor, req.instance)
-        if req.seq <= self.last_seq.get(who, -1):  # a resend of an acknowledged insert
-            self.counts["duplicate_inserts"] += 1
-            bus.reply(query, encode("insert_ok", {"stored": 0, "duplicate": True, "seq": req.seq,
-                                                  "total_episodes": self.limiter.inserted,
-                                                  "waited_s": 0.0}))
-            return True
-        if not self.limiter.can_insert(n):
-            return False
         self.core.insert(req.episodes)
         self.limiter.insert(n)
         self.inserts_by_actor[req.actor] += n
-        self.last_seq[who] = req.seq
+        self.last_seq[(req.actor, req.instance)] = req.seq
         self._refill_due += n * self.cfg.refill() / self.cfg.cycle_episodes()
         if self._refill_due >= self.cfg.refill() - 1e-6:  # one cycle's worth of episodes is in
             self.core.refill(self.scorer)
             self._refill_due -= self.cfg.refill()
+
+    def _try_insert(self, query: zenoh.Query, item: tuple[InsertRequest, bytes],
+                    since: float) -> bool:
+        req, raw = item
+        if req.seq <= self.last_seq.get((req.actor, req.instance), -1):  # a resend
+            self.counts["duplicate_inserts"] += 1
+            self._acks.append((query, encode("insert_ok", {
+                "stored": 0, "duplicate": True, "seq": req.seq,
+                "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
+            return True
+        if not self.limiter.can_insert(req.episodes.n_episodes):
+            return False
+        if self.log is not None:
+            self.log.append(raw)  # durable before the acknowledgement goes out
+        self._apply_insert(req)
         waited = time.monotonic() - since
         self.wait_s["insert"] += waited
         self.counts["inserts"] += 1
-        bus.reply(query, encode("insert_ok", {
-            "stored": n, "duplicate": False, "seq": req.seq,
-            "total_episodes": self.limiter.inserted, "waited_s": waited}))
+        self._acks.append((query, encode("insert_ok", {
+            "stored": req.episodes.n_episodes, "duplicate": False, "seq": req.seq,
+            "total_episodes": self.limiter.inserted, "waited_s": waited})))
         return True
+
+    def _flush_acks(self) -> None:
+        """Group commit: one fsync for every insert handled since the last flush, then acks."""
+        if not self._acks:
+            return
+        if self.log is not None:
+            self.log.sync()
+        for query, payload in self._acks:
+            bus.reply(query, payload)
+        self._acks.clear()
+
+    def _park(self, kind: str, query: zenoh.Query, req: Any, since: float) -> None:
+        if len(self.parked) >= self.max_parked:  # bounded: a flood cannot grow memory
+            self.counts[f"busy_{kind}"] += 1
+            bus.reply(query, encode("busy", {"waited_s": 0.0}))
+        else:
+            self.parked.append((kind, query, req, since))
 
     def _try_sample(self, query: zenoh.Query, req: SampleRequest, since: float) -> bool:
         if not self.limiter.can_sample() or self.core.her.size == 0:
@@ -117,9 +161,13 @@ class ReplayServer:
         bus.reply(query, encode_batch(batch, norm, info))
         return True
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self, digest: bool = False) -> dict[str, Any]:
         rel, orig = self.core.her.variance_by_origin()
-        return {
+        extra: dict[str, Any] = {"original_digest": self.digest()} if digest else {}
+        return {**extra,
+            "restored_checkpoint_episodes": self.restored["checkpoint_episodes"],
+            "restored_log_episodes": self.restored["log_episodes"],
+            "log_bytes": self.log.size_bytes() if self.log is not None else 0,
             "inserted_episodes": self.limiter.inserted, "sampled_batches": self.limiter.sampled,
             "original_episodes": self.core.original.size,
             "original_transitions": self.core.original.n_transitions,
@@ -134,30 +182,37 @@ class ReplayServer:
     def _handle(self, name: str, item: Any) -> None:
         now = time.monotonic()
         if name == "stats":
-            bus.reply(item, encode("stats", self.stats()))
-        elif name == "insert":
+            raw = bus.query_payload(item)
             try:
-                req = decode_insert(bus.query_payload(item), self.spec, self.cfg.agent.heads,
+                want_digest = bool(raw) and bool(decode(raw, "stats").get("digest"))
+            except ProtocolError as exc:
+                return self._fault(item, exc, "stats request")
+            bus.reply(item, encode("stats", self.stats(want_digest)))
+        elif name == "insert":
+            raw = bus.query_payload(item)
+            try:
+                req = decode_insert(raw, self.spec, self.cfg.agent.heads,
                                     self.cfg.cycle_episodes())
             except ProtocolError as exc:
                 return self._fault(item, exc, "insert")
-            if not self._try_insert(item, req, now):
-                self.parked.append(("insert", item, req, now))
+            if not self._try_insert(item, (req, raw), now):
+                self._park("insert", item, (req, raw), now)
         elif name == "sample":
             try:
                 sreq = decode_sample_request(bus.query_payload(item), self.cfg.agent.heads)
             except ProtocolError as exc:
                 return self._fault(item, exc, "sample request")
             if not self._try_sample(item, sreq, now):
-                self.parked.append(("sample", item, sreq, now))
+                self._park("sample", item, sreq, now)
         elif name == "critic":
             try:
                 w = decode_weights(item, "critic", self.scorer.params_like(),
                                    self.scorer.norm_like())
             except ProtocolError as exc:
                 return self._fault(None, exc, "critic weights")
-            if w.version >= self.scorer.version:
+            if w.version >= self.scorer.version or w.instance != self.scorer.instance:
                 self.scorer.load(w.params, w.norm, w.version)
+                self.scorer.instance = w.instance
         elif name == "control":
             try:
                 if decode_control(item) == "stop":
@@ -197,26 +252,102 @@ class ReplayServer:
                  self.core.her.capacity, self.limiter.tolerance)
         self.fetch_critic()
         next_stats = time.monotonic() + self.stats_every_s
+        next_checkpoint = time.monotonic() + self.checkpoint_s
         while not (stop.is_set() or self.stopped.is_set()):
             item = self.inbox.get(timeout=0.05)
-            if item is not None:
-                try:
-                    self._handle(*item)
-                except Exception as exc:  # one bad request must never take the replay down
-                    log.exception("error while handling %s", item[0])
-                    self.errors["internal"] += 1
-                    if isinstance(item[1], zenoh.Query):
-                        bus.reply_error(item[1], error_reply("internal", repr(exc)[:500]))
+            handled = 0
+            while item is not None:  # a batch of requests, then one fsync for their inserts
+                self._safe_handle(item)
+                handled += 1
+                item = self.inbox.get(0.0) if handled < 64 else None
             if self.parked:
                 self._retry_parked()
+            self._flush_acks()
+            if self.log is not None and time.monotonic() >= next_checkpoint:
+                self.checkpoint()
+                next_checkpoint = time.monotonic() + self.checkpoint_s
             if time.monotonic() >= next_stats:
                 self.metrics_pub.put(encode_metrics("replay", "stats", {
                     k: v for k, v in self.stats().items() if isinstance(v, int | float)}))
                 next_stats = time.monotonic() + self.stats_every_s
 
+    def _safe_handle(self, item: tuple[str, Any]) -> None:
+        try:
+            self._handle(*item)
+        except Exception as exc:  # one bad request must never take the replay down
+            log.exception("error while handling %s", item[0])
+            self.errors["internal"] += 1
+            if isinstance(item[1], zenoh.Query):
+                bus.reply_error(item[1], error_reply("internal", repr(exc)[:500]))
+
+    # -- durability ---------------------------------------------------------------------------
+
+    def digest(self) -> str:
+        """SHA-256 over the stored episodes, oldest first (tests compare it with what they sent)."""
+        b = self.core.original
+        h = hashlib.sha256()
+        for i in range(b.size):
+            slot = (b.next - b.size + i) % b.capacity
+            for arr in (b.o, b.ag, b.g, b.u):
+                h.update(np.ascontiguousarray(arr[slot]).tobytes())
+        return h.hexdigest()
+
+    def checkpoint(self) -> None:
+        """Snapshot everything; the log restarts in a new segment and older ones go."""
+        if self.log is None:
+            return
+        t0 = time.monotonic()
+        self._flush_acks()
+        self.log.sync()
+        self.log._rotate()
+        pos = self.log.position()
+        state = {"core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
+                 "last_seq": [[a, i, s] for (a, i), s in self.last_seq.items()],
+                 "inserts_by_actor": dict(self.inserts_by_actor),
+                 "refill_due": self._refill_due, "log_segment": pos.segment,
+                 "log_offset": pos.offset}
+        size = snapshot.save(Path(self.data_dir) / "replay.npz", state)  # type: ignore[arg-type]
+        self.log.drop_before(pos)
+        log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
+                 size / 1e6, time.monotonic() - t0)
+
+    def _restore(self) -> None:
+        assert self.log is not None and self.data_dir is not None
+        path = Path(self.data_dir) / "replay.npz"
+        pos = LogPosition(0, 0)
+        if path.exists():
+            try:
+                state = snapshot.load(path)
+                self.core.load_state_dict(state["core"])
+                self.limiter.load_state_dict(state["limiter"])
+            except (KeyError, ValueError, OSError) as exc:
+                raise ValueError(f"cannot restore the replay from {path}: {exc} (a checkpoint "
+                                 "of another configuration? move the data directory away)"
+                                 ) from exc
+            self.last_seq = {(a, i): int(s) for a, i, s in state["last_seq"]}
+            self.inserts_by_actor = Counter(state["inserts_by_actor"])
+            self._refill_due = float(state["refill_due"])
+            pos = LogPosition(int(state["log_segment"]), int(state["log_offset"]))
+            self.restored["checkpoint_episodes"] = self.core.original.size
+        replayed = 0
+        for payload in self.log.read_from(pos):
+            req = decode_insert(payload, self.spec, self.cfg.agent.heads,
+                                self.cfg.cycle_episodes())
+            self._apply_insert(req)
+            replayed += req.episodes.n_episodes
+        self.restored["log_episodes"] = replayed
+        if path.exists() or replayed:
+            log.info("restored %d episodes from the checkpoint and %d from the log (%d inserted "
+                     "in all)", self.restored["checkpoint_episodes"], replayed,
+                     self.limiter.inserted)
+
     def close(self) -> None:
+        self._flush_acks()
         for _, query, _, _ in self.parked:
             bus.reply(query, encode("busy", {"waited_s": 0.0}))
         self.parked.clear()
+        if self.log is not None:
+            self.checkpoint()
+            self.log.close()
         self.inbox.close()
         bus.undeclare_all([self.metrics_pub, self.token])

@@ -1,0 +1,56 @@
+"""Replay checkpoints as one .npz file (numpy arrays and a JSON header; never pickle).
+
+Nested dicts are flattened to "a/b/c" keys; scalars, lists and dicts that are not arrays go to
+the JSON header. Written with `atomic_write` (temporary file, fsync, rename).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bher.replay.episode_log import atomic_write
+
+_META = "__meta__"
+
+
+def _flatten(tree: dict[str, Any], prefix: str, arrays: dict[str, np.ndarray],
+             meta: dict[str, Any]) -> None:
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, np.ndarray):
+            arrays[name] = value
+        elif isinstance(value, dict) and key != "rng":
+            _flatten(value, f"{name}/", arrays, meta)
+        else:
+            meta[name] = value
+
+
+def save(path: Path, state: dict[str, Any]) -> int:
+    arrays: dict[str, np.ndarray] = {}
+    meta: dict[str, Any] = {}
+    _flatten(state, "", arrays, meta)
+    arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    atomic_write(path, data)
+    return len(data)
+
+
+def load(path: Path) -> dict[str, Any]:
+    with np.load(path, allow_pickle=False) as npz:
+        flat: dict[str, Any] = {k: npz[k] for k in npz.files if k != _META}
+        flat.update(json.loads(bytes(npz[_META]).decode()))
+    tree: dict[str, Any] = {}
+    for name, value in flat.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return tree

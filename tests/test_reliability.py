@@ -1,0 +1,195 @@
+"""Reliability: SIGKILL and restart of each component, no acknowledged episode lost, Ctrl-C."""
+
+from __future__ import annotations
+
+import hashlib
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bher.common import bus
+from bher.common.codec import decode, encode
+from bher.common.keys import Keys
+from bher.common.messages import encode_insert
+from bher.common.shm import is_orphan, zenoh_segments
+from bher.common.types import Episodes
+
+PY = sys.executable
+T = 50
+
+
+def spawn(module: str, router: str, log: Path, run: str, *args: str) -> subprocess.Popen:
+    cmd = [PY, "-m", module, "--connect", router, "--no-multicast", "--run", run,
+           "--env", "Point2DLargeEnv", "--threads", "1", *args]
+    return subprocess.Popen(cmd, stdout=log.open("a"), stderr=subprocess.STDOUT)
+
+
+def wait_for(pred, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def stats(session, run: str, digest: bool = False) -> dict | None:
+    payload = encode("stats", {"digest": True}) if digest else None
+    try:
+        return decode(bus.request(session, Keys(run).stats, payload, timeout=3.0))
+    except (bus.NoReply, bus.RemoteError):
+        return None
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def episodes(i: int) -> Episodes:
+    rng = np.random.default_rng(i)
+    return Episodes(o=rng.uniform(-4, 4, (2, T + 1, 2)).astype(np.float32),
+                    ag=rng.uniform(-4, 4, (2, T + 1, 2)).astype(np.float32),
+                    g=rng.uniform(-4, 4, (2, T, 2)).astype(np.float32),
+                    u=rng.uniform(-1, 1, (2, T, 2)).astype(np.float32),
+                    success=np.zeros(2, np.float32))
+
+
+def digest_of(eps: list[Episodes]) -> str:
+    h = hashlib.sha256()
+    for ep in eps:
+        for e in range(ep.n_episodes):
+            for arr in (ep.o, ep.ag, ep.g, ep.u):
+                h.update(np.ascontiguousarray(arr[e]).tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.slow
+def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) -> None:
+    s, run = client(), "durable"
+    args = ("--data-dir", str(tmp_path / "data"), "--checkpoint-every", "1.5", "--tolerance",
+            "1000", "--agent.heads", "2")
+    replay = spawn("bher.replay.main", router, tmp_path / "replay.log", run, *args)
+    acked: list[Episodes] = []
+    try:
+        wait_for(lambda: stats(s, run), 60, "the replay")
+        for i in range(24):
+            ep = episodes(i)
+            reply = decode(bus.request(s, Keys(run).insert,
+                                       encode_insert("t", "x", i, [0, 1], ep, 0), 10.0))
+            assert reply["type"] == "insert_ok", reply
+            acked.append(ep)
+            if i == 11:
+                time.sleep(2.0)  # a checkpoint happens here; the rest lives only in the log
+        replay.send_signal(signal.SIGKILL)
+        replay.wait()
+        replay = spawn("bher.replay.main", router, tmp_path / "replay.log", run, *args)
+        st = wait_for(lambda: stats(s, run, digest=True), 60, "the restarted replay")
+        assert st["original_episodes"] == 48 and st["inserted_episodes"] == 48
+        assert st["original_digest"] == digest_of(acked), "stored episodes differ from the acked"
+        assert st["restored_checkpoint_episodes"] >= 24 and st["restored_log_episodes"] > 0
+        # a resend of an acknowledged insert is recognised after the restart too
+        again = decode(bus.request(s, Keys(run).insert,
+                                   encode_insert("t", "x", 23, [0, 1], acked[-1], 0), 10.0))
+        assert again["duplicate"] is True
+    finally:
+        stop_all([replay])
+
+
+@pytest.mark.slow
+def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, client) -> None:
+    s, run = client(), "crashy"
+    cfg = ("--agent.heads", "2", "--epochs", "12", "--n-test-rollouts", "1")
+    out = tmp_path / "run"
+    replay_args = ("--data-dir", str(tmp_path / "data"), *cfg)
+    learner_args = ("--out", str(out), "--no-tensorboard", "--checkpoint-every", "5",
+                    "--eval-wait", "20", *cfg)
+    procs = {
+        "replay": spawn("bher.replay.main", router, tmp_path / "replay.log", run, *replay_args),
+        "learner": spawn("bher.learner.main", router, tmp_path / "learner.log", run,
+                         *learner_args),
+        "actor": spawn("bher.actor.main", router, tmp_path / "actor.log", run, "--heads",
+                       "0-1", *cfg),
+        "eval": spawn("bher.actor.main", router, tmp_path / "eval.log", run, "--eval", *cfg),
+    }
+    try:
+        def sampled() -> int:
+            st = stats(s, run)
+            return st["sampled_batches"] if st else -1
+
+        wait_for(lambda: sampled() >= 10, 120, "training")
+        # an actor dies; another takes its heads
+        procs["actor"].send_signal(signal.SIGKILL)
+        procs["actor"].wait()
+        procs["actor"] = spawn("bher.actor.main", router, tmp_path / "actor2.log", run,
+                               "--heads", "0-1", *cfg)
+        mark = sampled()
+        wait_for(lambda: sampled() >= mark + 10, 120, "training after the actor's restart")
+        # the replay dies: the others wait for it and say so
+        procs["replay"].send_signal(signal.SIGKILL)
+        procs["replay"].wait()
+        time.sleep(4)
+        assert all(procs[n].poll() is None for n in ("learner", "actor", "eval"))
+        assert "waiting for the replay" in (tmp_path / "learner.log").read_text()
+        procs["replay"] = spawn("bher.replay.main", router, tmp_path / "replay.log", run,
+                                *replay_args)
+        mark = wait_for(lambda: sampled() if sampled() >= 0 else None, 60, "the replay back")
+        wait_for(lambda: sampled() >= mark + 10, 120, "training after the replay's restart")
+        # the learner dies and resumes from its checkpoint
+        ckpt = wait_for(lambda: (out / "checkpoint.pt").exists(), 60, "a checkpoint")
+        assert ckpt
+        procs["learner"].send_signal(signal.SIGKILL)
+        procs["learner"].wait()
+        import torch
+
+        saved = torch.load(out / "checkpoint.pt", weights_only=False)
+        procs["learner"] = spawn("bher.learner.main", router, tmp_path / "learner.log", run,
+                                 *learner_args, "--resume")
+        assert procs["learner"].wait(timeout=300) == 0
+        log = (tmp_path / "learner.log").read_text()
+        assert f"version {saved['version']}" in log.split("resumed from", 1)[1].splitlines()[0]
+        assert saved["version"] > 0
+        final = torch.load(out / "checkpoint.pt", weights_only=False)
+        assert final["version"] == 12 and final["epoch"] == 12
+        epochs = [int(line.split(",")[0]) for line in
+                  (out / "metrics.csv").read_text().splitlines()[1:]]
+        assert epochs == sorted(set(epochs)) and epochs[-1] == 12, epochs  # continued, once each
+    finally:
+        stop_all(list(procs.values()))
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) -> None:
+    out = tmp_path / "run"
+    before = zenoh_segments()
+    proc = subprocess.Popen([PY, "-m", "bher.common.cli", "run", "--env", "Point2DLargeEnv",
+                             "--epochs", "200", "--out", str(out), "--no-progress"],
+                            stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: (out / "metrics.csv").exists() and
+                 len((out / "metrics.csv").read_text().splitlines()) >= 3, 180, "two epochs")
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        assert proc.wait(timeout=30) == 130
+        assert time.monotonic() - t0 < 15, "Ctrl-C took too long"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert (out / "checkpoint.pt").exists() and (out / "replay" / "replay.npz").exists()
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout
+    assert not left.strip(), f"processes left: {left}"
+    orphans = [p for p in zenoh_segments() - before if is_orphan(p)]
+    assert not orphans, f"shared-memory segments left: {orphans}"
