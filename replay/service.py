@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bher.common import bus
+from bher.common import bus, memory
 from bher.common.codec import ProtocolError, decode, encode, error_reply
 from bher.common.config import TrainConfig
 from bher.common.keys import Keys
@@ -247,9 +247,10 @@ class ReplayServer:
             log.info("no learner yet; scoring with a random critic until its weights arrive")
 
     def serve(self, stop: threading.Event) -> None:
-        log.info("replay serving %s (K=%d, B_o %d episodes, B_h %d, tolerance %s cycles)",
+        log.info("replay serving %s (K=%d, B_o %d episodes, B_h %d, tolerance %s cycles; %s)",
                  self.keys.root, self.cfg.agent.heads, self.core.original.capacity,
-                 self.core.her.capacity, self.limiter.tolerance)
+                 self.core.her.capacity, self.limiter.tolerance, memory.summary(self.cfg,
+                                                                               self.spec))
         self.fetch_critic()
         next_stats = time.monotonic() + self.stats_every_s
         next_checkpoint = time.monotonic() + self.checkpoint_s
