@@ -55,7 +55,7 @@ def split_heads(k: int, actors: int) -> list[list[int]]:
 
 
 def run_name(run_dir: Path) -> str:
-    name = re.sub(r"[^A-Za-z0-9_.-]", "-", run_dir.resolve().name)[:60].lstrip("-.")
+    name = re.sub(r"[^A-Za-z0-9_.-]", "-", run_dir.resolve().name)[:60].lstrip("-._")
     return name or "run"
 
 

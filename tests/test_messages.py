@@ -68,7 +68,7 @@ def batch_msg(stats: dict | None = None, **changes: object) -> bytes:
 
 def weights_msg(top: dict | None = None, params: dict | None = None,
                 norm: dict | None = None) -> bytes:
-    body = {"kind": "policy", "version": 4, "epoch": 1,
+    body = {"kind": "policy", "version": 4, "epoch": 1, "instance": "",
             "params": over({k: v.numpy() for k, v in PARAMS.items()}, params),
             "norm": over({k: v.numpy() for k, v in NORM.items()}, norm)}
     return encode("weights", over(body, top))
@@ -122,7 +122,9 @@ def test_weights_round_trip() -> None:
     p = m.encode_weights("policy", 4, 1, PARAMS, NORM)
     assert p == weights_msg()
     w = DECODERS["weights"](p)
-    assert (w.kind, w.version, w.epoch) == ("policy", 4, 1)
+    assert (w.kind, w.version, w.epoch, w.instance) == ("policy", 4, 1, "")
+    assert DECODERS["weights"](m.encode_weights("policy", 4, 1, PARAMS, NORM, "L1")).instance \
+        == "L1"
     assert all(torch.equal(w.params[k], v) for k, v in PARAMS.items()) and len(w.params) == 4
     NET.load_state_dict(w.params)
     InputNorm(3, 2, 200.0, 5.0).load_state_dict(w.norm)
