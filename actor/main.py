@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 from typing import Any
 
+from bher.actor.replica import HEAD_ENV, head_of
 from bher.common.process import Context, add_config_arguments, base_parser, run_process
 
 
@@ -14,8 +16,14 @@ def make_parser():
                     "the learner's latest weights and inserts them into the replay. With --eval "
                     "it is the evaluator: after each epoch it plays every head without noise and "
                     "publishes the success rate.")
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--head", type=int, help="the head this actor plays")
+    from_env = os.environ.get(HEAD_ENV) or None
+    # with $BHER_HEAD set, --head has a default and none of the three is required
+    which = p.add_mutually_exclusive_group(required=from_env is None)
+    which.add_argument("--head", default=from_env,
+                       help="the head this actor plays: N, or 'replica' for (the docker compose "
+                       "replica index - 1) mod K, read from this container's name by a reverse "
+                       "DNS lookup, or 'replica+M' for (index - 1 + M) mod K (deploy/README.md); "
+                       f"default ${HEAD_ENV}")
     which.add_argument("--heads", dest="host_heads",
                        help="several heads in one process, e.g. 0-7 or 0,2,4 (K itself is "
                        "--agent.heads)")
@@ -35,8 +43,9 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
         server: Any = EvaluatorServer(ctx.cfg, ctx.spec, session, ctx.keys,
                                       ident=args.id or "0")
     else:
-        heads = parse_heads(str(args.head) if args.head is not None else args.host_heads,
-                            ctx.cfg.agent.heads)
+        spec = (args.host_heads if args.host_heads is not None
+                else head_of(str(args.head), ctx.cfg.agent.heads))
+        heads = parse_heads(spec, ctx.cfg.agent.heads)
         ident = args.id or (f"h{heads[0]}" if len(heads) == 1 else f"h{heads[0]}-{heads[-1]}")
         server = ActorServer(ctx.cfg, ctx.spec, session, ctx.keys, heads, ident=ident,
                              sync=args.sync)

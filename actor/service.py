@@ -41,7 +41,9 @@ class _WeightsClient:
         self.session, self.keys, self.policy = session, keys, policy
         self.inbox = bus.Inbox(session)
         self.inbox.subscriber("weights", keys.policy_weights)
-        self.inbox.subscriber("control", keys.control)
+        # stop is seen at once, also while an insert is being retried (a tiny message, decoded
+        # in the callback; it only sets an Event)
+        self._control = session.declare_subscriber(keys.control, self._on_control)
         self.token = session.liveliness().declare_token(keys.alive(role, ident))
         self.stop_requested = threading.Event()
         self.errors = 0
@@ -49,6 +51,14 @@ class _WeightsClient:
         self.epoch_weights: deque[Weights] = deque()
         self.instance = ""  # the learner process the current weights came from
         self.received = 0  # weights taken so far
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            if decode_control(bytes(sample.payload.to_bytes())) == "stop":
+                self.stop_requested.set()
+        except ProtocolError as exc:
+            self.errors += 1
+            log.warning("ignored bad control message: %s", exc)
 
     def _accept(self, payload: bytes) -> None:
         w = decode_weights(payload, "policy", self.policy.actor.state_dict(),
@@ -71,8 +81,6 @@ class _WeightsClient:
             try:
                 if name == "weights":
                     self._accept(payload)
-                elif name == "control" and decode_control(payload) == "stop":
-                    self.stop_requested.set()
             except ProtocolError as exc:
                 self.errors += 1
                 log.warning("ignored bad %s message: %s", name, exc)
@@ -102,7 +110,7 @@ class _WeightsClient:
 
     def close(self) -> None:
         self.inbox.close()
-        bus.undeclare_all([self.token])
+        bus.undeclare_all([self._control, self.token])
 
 
 class ActorServer:

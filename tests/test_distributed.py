@@ -85,7 +85,8 @@ def test_late_actor_gets_current_weights_and_bad_messages_do_not_stop_training(
     keys = Keys("lj")
     s = client()
     procs = [
-        _spawn("bher.replay.main", router, tmp_path / "replay.log"),
+        _spawn("bher.replay.main", router, tmp_path / "replay.log", "--data-dir",
+               str(tmp_path / "data")),
         _spawn("bher.learner.main", router, tmp_path / "learner.log",
                "--out", str(tmp_path / "run"), "--no-tensorboard"),
         _spawn("bher.actor.main", router, tmp_path / "a.log", "--heads", "0-3"),

@@ -1,0 +1,439 @@
+"""deploy/: the compose files, the router configurations and the image, checked without Docker.
+
+The compose file is read as docker compose reads it (deploy/compose_local.py) and every bher
+service's command is started here as written there, with the router endpoint pointed at an
+in-process router on loopback and the named volumes at temporary folders: the cluster trains
+through a first epoch, so the compose file cannot drift from the CLI.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import re
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from bher.learner.metrics import read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+ROUTER = "tcp/router:7447"
+ENTRY_POINTS = {"bher-replay": "bher.replay.main", "bher-learner": "bher.learner.main",
+                "bher-actor": "bher.actor.main", "bher-router": "bher.common.router"}
+BHER_SERVICES = ("replay", "learner", "actor", "evaluator")
+# a short run: what `BHER_ENV=Point2DLargeEnv BHER_HEADS=2 BHER_EPOCHS=1 docker compose up` runs
+SHORT = {"BHER_ENV": "Point2DLargeEnv", "BHER_HEADS": "2", "BHER_EPOCHS": "1",
+         "BHER_RUN": "deploy-test"}
+
+
+def _load_compose_local():
+    spec = importlib.util.spec_from_file_location("compose_local", DEPLOY / "compose_local.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+compose_local = _load_compose_local()
+
+
+def constraint(name: str) -> str:
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.lower().startswith(name.lower() + "=="):
+            return line.split("==", 1)[1].strip()
+    raise AssertionError(f"{name} is not pinned in constraints.txt")
+
+
+def local_argv(cmd: list[str]) -> list[str]:
+    """A compose command as this machine runs it: the entry point of this environment."""
+    script = Path(sys.executable).parent / cmd[0]
+    if script.exists():
+        return [str(script), *cmd[1:]]
+    return [sys.executable, "-m", ENTRY_POINTS[cmd[0]], *cmd[1:]]
+
+
+def map_paths(args: list[str], mounts: dict[str, Path]) -> list[str]:
+    """Container paths (volume targets) in arguments -> the local folders standing for them."""
+    out = []
+    for arg in args:
+        for target, local in mounts.items():
+            if arg == target or arg.startswith(target + "/"):
+                arg = str(local) + arg[len(target):]
+                break
+        out.append(arg)
+    return out
+
+
+def local_mounts(service: dict, volume_root: Path) -> dict[str, Path]:
+    mounts = {}
+    for source, target in compose_local.volumes(service):
+        if source.startswith((".", "/")):  # a bind mount of a file of deploy/
+            mounts[target] = (DEPLOY / source).resolve()
+        else:  # a named volume
+            mounts[target] = volume_root / source
+            mounts[target].mkdir(parents=True, exist_ok=True)
+    return mounts
+
+
+class Processes:
+    """Processes with their logs; stops all of them, SIGTERM then SIGKILL, even on failure."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str], env: dict[str, str] | None = None,
+              cwd: Path | None = None) -> subprocess.Popen:
+        with (self.log_dir / f"{name}.log").open("w") as fh:
+            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=cwd,
+                                    stdin=subprocess.DEVNULL)
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str, tail: int = 3000) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace")[-tail:] if path.exists() else ""
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {n} (rc {p.poll()}) ---\n{self.log(n, 1500)}"
+                         for n, p in self.procs.items())
+
+    def wait(self, name: str, timeout: float) -> int:
+        try:
+            return self.procs[name].wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{name} still runs after {timeout:.0f} s\n"
+                                 f"{self.logs()}") from None
+
+    def stop(self, grace: float = 15.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()
+        end = time.monotonic() + grace
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    procs = Processes(tmp_path / "logs")
+    try:
+        yield procs
+    finally:
+        procs.stop()
+
+
+def stop_actors(processes: Processes, names: list[str], wait_s: float = 3.0) -> None:
+    """Actors leave by themselves after the learner's stop, or cleanly on SIGTERM."""
+    end = time.monotonic() + wait_s
+    for name in names:
+        try:
+            processes.procs[name].wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            processes.procs[name].terminate()
+    for name in names:
+        assert processes.wait(name, timeout=30) == 0, f"{name}\n{processes.logs()}"
+
+
+def clean_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("BHER_ZENOH_", "BHER_HEAD"))}
+    env.update(extra)
+    return env
+
+
+# -- the files ---------------------------------------------------------------------------------
+
+
+def test_env_file_names_the_environment_and_k() -> None:
+    env = compose_local.read_dotenv(DEPLOY / ".env")
+    for key in ("BHER_ENV", "BHER_HEADS", "BHER_EPOCHS", "BHER_RUN"):
+        assert env.get(key), f"deploy/.env sets no {key}"
+    assert int(env["BHER_HEADS"]) >= 1 and int(env["BHER_EPOCHS"]) >= 1
+    text = (DEPLOY / "docker-compose.yml").read_text()
+    for key in env:
+        assert "${" + key in text, f"{key} of .env is not used by docker-compose.yml"
+
+
+def test_compose_services_as_written() -> None:
+    project = compose_local.load(variables={})
+    services = project["services"]
+    assert set(services) == {"router", *BHER_SERVICES}
+    router = services["router"]
+    assert router["image"] == f"eclipse/zenoh:{constraint('eclipse-zenoh')}"
+    config = compose_local.command(router)[compose_local.command(router).index("-c") + 1]
+    mounted = dict((t, s) for s, t in compose_local.volumes(router))
+    assert mounted[config] == "./router.json5" and (DEPLOY / "router.json5").exists()
+    assert "7447:7447" in router.get("ports", [])
+    env = compose_local.read_dotenv(DEPLOY / ".env")
+    for name in BHER_SERVICES:
+        svc = services[name]
+        assert (DEPLOY / svc["build"]["context"] / svc["build"]["dockerfile"]).resolve() == \
+            DEPLOY / "Dockerfile", name
+        assert svc["image"] == "bher:latest", name
+        assert "router" in svc["depends_on"], name
+        cmd = compose_local.command(svc)
+        assert cmd[0] == ("bher-actor" if name in ("actor", "evaluator") else f"bher-{name}")
+        i = cmd.index("--connect")
+        assert cmd[i + 1] == ROUTER and "--no-multicast" in cmd, (name, cmd)
+        # every process resolves the same configuration: same environment and K
+        assert cmd[cmd.index("--env") + 1] == env["BHER_ENV"], name
+        assert cmd[cmd.index("--agent.heads") + 1] == env["BHER_HEADS"], name
+        assert cmd[cmd.index("--run") + 1] == env["BHER_RUN"], name
+    assert "--eval" in compose_local.command(services["evaluator"])
+    actor = services["actor"]
+    assert compose_local.environment(actor)["BHER_HEAD"] == "replica"
+    assert not {"--head", "--heads", "--eval"} & set(compose_local.command(actor))
+    assert int(actor["deploy"]["replicas"]) == int(env["BHER_HEADS"])
+    # the run directory (metrics, checkpoints) and the replay's log and checkpoints are on a
+    # named volume, and a restarted learner resumes
+    for name, option in (("learner", "--out"), ("replay", "--data-dir")):
+        cmd = compose_local.command(services[name])
+        path = cmd[cmd.index(option) + 1]
+        volume = next(s for s, t in compose_local.volumes(services[name])
+                      if path.startswith(t + "/"))
+        assert volume in project["volumes"], (name, volume)
+    assert "--resume" in compose_local.command(services["learner"])
+
+
+@pytest.mark.parametrize("name", BHER_SERVICES)
+def test_compose_commands_parse_with_the_cli(name, monkeypatch) -> None:
+    """Each command's options exist, with the values the service gives them."""
+    import importlib
+
+    svc = compose_local.load(variables={})["services"][name]
+    for key, value in compose_local.environment(svc).items():
+        monkeypatch.setenv(key, value)
+    cmd = compose_local.command(svc)
+    main = importlib.import_module(ENTRY_POINTS[cmd[0]])
+    args = main.make_parser().parse_args(cmd[1:])
+    assert args.connect == [ROUTER] and args.no_multicast
+    if name == "actor":
+        assert args.head == "replica" and not args.eval
+    if name == "evaluator":
+        assert args.eval
+
+
+def test_secure_override_is_the_base_over_tls_with_a_user_per_role() -> None:
+    variables = {f"BHER_PASSWORD_{r.upper()}": "pw" for r in BHER_SERVICES}
+    base = compose_local.load(variables={})["services"]
+    secure = compose_local.load([DEPLOY / "docker-compose.yml",
+                                 DEPLOY / "docker-compose.secure.yml"], variables)["services"]
+    router = secure["router"]
+    mounted = {t: s for s, t in compose_local.volumes(router)}
+    assert mounted["/etc/zenoh/router.json5"] == "./router-secure.json5"
+    rcfg = zenoh.Config.from_file(str(DEPLOY / "router-secure.json5"))
+    # every file the secured router reads is mounted where the configuration says
+    for key in ("transport/link/tls/listen_certificate", "transport/link/tls/listen_private_key",
+                "transport/auth/usrpwd/dictionary_file"):
+        path = rcfg.get_json(key).strip('"')
+        assert path in mounted, (key, path)
+    users = {u for s in json.loads(rcfg.get_json("access_control/subjects"))
+             for u in s["usernames"] or []}
+    ca = zenoh.Config.from_file(str(DEPLOY / "client-tls.json5")).get_json(
+        "transport/link/tls/root_ca_certificate").strip('"')
+    for name in BHER_SERVICES:
+        expected = compose_local.command(base[name])
+        i = expected.index("--connect")
+        expected[i + 1] = "tls/router:7447"
+        expected[i + 2:i + 2] = ["--zenoh-config", "/etc/bher/client-tls.json5"]
+        assert compose_local.command(secure[name]) == expected, name
+        env = compose_local.environment(secure[name])
+        assert env["BHER_ZENOH_USER"] in users and env["BHER_ZENOH_PASSWORD"] == "pw", name
+        targets = {t for _, t in compose_local.volumes(secure[name])}
+        assert {"/etc/bher/client-tls.json5", ca} <= targets, name
+        assert set(compose_local.volumes(base[name])) <= set(compose_local.volumes(secure[name]))
+    assert compose_local.environment(secure["actor"])["BHER_HEAD"] == "replica"
+    assert compose_local.environment(secure["learner"])["BHER_ZENOH_USER"] == "learner"
+    assert compose_local.environment(secure["actor"])["BHER_ZENOH_USER"] == "actor"
+    with pytest.raises(compose_local.InterpolationError, match="gen-certs.sh"):
+        compose_local.load([DEPLOY / "docker-compose.yml", DEPLOY / "docker-compose.secure.yml"],
+                           variables={})
+
+
+def test_remote_override_points_actors_at_the_first_machine() -> None:
+    remote = compose_local.load([DEPLOY / "docker-compose.yml",
+                                 DEPLOY / "docker-compose.remote.yml"],
+                                {"BHER_ROUTER_ADDRESS": "192.0.2.10"})["services"]
+    assert "router:192.0.2.10" in remote["actor"]["extra_hosts"]
+    assert compose_local.command(remote["actor"])[2] == ROUTER
+    with pytest.raises(compose_local.InterpolationError):
+        compose_local.load([DEPLOY / "docker-compose.yml", DEPLOY / "docker-compose.remote.yml"],
+                           variables={})
+
+
+def test_router_configurations_load_and_the_plain_one_routes(tmp_path) -> None:
+    from bher.common import bus
+
+    for name in ("router.json5", "router-secure.json5", "client-tls.json5"):
+        zenoh.Config.from_file(str(DEPLOY / name))  # valid JSON5 with zenoh's schema
+    plain = zenoh.Config.from_file(str(DEPLOY / "router.json5"))
+    assert plain.get_json("listen/endpoints") == '["tcp/0.0.0.0:7447"]'
+    secure = zenoh.Config.from_file(str(DEPLOY / "router-secure.json5"))
+    assert secure.get_json("listen/endpoints") == '["tls/0.0.0.0:7447"]'
+    assert secure.get_json("access_control/default_permission") == '"deny"'
+    router, endpoint = bus.open_router(config_file=str(DEPLOY / "router.json5"))
+    try:
+        with bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
+                                             multicast=False)) as a, \
+             bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
+                                             multicast=False)) as b:
+            got = threading.Event()
+            sub = b.declare_subscriber("bher/t/x", lambda _s: got.set())
+            time.sleep(0.3)
+            a.put("bher/t/x", b"1", congestion_control=bus.BLOCK)
+            assert got.wait(5.0)
+            sub.undeclare()
+    finally:
+        router.close()
+
+
+def test_dockerfile_pins_and_copies_what_exists() -> None:
+    text = (DEPLOY / "Dockerfile").read_text()
+    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
+    torch = constraint("torch")
+    assert re.search(r"--index-url https://download\.pytorch\.org/whl/cpu\s+\"?torch==" +
+                     re.escape(torch), text), "torch must come from the CPU index, pinned"
+    assert "-c constraints.txt" in text
+    for src in re.findall(r"^COPY\s+(\S+)", text, re.M):
+        assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+    ignore = (DEPLOY / "Dockerfile.dockerignore").read_text()
+    for src in re.findall(r"^COPY\s+(\S+)", text, re.M):
+        assert f"!{src}" in ignore or f"!{src}/**" in ignore, f"{src} is excluded by .dockerignore"
+    # every package of the project is copied
+    import tomllib
+
+    dirs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-dir"].values()
+    copied = set(re.findall(r"^COPY\s+(\S+)", text, re.M))
+    assert set(dirs) <= copied
+
+
+# -- the head of a scaled actor replica ----------------------------------------------------------
+
+
+def _fake_dns(answer: str | None) -> tuple[socket.socket, int, threading.Thread]:
+    """A one-query DNS server on loopback: PTR answers `answer` (NXDOMAIN when None)."""
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.settimeout(5.0)
+
+    def serve() -> None:
+        try:
+            query, addr = srv.recvfrom(512)
+        except OSError:
+            return
+        qid = query[:2]
+        question = query[12:]
+        if answer is None:
+            srv.sendto(qid + struct.pack(">HHHHH", 0x8183, 1, 0, 0, 0) + question, addr)
+            return
+        rdata = b"".join(bytes([len(p)]) + p.encode() for p in answer.split(".")) + b"\0"
+        # the answer's name is a compression pointer to the question's (offset 12)
+        rr = struct.pack(">HHHIH", 0xC00C, 12, 1, 600, len(rdata)) + rdata
+        srv.sendto(qid + struct.pack(">HHHHH", 0x8180, 1, 1, 0, 0) + question + rr, addr)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    return srv, srv.getsockname()[1], t
+
+
+def test_replica_index_from_docker_dns_and_the_head_it_gives() -> None:
+    from bher.actor import replica as actor_main
+
+    for name, index in (("bher-actor-3.bher_default", 3), ("deploy_actor_12.deploy_default", 12)):
+        srv, port, t = _fake_dns(name)
+        try:
+            assert actor_main.replica_index("172.18.0.7", "127.0.0.1", port) == index
+        finally:
+            t.join(5.0)
+            srv.close()
+    srv, port, t = _fake_dns(None)
+    try:
+        with pytest.raises(OSError):
+            actor_main.replica_index("172.18.0.7", "127.0.0.1", port)
+    finally:
+        t.join(5.0)
+        srv.close()
+    assert actor_main.head_of("replica", 8, index=1) == "0"
+    assert actor_main.head_of("replica", 8, index=3) == "2"
+    assert actor_main.head_of("replica", 8, index=9) == "0"  # --scale actor=16: two per head
+    assert actor_main.head_of("replica+4", 8, index=2) == "5"  # the second machine's replicas
+    assert actor_main.head_of("5", 8) == "5"
+
+
+def test_actor_head_from_the_environment(monkeypatch) -> None:
+    from bher.actor import replica as actor_main
+
+    monkeypatch.setenv("BHER_HEAD", "3")
+    args = actor_main.make_parser().parse_args(["--env", "Point2DLargeEnv"])
+    assert args.head == "3" and not args.eval
+    args = actor_main.make_parser().parse_args(["--heads", "0-1"])
+    assert args.host_heads == "0-1"
+    args = actor_main.make_parser().parse_args(["--eval"])
+    assert args.eval
+    monkeypatch.delenv("BHER_HEAD")
+    with pytest.raises(SystemExit):
+        actor_main.make_parser().parse_args(["--env", "Point2DLargeEnv"])
+
+
+# -- the cluster, as written ---------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_compose_cluster_trains_through_a_first_epoch(tmp_path, router, processes) -> None:
+    """Every bher service of docker-compose.yml, started with its command as written there."""
+    project = compose_local.load(variables=SHORT)
+    services = project["services"]
+    volume_root = tmp_path / "volumes"
+    replicas = int(services["actor"]["deploy"]["replicas"])
+    assert replicas == int(SHORT["BHER_HEADS"])
+    runs: list[tuple[str, dict, dict[str, str]]] = []
+    for name in ("replay", "learner", "evaluator"):
+        runs.append((name, services[name], {}))
+    for index in range(1, replicas + 1):
+        # BHER_HEAD=replica finds the replica index in Docker's DNS (tested above); here each
+        # replica is given the head that its index gives
+        from bher.actor.main import head_of
+
+        head = head_of(compose_local.environment(services["actor"])["BHER_HEAD"],
+                       int(SHORT["BHER_HEADS"]), index=index)
+        runs.append((f"actor-{index}", services["actor"], {"BHER_HEAD": head}))
+    for name, svc, extra in runs:
+        cmd = [router if a == ROUTER else a for a in compose_local.command(svc)]
+        argv = map_paths(local_argv(cmd), local_mounts(svc, volume_root))
+        env = clean_env(**{**compose_local.environment(svc), **extra})
+        processes.start(name, argv, env=env, cwd=tmp_path)
+    assert processes.wait("learner", timeout=240) == 0, processes.logs()
+    run_dir = volume_root / "runs" / SHORT["BHER_RUN"]
+    rows = read_metrics(run_dir / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [1], processes.logs()
+    assert rows[0]["updates"] > 0 and rows[0]["env_steps"] > 0
+    assert not math.isnan(rows[0]["success_rate"]), "the evaluator's result did not arrive"
+    assert 0.0 <= rows[0]["success_rate"] <= 1.0
+    assert (run_dir / "checkpoint.pt").exists()
+    assert (run_dir / "replay").is_dir(), "the replay kept nothing on the runs volume"
+    # the learner announced the end: the replay and the evaluator leave by themselves
+    for name in ("replay", "evaluator"):
+        assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
+    # an actor that was waiting for the replay's answer when the stop came does not see it
+    # (actor/service.py reads the control channel only between episodes) and waits for the
+    # replay that has gone: `docker compose down` (SIGTERM) stops it cleanly
+    stop_actors(processes, [n for n in processes.procs if n.startswith("actor-")])
+    for index in range(1, replicas + 1):
+        assert f"playing heads [{index - 1}]" in processes.log(f"actor-{index}", 100_000)

@@ -1,0 +1,277 @@
+"""Several hosts on one machine: every process in its own network namespace, over veth links.
+
+The test makes a switch (a namespace holding a bridge) and one namespace per host, each with
+its own address on 10.231.0.0/24 and a veth link to the switch: two routers (A, and B joined to
+A as a second machine's router would be), the replay, the learner, the evaluator and two
+actors, one a client of router A (a second machine's actor that connects to the first machine's
+router) and one of router B. Training crosses the links to a first epoch. Shared memory is off,
+so every byte goes over the links. It skips where namespaces cannot be made (not root, no
+iproute2) and removes every namespace and process it made, pass or fail.
+
+The actors take their heads as the compose replicas do (BHER_HEAD=replica): each namespace has
+its own /etc/hosts and /etc/resolv.conf (`ip netns exec` mounts /etc/netns/NS/ over /etc/), and
+a DNS server on its own host answers the reverse query of an actor's address with a compose
+container name, as Docker's embedded DNS does.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bher.learner.metrics import read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBNET = "10.231.0"
+PREFIX = f"bher{os.getpid() % 100000}"
+HOSTS = {  # namespace suffix -> address
+    "ra": f"{SUBNET}.1", "rb": f"{SUBNET}.2", "replay": f"{SUBNET}.3",
+    "learner": f"{SUBNET}.4", "eval": f"{SUBNET}.5", "actor0": f"{SUBNET}.6",
+    "actor1": f"{SUBNET}.7", "dns": f"{SUBNET}.8",
+}
+NETNS_ETC = Path("/etc/netns")
+# Docker's embedded DNS, for the PTR queries of the actors: address -> container name
+DNS_SERVER = r"""
+import socket, struct, sys
+names = dict(a.split("=", 1) for a in sys.argv[1:])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("0.0.0.0", 53))
+print("dns ready", flush=True)
+while True:
+    q, addr = s.recvfrom(512)
+    pos, labels = 12, []
+    while q[pos]:
+        labels.append(q[pos + 1:pos + 1 + q[pos]].decode())
+        pos += 1 + q[pos]
+    question = q[12:pos + 5]
+    name = names.get(".".join(reversed(labels[:4])))
+    if name is None:
+        s.sendto(q[:2] + struct.pack(">HHHHH", 0x8183, 1, 0, 0, 0) + question, addr)
+        continue
+    rdata = b"".join(bytes([len(p)]) + p.encode() for p in name.split(".")) + b"\0"
+    rr = struct.pack(">HHHIH", 0xC00C, 12, 1, 600, len(rdata)) + rdata
+    s.sendto(q[:2] + struct.pack(">HHHHH", 0x8180, 1, 1, 0, 0) + question + rr, addr)
+"""
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+
+
+def _why_no_namespaces() -> str | None:
+    if sys.platform != "linux":
+        return "network namespaces are Linux only"
+    if os.geteuid() != 0:
+        return "making network namespaces needs root (ip netns add)"
+    if shutil.which("ip") is None:
+        return "iproute2's `ip` is not installed"
+    probe = f"{PREFIX}-probe"
+    r = _ip("netns", "add", probe, check=False)
+    if r.returncode != 0:
+        return f"`ip netns add` failed here: {r.stderr.strip()}"
+    try:
+        for args in (("link", "add", "pa", "type", "veth", "peer", "name", "pb"),
+                     ("link", "add", "pbr", "type", "bridge")):
+            r = _ip("-n", probe, *args, check=False)
+            if r.returncode != 0:
+                return f"`ip {' '.join(args)}` failed in a namespace: {r.stderr.strip()}"
+    finally:
+        _ip("netns", "del", probe, check=False)
+    return None
+
+
+class Network:
+    """A switch namespace with a bridge, and hosts linked to it by veth pairs."""
+
+    def __init__(self) -> None:
+        self.namespaces: list[str] = []
+        self.etc_made = not NETNS_ETC.exists()
+        self.links: dict[str, tuple[str, str]] = {}  # host -> (namespace, interface)
+        self.switch = self._add(f"{PREFIX}-sw")
+        self.ns_exec(self.switch, "ip", "link", "add", "br0", "type", "bridge")
+        self.ns_exec(self.switch, "ip", "link", "set", "br0", "up")
+
+    def _add(self, name: str) -> str:
+        _ip("netns", "del", name, check=False)  # a leftover of a killed run with our pid
+        _ip("netns", "add", name)
+        self.namespaces.append(name)
+        _ip("-n", name, "link", "set", "lo", "up")
+        return name
+
+    def ns_exec(self, ns: str, *cmd: str) -> str:
+        return _ip("netns", "exec", ns, *cmd).stdout
+
+    def host(self, name: str, address: str) -> str:
+        ns = self._add(f"{PREFIX}-{name}")
+        i = len(self.namespaces)
+        inside, outside = f"{PREFIX[-6:]}h{i}", f"{PREFIX[-6:]}s{i}"
+        _ip("link", "add", inside, "netns", ns, "type", "veth", "peer", "name", outside,
+            "netns", self.switch)
+        _ip("-n", self.switch, "link", "set", outside, "master", "br0", "up")
+        _ip("-n", ns, "addr", "add", f"{address}/24", "dev", inside)
+        _ip("-n", ns, "link", "set", inside, "up")
+        self.links[name] = (ns, inside)
+        return ns
+
+    def etc(self, host: str, **files: str) -> None:
+        """Files that replace /etc/NAME for the processes of this host (hosts, resolv.conf)."""
+        d = NETNS_ETC / self.links[host][0]
+        d.mkdir(parents=True, exist_ok=True)
+        for name, text in files.items():
+            (d / name.replace("_", ".")).write_text(text)
+
+    def bytes(self, host: str, direction: str) -> int:
+        ns, dev = self.links[host]
+        return int(self.ns_exec(ns, "cat", f"/sys/class/net/{dev}/statistics/{direction}_bytes"))
+
+    def close(self) -> None:
+        for ns in reversed(self.namespaces):  # deleting a namespace deletes its veth ends
+            _ip("netns", "del", ns, check=False)
+            shutil.rmtree(NETNS_ETC / ns, ignore_errors=True)
+        self.namespaces.clear()
+        if self.etc_made:
+            try:
+                NETNS_ETC.rmdir()
+            except OSError:
+                pass
+
+
+@pytest.fixture
+def network():
+    why = _why_no_namespaces()
+    if why:
+        pytest.skip(why)
+    net = Network()
+    try:
+        yield net
+    finally:
+        net.close()
+        left = _ip("netns", "list", check=False).stdout
+        assert PREFIX + "-" not in left, f"namespaces left behind: {left}"
+
+
+class Hosts:
+    """Processes started in namespaces, with logs; all stopped in the end, pass or fail."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, ns: str, args: list[str], **env: str) -> None:
+        environ = {k: v for k, v in os.environ.items() if not k.startswith("BHER_")}
+        environ.update(env)
+        with (self.log_dir / f"{name}.log").open("w") as fh:
+            self.procs[name] = subprocess.Popen(
+                ["ip", "netns", "exec", ns, sys.executable, *args], stdout=fh,
+                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ,
+                cwd=self.log_dir)
+
+    def log(self, name: str) -> str:
+        return (self.log_dir / f"{name}.log").read_text(errors="replace")
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {n} (rc {p.poll()}) ---\n{self.log(n)[-1500:]}"
+                         for n, p in self.procs.items())
+
+    def wait_log(self, name: str, text: str, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while text not in self.log(name):
+            if self.procs[name].poll() is not None or time.monotonic() > end:
+                raise AssertionError(f"{name}: no {text!r}\n{self.logs()}")
+            time.sleep(0.1)
+
+    def wait(self, name: str, timeout: float) -> int:
+        try:
+            return self.procs[name].wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{name} runs after {timeout:.0f} s\n{self.logs()}") from None
+
+    def stop(self, grace: float = 15.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()  # `ip netns exec` execs the command: this is its SIGTERM
+        end = time.monotonic() + grace
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def hosts(tmp_path):
+    h = Hosts(tmp_path)
+    try:
+        yield h
+    finally:
+        h.stop()
+
+
+@pytest.mark.slow
+def test_training_crosses_veth_links_between_namespaces(tmp_path, network, hosts) -> None:
+    ns = {name: network.host(name, address) for name, address in HOSTS.items()}
+    a, b = f"tcp/{HOSTS['ra']}:7447", f"tcp/{HOSTS['rb']}:7447"
+    # router A: deploy/router.json5 as it is (it listens on tcp/0.0.0.0:7447); router B joins A
+    plain = (ROOT / "deploy" / "router.json5").read_text()
+    joined = plain.replace("connect: { endpoints: [] }", f'connect: {{ endpoints: ["{a}"] }}')
+    assert joined != plain, "deploy/router.json5 has no `connect: { endpoints: [] }` to fill"
+    (tmp_path / "router-b.json5").write_text(joined)
+    router = ["-m", "bher.common.router", "--no-shm", "--config"]
+    hosts.start("router-a", ns["ra"], [*router, str(ROOT / "deploy" / "router.json5")])
+    hosts.wait_log("router-a", "routing on", 30)
+    hosts.start("router-b", ns["rb"], [*router, str(tmp_path / "router-b.json5")])
+    hosts.wait_log("router-b", "routing on", 30)
+
+    def bus_args(endpoint: str) -> list[str]:
+        return ["--connect", endpoint, "--no-multicast", "--no-shm", "--run", "multihost",
+                "--env", "Point2DLargeEnv", "--agent.heads", "2"]
+
+    # the actors' Docker-like name service: /etc/hosts names this host, DNS names its replica
+    hosts.start("dns", ns["dns"], ["-c", DNS_SERVER,
+                                   f"{HOSTS['actor0']}=bher-actor-1.bher_default",
+                                   f"{HOSTS['actor1']}=bher-actor-2.bher_default"])
+    hosts.wait_log("dns", "dns ready", 30)
+    for actor in ("actor0", "actor1"):
+        network.etc(actor, hosts=f"127.0.0.1 localhost\n{HOSTS[actor]} {socket.gethostname()}\n",
+                    resolv_conf=f"nameserver {HOSTS['dns']}\n")
+
+    run_dir = tmp_path / "run"
+    hosts.start("replay", ns["replay"], ["-m", "bher.replay.main", *bus_args(a),
+                                         "--data-dir", str(tmp_path / "replay")])
+    hosts.start("learner", ns["learner"], ["-m", "bher.learner.main", *bus_args(a),
+                                           "--epochs", "1", "--out", str(run_dir),
+                                           "--no-tensorboard"])
+    hosts.start("evaluator", ns["eval"], ["-m", "bher.actor.main", "--eval", *bus_args(a),
+                                          "--n-test-rollouts", "5"])
+    for actor, endpoint in (("actor0", a), ("actor1", b)):
+        hosts.start(actor, ns[actor], ["-m", "bher.actor.main", *bus_args(endpoint)],
+                    BHER_HEAD="replica")
+
+    assert hosts.wait("learner", timeout=240) == 0, hosts.logs()
+    rows = read_metrics(run_dir / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [1], hosts.logs()
+    assert rows[0]["updates"] > 0 and 0.0 <= rows[0]["success_rate"] <= 1.0, rows
+    for name, head in (("actor0", 0), ("actor1", 1)):
+        log = hosts.log(name)
+        assert f"compose replica {head + 1} of 2 heads: head {head}" in log, hosts.logs()
+        assert f"playing heads [{head}]" in log and "weights version" in log, hosts.logs()
+    # over the links: the weights (~0.8 MB a publication) to each actor and the evaluator,
+    # the episodes from the actors, the minibatches (5 x 2 heads x 64 transitions) to the
+    # learner, and actor1's traffic through router B
+    traffic = {h: (network.bytes(h, "rx"), network.bytes(h, "tx")) for h in HOSTS}
+    for host in ("actor0", "actor1", "eval"):
+        assert traffic[host][0] > 500_000, traffic
+    for host in ("actor0", "actor1"):
+        assert traffic[host][1] > 5_000, traffic
+    assert traffic["learner"][1] > 1_000_000 and traffic["learner"][0] > 20_000, traffic
+    assert traffic["rb"][0] > 500_000 and traffic["rb"][1] > 500_000, traffic
+    for name in ("replay", "evaluator"):
+        assert hosts.wait(name, timeout=60) == 0, f"{name}\n{hosts.logs()}"

@@ -1,0 +1,324 @@
+"""The secured router (deploy/router-secure.json5): TLS, a user and password per role, and
+access control, enforced by a Python Zenoh router (bher-router) as zenohd would.
+
+Certificates and passwords are made here by deploy/gen-certs.sh; the router configuration is
+adapted in a temporary folder (certificate paths, a free loopback port). The cluster runs the
+commands of docker-compose.secure.yml as written. While it trains, clients without credentials
+cannot connect at all, and credentialed clients of the wrong role cannot publish weights, insert
+episodes, sample, fake the evaluator's results, stop the run or stand in for the learner or the
+replay: their messages are dropped by the router (a denied query gets no reply). The run ends
+with every epoch trained and evaluated.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from test_deploy import (
+    DEPLOY,
+    ROOT,
+    SHORT,
+    Processes,
+    clean_env,
+    compose_local,
+    local_argv,
+    map_paths,
+    stop_actors,
+)
+
+from bher.common import bus
+from bher.common.codec import decode
+from bher.common.config import build_config
+from bher.common.envs import make_env
+from bher.common.messages import (
+    encode_control,
+    encode_insert,
+    encode_metrics,
+    encode_sample_request,
+    encode_weights,
+)
+from bher.common.policy import Policy
+from bher.common.types import EnvSpec, Episodes
+from bher.learner.metrics import read_metrics
+
+ROLES = ("learner", "replay", "actor", "evaluator", "monitor")
+FORGED_VERSION = 10**9
+FAKE_SUCCESS = 0.987654
+EPOCHS = 15  # long enough (~9 s here) for the attacks (~3 s) to happen while it trains
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    if shutil.which("openssl") is None or shutil.which("bash") is None:
+        pytest.skip("deploy/gen-certs.sh needs bash and openssl")
+    out = tmp_path_factory.mktemp("certs")
+    subprocess.run(["bash", str(DEPLOY / "gen-certs.sh"), str(out)], check=True,
+                   capture_output=True, timeout=120)
+    return out
+
+
+def passwords(certs: Path) -> dict[str, str]:
+    creds = dict(line.split(":", 1) for line in (certs / "credentials.txt").read_text().split())
+    env = compose_local.read_dotenv(certs / "secure.env")
+    assert set(creds) == set(ROLES)
+    assert all(env[f"BHER_PASSWORD_{role.upper()}"] == pw for role, pw in creds.items())
+    return creds
+
+
+def adapt(src: Path, dst: Path, replacements: dict[str, str]) -> Path:
+    text = src.read_text()
+    for old, new in replacements.items():
+        assert old in text, f"{src.name} has no {old!r} to adapt"
+        text = text.replace(old, new)
+    dst.write_text(text)
+    return dst
+
+
+class Secure:
+    """The adapted configurations and sessions of any user against the secured router."""
+
+    def __init__(self, tmp: Path, certs: Path) -> None:
+        self.endpoint = bus.free_tcp_endpoint().replace("tcp/", "tls/")
+        self.router_config = adapt(DEPLOY / "router-secure.json5", tmp / "router-secure.json5", {
+            "/etc/zenoh/certs/": f"{certs}/",
+            "/etc/zenoh/credentials.txt": str(certs / "credentials.txt"),
+            "tls/0.0.0.0:7447": self.endpoint,
+        })
+        self.client_config = adapt(DEPLOY / "client-tls.json5", tmp / "client-tls.json5", {
+            "/etc/bher/certs/ca.pem": str(certs / "ca.pem")})
+        self.passwords = passwords(certs)
+        self.sessions: list[zenoh.Session] = []
+
+    def options(self, user: str | None, password: str | None = None,
+                endpoint: str | None = None, tls: bool = True) -> bus.BusOptions:
+        if user is not None and password is None:
+            password = self.passwords[user]
+        return bus.BusOptions(mode="client", connect=[endpoint or self.endpoint],
+                              config_file=str(self.client_config) if tls else None,
+                              multicast=False, user=user, password=password)
+
+    def session(self, user: str) -> zenoh.Session:
+        s = bus.open_session(self.options(user))
+        self.sessions.append(s)
+        return s
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+
+
+@pytest.fixture
+def secure(tmp_path, certs):
+    sec = Secure(tmp_path, certs)
+    try:
+        yield sec
+    finally:
+        sec.close()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    procs = Processes(tmp_path / "logs")
+    try:
+        yield procs
+    finally:
+        procs.stop()
+
+
+def start_router(processes: Processes, secure: Secure) -> None:
+    processes.start("router", local_argv(["bher-router", "--config", str(secure.router_config)]),
+                    env=clean_env(), cwd=ROOT)
+    end = time.monotonic() + 30
+    while "routing on" not in processes.log("router"):
+        assert processes.procs["router"].poll() is None and time.monotonic() < end, \
+            processes.logs()
+        time.sleep(0.1)
+
+
+def test_without_credentials_or_tls_nobody_connects(secure, processes) -> None:
+    start_router(processes, secure)
+    refused = {
+        "no credentials": secure.options(None),
+        "a wrong password": secure.options("actor", "not-the-password"),
+        "an unknown user": secure.options("mallory", "secret"),
+        "another role's password": secure.options("learner", secure.passwords["actor"]),
+        "plain TCP to the TLS port": secure.options("actor", endpoint=secure.endpoint.replace(
+            "tls/", "tcp/"), tls=False),
+        "TLS without the CA": secure.options("actor", tls=False),
+    }
+    for why, opts in refused.items():
+        with pytest.raises(zenoh.ZError):
+            bus.open_session(opts).close()
+            pytest.fail(f"a client with {why} connected")
+    secure.session("actor")  # the right ones do
+
+
+def _episodes(spec: EnvSpec, n: int) -> Episodes:
+    t = spec.horizon
+    return Episodes(o=np.zeros((n, t + 1, spec.obs_dim), np.float32),
+                    ag=np.zeros((n, t + 1, spec.goal_dim), np.float32),
+                    g=np.zeros((n, t, spec.goal_dim), np.float32),
+                    u=np.zeros((n, t, spec.act_dim), np.float32),
+                    success=np.ones(n, np.float32))
+
+
+def _get(session: zenoh.Session, key: str, payload: bytes | None = None,
+         timeout: float = 1.5):
+    """Start a query; its replies are collected later (denied ones wait out the timeout)."""
+    return session.get(key, payload=zenoh.ZBytes(payload) if payload is not None else None,
+                       timeout=timeout, congestion_control=bus.BLOCK)
+
+
+def _replies(handler) -> list[tuple[bool, bytes]]:
+    return [(r.ok is not None, bytes((r.ok or r.err).payload.to_bytes())) for r in handler]
+
+
+@pytest.mark.slow
+def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
+        tmp_path, secure, processes) -> None:
+    start_router(processes, secure)
+    run = SHORT["BHER_RUN"]
+    root = f"bher/{run}"
+    variables = {**SHORT, "BHER_EPOCHS": str(EPOCHS),
+                 **{f"BHER_PASSWORD_{r.upper()}": pw for r, pw in secure.passwords.items()}}
+    project = compose_local.load([DEPLOY / "docker-compose.yml",
+                                  DEPLOY / "docker-compose.secure.yml"], variables)
+    services = project["services"]
+    volume_root = tmp_path / "volumes"
+    (volume_root / "runs").mkdir(parents=True)
+    mounts = {"/runs": volume_root / "runs", "/etc/bher/client-tls.json5": secure.client_config}
+    k = int(SHORT["BHER_HEADS"])
+    runs = [(n, services[n], {}) for n in ("replay", "learner", "evaluator")]
+    runs += [(f"actor-{h}", services["actor"], {"BHER_HEAD": str(h)}) for h in range(k)]
+
+    # observers with the right credentials: what an actor receives as weights, what the
+    # learner's and an operator's subscriptions see as evaluations
+    versions: list[int] = []
+    evals: list[float] = []
+    watcher, monitor = secure.session("actor"), secure.session("monitor")
+    watch = watcher.declare_subscriber(f"{root}/weights/policy", lambda s: versions.append(
+        int(decode(bytes(s.payload.to_bytes()), "weights")["version"])))
+
+    def on_metrics(sample: zenoh.Sample) -> None:
+        msg = decode(bytes(sample.payload.to_bytes()), "metrics")
+        if msg["who"] == "evaluator":
+            evals.append(float(msg["values"]["success_rate"]))
+
+    mon = monitor.declare_subscriber(f"{root}/metrics/*", on_metrics)
+
+    for name, svc, extra in runs:
+        cmd = [secure.endpoint if a == "tls/router:7447" else a
+               for a in compose_local.command(svc)]
+        env = clean_env(**{**compose_local.environment(svc), **extra})
+        processes.start(name, map_paths(local_argv(cmd), mounts), env=env, cwd=tmp_path)
+    # the compose actor's command without credentials cannot even join
+    bare = clean_env(BHER_HEAD="0")
+    cmd = [secure.endpoint if a == "tls/router:7447" else a
+           for a in compose_local.command(services["actor"])]
+    processes.start("no-credentials", map_paths(local_argv(cmd), mounts), env=bare)
+
+    def stats() -> dict | None:
+        try:
+            return decode(bus.request(monitor, f"{root}/replay/stats", None, timeout=2.0))
+        except (bus.NoReply, bus.RemoteError):
+            return None
+
+    end = time.monotonic() + 120
+    while not ((st := stats()) and st["sampled_batches"] >= 1):
+        assert time.monotonic() < end and processes.procs["learner"].poll() is None, \
+            processes.logs()
+        time.sleep(0.3)
+
+    # -- the attacks, by credentialed clients of the wrong roles -----------------------------
+    env = make_env(SHORT["BHER_ENV"])
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u,
+                   env.max_episode_steps)
+    env.close()
+    cfg = build_config(SHORT["BHER_ENV"], overrides={"agent": {"heads": k}})
+    policy = Policy(spec, cfg.agent)
+    forged = encode_weights("policy", FORGED_VERSION, 1, policy.actor.state_dict(),
+                            policy.norm.state_dict())
+    forged_insert = encode_insert("intruder", "x" * 12, 0, [0], _episodes(spec, 1), 0)
+    bad_heads = encode_insert("intruder", "y" * 12, 0, [99], _episodes(spec, 1), 0)
+    sessions = {role: secure.session(role) for role in ("actor", "evaluator", "replay",
+                                                         "learner", "monitor")}
+    rogue = secure.session("actor")  # its own session: a session answers its own queries
+    entities = []
+    # stand in for the learner (forged weights to late joiners) and for the replay
+    entities.append(rogue.declare_queryable(f"{root}/weights/policy", lambda q: (
+        q.reply(q.key_expr, zenoh.ZBytes(forged)), q.drop())))
+    swallowed: list[str] = []
+    for key in ("replay/insert", "replay/sample"):
+        entities.append(rogue.declare_queryable(f"{root}/{key}", lambda q: (
+            swallowed.append(str(q.key_expr)), q.drop())))
+    time.sleep(0.5)
+    for role in ("actor", "evaluator", "replay", "monitor"):
+        s = sessions[role]
+        s.put(f"{root}/weights/policy", forged, congestion_control=bus.BLOCK)
+        s.put(f"{root}/weights/critic", b"junk", congestion_control=bus.BLOCK)
+    for role in ("actor", "replay"):
+        sessions[role].put(f"{root}/metrics/evaluator", encode_metrics(
+            "evaluator", "eval", {"epoch": 1, "version": 1, "success_rate": FAKE_SUCCESS,
+                                  "eval_s": 0.0}), congestion_control=bus.BLOCK)
+    for role in ("actor", "evaluator", "replay"):
+        sessions[role].put(f"{root}/control", encode_control("stop"),
+                           congestion_control=bus.BLOCK)
+    pending = {
+        # only actors may insert: the learner's, the evaluator's, the replay's and the
+        # monitor's inserts never reach the replay
+        **{f"{r} inserts": _get(sessions[r], f"{root}/replay/insert", forged_insert)
+           for r in ("learner", "evaluator", "replay", "monitor")},
+        # only the learner may sample
+        **{f"{r} samples": _get(sessions[r], f"{root}/replay/sample",
+                                encode_sample_request("intruder", k, 64))
+           for r in ("actor", "evaluator")},
+        # the same bad insert from an actor reaches the replay, which refuses it (bad heads)
+        "actor inserts bad heads": _get(sessions["actor"], f"{root}/replay/insert",
+                                        bad_heads, timeout=10.0),
+        # a late joiner asks for the weights: the learner answers, the rogue cannot
+        "late joiner": _get(watcher, f"{root}/weights/policy", timeout=5.0),
+    }
+    replies = {what: _replies(h) for what, h in pending.items()}
+    attacked_while_training = processes.procs["learner"].poll() is None
+    for what, got in replies.items():
+        if what == "actor inserts bad heads":
+            assert len(got) == 1 and not got[0][0], (what, got)
+            assert decode(got[0][1], "error")["code"] == "bad_field", got
+        elif what == "late joiner":
+            assert got and all(ok for ok, _ in got), got
+            assert all(decode(p, "weights")["version"] < FORGED_VERSION for _, p in got), \
+                "a rogue actor answered for the learner"
+        else:
+            assert got == [], f"{what}: got a reply {got}"
+    assert swallowed == [], "a rogue queryable took the place of the replay"
+    after = stats()
+    assert after is not None, processes.logs()
+    assert "intruder" not in after["inserts_by_actor"], after
+    # the one bad message that reached the replay is the actor's insert, refused as malformed:
+    # not the junk critic weights, not the stop
+    assert after["errors_total"] == 1 and after["errors"] == {"bad_field": 1}, after
+
+    # -- the run goes on, unharmed --------------------------------------------------------
+    assert processes.wait("no-credentials", timeout=60) == 2
+    assert "cannot open the Zenoh session" in processes.log("no-credentials")
+    assert processes.wait("learner", timeout=300) == 0, processes.logs()
+    assert attacked_while_training, f"the run ended before the attacks: raise EPOCHS ({EPOCHS})"
+    rows = read_metrics(volume_root / "runs" / run / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == list(range(1, EPOCHS + 1)), processes.logs()
+    for r in rows:
+        assert not math.isnan(r["success_rate"]) and 0.0 <= r["success_rate"] <= 1.0, r
+        assert r["success_rate"] != FAKE_SUCCESS
+    assert versions and max(versions) < FORGED_VERSION and versions == sorted(versions)
+    assert len(evals) >= EPOCHS and FAKE_SUCCESS not in evals, evals
+    assert set(after["inserts_by_actor"]) == {f"h{h}" for h in range(k)}, after
+    for name in ("replay", "evaluator"):
+        assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
+    stop_actors(processes, [f"actor-{h}" for h in range(k)])
+    bus.undeclare_all([watch, mon, *entities])
