@@ -378,7 +378,7 @@ def test_replica_index_from_docker_dns_and_the_head_it_gives() -> None:
 
 
 def test_actor_head_from_the_environment(monkeypatch) -> None:
-    from bher.actor import replica as actor_main
+    from bher.actor import main as actor_main
 
     monkeypatch.setenv("BHER_HEAD", "3")
     args = actor_main.make_parser().parse_args(["--env", "Point2DLargeEnv"])
