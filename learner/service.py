@@ -267,6 +267,26 @@ class LearnerServer:
         tmp.replace(path)
         return path
 
+    def _reconcile_metrics(self) -> None:
+        """metrics.csv may be ahead of the checkpoint (rows written after it was saved): keep
+        the rows up to the checkpoint's epoch, which will not be redone, and do not write
+        those again; rows of later epochs are dropped, as those epochs are trained again."""
+        path = self.run_dir / "metrics.csv"
+        if not path.exists():
+            return
+        lines = path.read_text().splitlines(keepends=True)
+        header, rows = lines[:1], lines[1:]
+        kept = [r for r in rows if r.split(",", 1)[0].isdigit()
+                and int(r.split(",", 1)[0]) <= self.epoch]
+        written = {int(r.split(",", 1)[0]) for r in kept}
+        self.pending = {e: row for e, row in self.pending.items() if e not in written}
+        if len(kept) != len(rows):
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text("".join(header + kept))
+            tmp.replace(path)
+            log.info("metrics.csv: dropped %d rows of epochs after the checkpoint",
+                     len(rows) - len(kept))
+
     def load_checkpoint(self, path: Path) -> None:
         state = torch.load(path, map_location=self.agent.device, weights_only=False)
         if state["spec"] != self.spec._asdict():
@@ -279,6 +299,7 @@ class LearnerServer:
         self._evals.update(state["evals"])
         self.wall_offset = float(state["wall_s"])
         torch.set_rng_state(state["torch_rng"])
+        self._reconcile_metrics()
         self.resumed = True
         log.info("resumed from %s: epoch %d, version %d, %d updates", path, self.epoch,
                  self.version, self.agent.updates)

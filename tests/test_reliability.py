@@ -193,3 +193,20 @@ def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) ->
     assert not left.strip(), f"processes left: {left}"
     orphans = [p for p in zenoh_segments() - before if is_orphan(p)]
     assert not orphans, f"shared-memory segments left: {orphans}"
+
+
+def test_resume_reconciles_metrics_written_after_the_checkpoint(tmp_path) -> None:
+    """Rows written after the checkpoint (epoch 7 here) are not duplicated, and rows of
+    epochs that will be trained again (8) are dropped."""
+    from types import SimpleNamespace
+
+    from bher.learner.service import LearnerServer
+
+    (tmp_path / "metrics.csv").write_text("epoch,env_steps\n" + "".join(
+        f"{e},{e * 400}\n" for e in range(1, 9)))
+    fake = SimpleNamespace(run_dir=tmp_path, epoch=7,
+                           pending={6: {"epoch": 6}, 7: {"epoch": 7}})
+    LearnerServer._reconcile_metrics(fake)
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["epoch", "1", "2", "3", "4", "5", "6", "7"]
+    assert fake.pending == {}
