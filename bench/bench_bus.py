@@ -48,11 +48,14 @@ def episodes(spec: EnvSpec, rng: np.random.Generator) -> Episodes:
                     success=np.zeros(E, np.float32))
 
 
-def bus_round(shm: bool, spec: EnvSpec, args: argparse.Namespace) -> dict[str, float]:
+def bus_round(shm: bool, persist: bool, spec: EnvSpec,
+              args: argparse.Namespace) -> dict[str, float]:
     router, endpoint = bus.open_router(shm=shm)
+    data = tempfile.mkdtemp(prefix="bench-replay-")
     cmd = [sys.executable, "-m", "bher.replay.main", "--connect", endpoint, "--no-multicast",
            "--run", "bench", "--env", "FetchReach", "--tolerance", "1e9", "--heads", str(K),
            "--batch-size", str(B), "--log-level", "WARNING"] + ([] if shm else ["--no-shm"])
+    cmd += ["--data-dir", data] if persist else ["--no-persist"]
     replay = subprocess.Popen(cmd)
     session = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                               multicast=False, shm=None if shm else False))
@@ -147,14 +150,17 @@ def main() -> None:
     torch.set_num_threads(1)
     env = make_env("FetchReach")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    rows = {shm: bus_round(shm, spec, args) for shm in (True, False)}
+    settings = [(True, False), (False, False), (True, True)]  # (shm, durable episode log)
+    rows = {s: bus_round(*s, spec, args) for s in settings}
     mem = memory_updates(spec, env, args)
     print(f"\nreplay over Zenoh on loopback, FetchReach, K x B = {K} x {B} "
-          f"({rows[True]['batch_kib']:.0f} KiB per minibatch), torch threads 1")
-    print(f"{'shm':<5} {'insert tr/s':>12} {'sample p50 ms':>14} {'sample p99 ms':>14} "
+          f"({rows[settings[0]]['batch_kib']:.0f} KiB per minibatch), torch threads 1; inserts "
+          "of 8 episodes, one at a time (each waits for its acknowledgement)")
+    print(f"{'shm':<5} {'log':<6} {'insert tr/s':>12} {'sample p50 ms':>14} {'sample p99 ms':>14} "
           f"{'bus upd/s':>10} {'memory upd/s':>13} {'ratio':>6}")
-    for shm, r in rows.items():
-        print(f"{'on' if shm else 'off':<5} {r['insert_tr_s']:>12.0f} {r['p50_ms']:>14.2f} "
+    for (shm, persist), r in rows.items():
+        print(f"{'on' if shm else 'off':<5} {'fsync' if persist else 'none':<6} "
+              f"{r['insert_tr_s']:>12.0f} {r['p50_ms']:>14.2f} "
               f"{r['p99_ms']:>14.2f} {r['bus_upd_s']:>10.1f} {mem:>13.1f} "
               f"{r['bus_upd_s'] / mem:>6.2f}")
     raw, per_env = actor_round(env, args.actor_epochs)
