@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from helpers import stop_processes
 
 from bher.learner.metrics import read_metrics
 
@@ -117,16 +118,7 @@ class Processes:
                                  f"{self.logs()}") from None
 
     def stop(self, grace: float = 15.0) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()
-        end = time.monotonic() + grace
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(self.procs.values(), grace)
 
 
 @pytest.fixture

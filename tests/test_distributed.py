@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from helpers import stop_processes, wait_for
 
 from bher.common import bus
 from bher.common.codec import decode
@@ -69,16 +69,6 @@ def _spawn(module: str, endpoint: str, log: Path, *args: str) -> subprocess.Pope
     return subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
-def _wait_for(pred, timeout: float, what: str):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.3)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 @pytest.mark.slow
 def test_late_actor_gets_current_weights_and_bad_messages_do_not_stop_training(
         tmp_path, router, client) -> None:
@@ -99,27 +89,21 @@ def test_late_actor_gets_current_weights_and_bad_messages_do_not_stop_training(
             except (bus.NoReply, bus.RemoteError):
                 return None
 
-        _wait_for(lambda: (st := stats()) and st["sampled_batches"] >= 10, 120, "training")
+        wait_for(lambda: (st := stats()) and st["sampled_batches"] >= 10, 120, "training")
         # bad messages while training runs: each refused with an error reply
         for payload in (b"junk", b"\x81\xa1v\x01", b"\x93\x01\x02\x03"):
             with pytest.raises(bus.RemoteError):
                 bus.request(s, keys.insert, payload, timeout=5.0)
         late = _spawn("bher.actor.main", router, tmp_path / "late.log", "--heads", "4-7")
-        st = _wait_for(lambda: (x := stats()) and x["inserts_by_actor"].get("h4-7", 0) >= 8
+        st = wait_for(lambda: (x := stats()) and x["inserts_by_actor"].get("h4-7", 0) >= 8
                        and x, 120, "the late actor's episodes")
         assert st["errors_total"] >= 3 and st["errors"].get("malformed", 0) >= 1
         before = st["sampled_batches"]
-        _wait_for(lambda: (x := stats()) and x["sampled_batches"] > before + 10, 60,
+        wait_for(lambda: (x := stats()) and x["sampled_batches"] > before + 10, 60,
                   "training to go on")
         log = (tmp_path / "late.log").read_text()
         joined = [int(line.rsplit("version", 1)[1].split()[0]) for line in log.splitlines()
                   if "weights version" in line]
         assert joined and joined[0] >= 2, log  # the current weights, not the initial ones
     finally:
-        for p in [*procs, *([late] if late else [])]:
-            p.terminate()
-        for p in [*procs, *([late] if late else [])]:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes([*procs, *([late] if late else [])])

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import stop_processes
 
 from bher.learner.metrics import read_metrics
 
@@ -194,16 +195,8 @@ class Hosts:
             raise AssertionError(f"{name} runs after {timeout:.0f} s\n{self.logs()}") from None
 
     def stop(self, grace: float = 15.0) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()  # `ip netns exec` execs the command: this is its SIGTERM
-        end = time.monotonic() + grace
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        # `ip netns exec` execs the command: SIGTERM reaches the process itself
+        stop_processes(self.procs.values(), grace)
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import stop_processes, wait_for
 
 from bher.common import bus
 from bher.common.codec import decode, encode
@@ -29,34 +30,12 @@ def spawn(module: str, router: str, log: Path, run: str, *args: str) -> subproce
     return subprocess.Popen(cmd, stdout=log.open("a"), stderr=subprocess.STDOUT)
 
 
-def wait_for(pred, timeout: float, what: str):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.3)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def stats(session, run: str, digest: bool = False) -> dict | None:
     payload = encode("stats", {"digest": True}) if digest else None
     try:
         return decode(bus.request(session, Keys(run).stats, payload, timeout=3.0))
     except (bus.NoReply, bus.RemoteError):
         return None
-
-
-def stop_all(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 def episodes(i: int) -> Episodes:
@@ -106,7 +85,7 @@ def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) 
                                    encode_insert("t", "x", 23, [0, 1], acked[-1], 0), 10.0))
         assert again["duplicate"] is True
     finally:
-        stop_all([replay])
+        stop_processes([replay])
 
 
 @pytest.mark.slow
@@ -168,7 +147,7 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
                   (out / "metrics.csv").read_text().splitlines()[1:]]
         assert epochs == sorted(set(epochs)) and epochs[-1] == 12, epochs  # continued, once each
     finally:
-        stop_all(list(procs.values()))
+        stop_processes(list(procs.values()))
 
 
 @pytest.mark.slow
