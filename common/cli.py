@@ -66,7 +66,34 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
+def _run_in_child(raw: list[str]) -> int:
+    """Run `bher run` in a child process and prune Zenoh's orphaned shared-memory segments
+    once it has exited: a process holds locks on the segments it mapped until it exits, so
+    only a process that outlives it can remove them."""
+    import os
+    import signal
+    import subprocess
+
+    from bher.common.shm import prune_orphans
+
+    env = {**os.environ, "BHER_RUN_CHILD": "1"}
+    child = subprocess.Popen([sys.executable, "-m", "bher.common.cli", *raw], env=env)
+
+    def forward(signum: int, _frame: object) -> None:
+        child.send_signal(signum)  # Ctrl-C and SIGTERM go to the launcher, which stops cleanly
+
+    signal.signal(signal.SIGINT, forward)
+    signal.signal(signal.SIGTERM, forward)
+    code = child.wait()
+    prune_orphans()
+    return code
+
+
 def _run(args: argparse.Namespace) -> int:
+    import os
+
+    if os.environ.get("BHER_RUN_CHILD") != "1":
+        return _run_in_child(args.raw_argv)
     cfg = build_config(file=args.config, overrides=overrides_from_args(args))
     if args.actors < 1:
         raise ConfigError("--actors must be >= 1")
@@ -190,6 +217,7 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args, extra = parser.parse_known_args(argv)
+    args.raw_argv = list(sys.argv[1:] if argv is None else argv)
     if args.command == "experiment":  # the rest are configuration flags for every run
         if extra:
             check = argparse.ArgumentParser(prog="bher experiment", add_help=False)
