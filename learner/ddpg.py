@@ -49,12 +49,6 @@ class MultiHeadDDPG:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.updates = 0  # batched update steps (each steps all K heads)
 
-    def update_normalizer(self, o: np.ndarray, g: np.ndarray) -> None:
-        clip = self.cfg.clip_obs
-        self.o_stats.update(np.clip(o, -clip, clip))
-        self.g_stats.update(np.clip(g, -clip, clip))
-        self._push_norm()
-
     def set_normalizer(self, o_state: dict, g_state: dict) -> None:
         """Take the statistics the replay computed over the data it holds."""
         self.o_stats.load_state_dict(o_state)

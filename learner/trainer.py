@@ -27,6 +27,7 @@ from bher.common.types import EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG, resolve_device
 from bher.learner.metrics import MetricsLog
 from bher.replay.core import ReplayCore
+from bher.replay.scorer import score
 
 LIBRARIES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco",
              "eclipse-zenoh")
@@ -104,11 +105,7 @@ class SyncTrainer:
                                  self.agent.updates)
 
     def _score(self, tr: Transitions) -> np.ndarray:
-        from bher.common.networks import q_variance
-
-        a = self.agent
-        t = a._tensor
-        return q_variance(a.critic, a.norm, t(tr.o), t(tr.g), t(tr.u)).cpu().numpy()
+        return score(self.agent.critic, self.agent.norm, tr, self.agent.device)
 
     def run(self, until_success: float | None = None) -> RunResult:
         """Train for cfg.epochs epochs, or stop after the first epoch whose evaluation success

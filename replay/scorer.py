@@ -10,6 +10,15 @@ from bher.common.networks import Critic, InputNorm, q_variance
 from bher.common.types import EnvSpec, Transitions
 
 
+def score(critic: Critic, norm: InputNorm, tr: Transitions,
+          device: torch.device) -> np.ndarray:
+    """Q variance across the critic's heads for each transition of `tr` (Algorithm 1, line 5)."""
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=torch.float32, device=device)
+
+    return q_variance(critic, norm, t(tr.o), t(tr.g), t(tr.u)).cpu().numpy()
+
+
 class VarianceScorer:
     def __init__(self, spec: EnvSpec, cfg: AgentConfig, device: torch.device | str = "cpu") -> None:
         self.device = torch.device(device)
@@ -33,7 +42,4 @@ class VarianceScorer:
         self.version = version
 
     def __call__(self, tr: Transitions) -> np.ndarray:
-        def t(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(a, dtype=torch.float32, device=self.device)
-
-        return q_variance(self.critic, self.norm, t(tr.o), t(tr.g), t(tr.u)).cpu().numpy()
+        return score(self.critic, self.norm, tr, self.device)

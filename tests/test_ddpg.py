@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from bher.common.config import AgentConfig
+from bher.common.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG
 
@@ -64,7 +65,10 @@ def test_polyak_target_update() -> None:
 def test_state_dict_round_trip() -> None:
     torch.manual_seed(3)
     a = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8), gamma=0.98)
-    a.update_normalizer(np.random.rand(10, 3), np.random.rand(10, 2))
+    o_stats, g_stats = Normalizer(3), Normalizer(2)
+    o_stats.update(np.random.rand(10, 3))
+    g_stats.update(np.random.rand(10, 2))
+    a.set_normalizer(o_stats.state_dict(), g_stats.state_dict())
     a.update(_batch(2, 4))
     b = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8), gamma=0.98)
     buf = io.BytesIO()  # through bytes, as a checkpoint file does (no shared tensors)
