@@ -33,8 +33,9 @@ class RolloutWorker:
         self._seeds = [None] * len(self.envs)  # seed once; later resets continue the env's RNG
         return obs
 
-    def generate(self, explore: bool) -> Episodes:
-        """One episode per environment: [n, T(+1), ...]."""
+    def generate(self, explore: bool, random_actions: bool = False) -> Episodes:
+        """One episode per environment: [n, T(+1), ...]; with `random_actions`, uniformly
+        random actions instead of the policy's (the authors' random_init episodes)."""
         n, t_max = len(self.envs), self.horizon
         first = self._reset()
         od, gd = first[0]["observation"].shape[0], first[0]["desired_goal"].shape[0]
@@ -48,7 +49,11 @@ class RolloutWorker:
             o[i, 0], ag[i, 0] = ob["observation"], ob["achieved_goal"]
             g[i, :] = ob["desired_goal"]
         for t in range(t_max):
-            u[:, t] = self.policy.act(o[:, t], g[:, t], self.heads, explore, self.rng)
+            if random_actions:
+                u[:, t] = self.rng.uniform(-self.policy.spec.max_u, self.policy.spec.max_u,
+                                           (n, ad))
+            else:
+                u[:, t] = self.policy.act(o[:, t], g[:, t], self.heads, explore, self.rng)
             for i, env in enumerate(self.envs):
                 ob, _, _, _, info = env.step(u[i, t])
                 o[i, t + 1], ag[i, t + 1] = ob["observation"], ob["achieved_goal"]

@@ -20,6 +20,7 @@ from typing import Any, get_type_hints
 import tomli_w
 
 PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
+UPDATE_MODES = ("batched", "sequential", "summed")
 EPISODE_PRIORITIES = ("uniform", "energy")
 MINIBATCH_SELECTIONS = ("priority", "cher")
 
@@ -34,6 +35,20 @@ class AgentConfig:
     """Width of every hidden layer (authors: 256)."""
     shared_layers: int = 2
     """Hidden layers in the trunk shared by all heads; each head adds one more and its output."""
+    trunk: str = "authors"
+    """Trunk activations: authors (no ReLU after the last shared layer: the critic's trunk
+    ends linear, the actor's in a tanh) or relu (a ReLU after every trunk layer)."""
+    init: str = "xavier"
+    """Weight init: xavier (Xavier-uniform weights, zero biases, the authors') or torch
+    (nn.Linear's default)."""
+    update: str = "batched"
+    """Optimizer step: batched (one Adam per head over trunk + head, so the trunk takes K
+    steps per update, computed in one batched pass), sequential (the authors' loop: head k's
+    critic step then its actor step, k = 0..K-1; the reference) or summed (the K losses
+    summed into one Adam step: the trunk takes one step)."""
+    target_trunk_per_head: bool = True
+    """Polyak-average the shared target trunk once per head (K times per cycle), as the
+    authors' per-head target updates do; false: once per cycle."""
     gamma: float = 0.0
     """Discount; 0 means 1 - 1/T from the episode length (0.98 for T = 50)."""
     polyak: float = 0.95
@@ -117,6 +132,9 @@ class TrainConfig:
     """Updates per cycle (each update steps every head on its own minibatch)."""
     rollouts_per_cycle: int = 0
     """Episodes per cycle; 0 means one per head (K). HER-style baselines play 8 with one head."""
+    random_init: int = 20
+    """Episodes of uniformly random actions stored before training (the authors' 20, split
+    over the heads: random_init // K per head, at least one each); 0 for none."""
     n_test_rollouts: int = 10
     """Evaluation rollouts per epoch; in each rollout every head plays one noise-free episode."""
     seed: int = 0
@@ -243,6 +261,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (0.0 <= cfg.agent.gamma < 1.0, "agent.gamma must be in [0, 1)"),
         (0.0 <= cfg.agent.polyak <= 1.0, "agent.polyak must be in [0, 1]"),
         (cfg.agent.device in ("auto", "cpu", "cuda"), "agent.device must be auto, cpu or cuda"),
+        (cfg.agent.update in UPDATE_MODES,
+         f"agent.update must be one of {', '.join(UPDATE_MODES)}"),
+        (cfg.agent.trunk in ("authors", "relu"), "agent.trunk must be authors or relu"),
+        (cfg.agent.init in ("xavier", "torch"), "agent.init must be xavier or torch"),
+        (cfg.random_init >= 0, "random_init must be >= 0"),
         (cfg.replay.priority in PRIORITY_MODES,
          f"replay.priority must be one of {', '.join(PRIORITY_MODES)}"),
         (cfg.replay.temperature > 0, "replay.temperature must be > 0"),

@@ -1,8 +1,13 @@
 """Bootstrapped networks: a trunk shared by all heads and K heads computed batched.
 
 Heads hold their weights stacked as [K, in, out] so that all heads run in one `baddbmm`: a
-`[K, B, in]` input (each head its own minibatch) gives a `[K, B, out]` output. Inputs are
-normalized here, so a network and its normalizer statistics travel together.
+`[K, B, in]` input (each head its own minibatch) gives a `[K, B, out]` output. Inputs arrive
+normalized (`InputNorm` runs first, in the agent and in the policy).
+
+Two trunk styles (`agent.trunk`): "authors" is the BHER authors' network, whose last shared
+layer has no ReLU (the critic's trunk ends linear, the actor's in a tanh); "relu" puts a ReLU
+after every trunk layer. Weights start Xavier-uniform with zero biases (the authors', TF's
+`xavier_initializer`) or with torch's nn.Linear default (`agent.init = "torch"`).
 """
 
 from __future__ import annotations
@@ -12,43 +17,105 @@ import math
 import torch
 from torch import nn
 
+TRUNK_STYLES = ("authors", "relu")
+INITS = ("xavier", "torch")
+
+TrunkWeights = list[tuple[torch.Tensor, torch.Tensor]]
+"""Per-head copies of the trunk's Linear layers: (weight [K, in, out], bias [K, 1, out])."""
+
 
 class StackedLinear(nn.Module):
     """K independent linear layers applied at once: [K, B, in] -> [K, B, out]."""
 
-    def __init__(self, heads: int, n_in: int, n_out: int) -> None:
+    def __init__(self, heads: int, n_in: int, n_out: int, init: str = "xavier") -> None:
         super().__init__()
-        bound = 1.0 / math.sqrt(n_in)  # same init as nn.Linear
-        self.weight = nn.Parameter(torch.empty(heads, n_in, n_out).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(heads, 1, n_out).uniform_(-bound, bound))
+        if init == "xavier":
+            bound = math.sqrt(6.0 / (n_in + n_out))
+            self.weight = nn.Parameter(torch.empty(heads, n_in, n_out).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.zeros(heads, 1, n_out))
+        else:
+            bound = 1.0 / math.sqrt(n_in)  # same init as nn.Linear
+            self.weight = nn.Parameter(torch.empty(heads, n_in, n_out).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.empty(heads, 1, n_out).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
 
 
-class MultiHeadMLP(nn.Module):
-    """Trunk of `shared_layers` ReLU layers, then per head one ReLU layer and a linear output."""
+def _linear(n_in: int, n_out: int, init: str) -> nn.Linear:
+    layer = nn.Linear(n_in, n_out)
+    if init == "xavier":
+        nn.init.xavier_uniform_(layer.weight)
+        nn.init.zeros_(layer.bias)
+    return layer
 
-    def __init__(self, n_in: int, n_out: int, heads: int, hidden: int, shared_layers: int) -> None:
+
+class MultiHeadMLP(nn.Module):
+    """Trunk of `shared_layers` layers, then per head one ReLU layer and a linear output.
+
+    `last_activation` ends the trunk: "relu", "tanh" or "none" (the authors' critic)."""
+
+    def __init__(self, n_in: int, n_out: int, heads: int, hidden: int, shared_layers: int,
+                 last_activation: str = "relu", init: str = "xavier") -> None:
         super().__init__()
         layers: list[nn.Module] = []
         width = n_in
-        for _ in range(shared_layers):
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
+        for i in range(shared_layers):
+            layers.append(_linear(width, hidden, init))
+            act = "relu" if i < shared_layers - 1 else last_activation
+            if act == "relu":
+                layers.append(nn.ReLU())
+            elif act == "tanh":
+                layers.append(nn.Tanh())
             width = hidden
         self.trunk = nn.Sequential(*layers)
-        self.head_hidden = StackedLinear(heads, width, hidden)
-        self.head_out = StackedLinear(heads, hidden, n_out)
+        self.head_hidden = StackedLinear(heads, width, hidden, init)
+        self.head_out = StackedLinear(heads, hidden, n_out, init)
         self.heads = heads
+
+    def trunk_linears(self) -> list[nn.Linear]:
+        return [m for m in self.trunk if isinstance(m, nn.Linear)]
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        """The stacked head parameters, each [K, ...] (slice k belongs to head k alone)."""
+        return [self.head_hidden.weight, self.head_hidden.bias, self.head_out.weight,
+                self.head_out.bias]
+
+    def trunk_copies(self) -> TrunkWeights:
+        """Per-head leaf copies of the trunk (same values), so that one backward gives every
+        head's own trunk gradient in `.grad[k]` (`forward(x, trunk=...)`)."""
+        out = []
+        for lin in self.trunk_linears():
+            w = lin.weight.detach().t().unsqueeze(0).repeat(self.heads, 1, 1).requires_grad_()
+            b = lin.bias.detach().view(1, 1, -1).repeat(self.heads, 1, 1).requires_grad_()
+            out.append((w, b))
+        return out
 
     def _heads(self, z: torch.Tensor) -> torch.Tensor:
         return self.head_out(torch.relu(self.head_hidden(z)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [K, B, in]: head k sees x[k]. Returns [K, B, out]."""
+    def forward(self, x: torch.Tensor, trunk: TrunkWeights | None = None) -> torch.Tensor:
+        """x [K, B, in]: head k sees x[k]. Returns [K, B, out]. With `trunk` (per-head copies
+        from `trunk_copies`), head k's rows go through its own copy."""
         k, b, _ = x.shape
-        z = self.trunk(x.reshape(k * b, -1)).reshape(k, b, -1)
+        if trunk is None:
+            z = self.trunk(x.reshape(k * b, -1)).reshape(k, b, -1)
+        else:
+            z, weights = x, iter(trunk)
+            for m in self.trunk:
+                if isinstance(m, nn.Linear):
+                    w, bias = next(weights)
+                    z = torch.baddbmm(bias, z, w)
+                else:
+                    z = m(z)
         return self._heads(z)
+
+    def forward_head(self, x: torch.Tensor, head: int) -> torch.Tensor:
+        """Head `head` alone on x [B, in] (the authors' per-head graph). Returns [B, out]."""
+        z = self.trunk(x)
+        hid, out = self.head_hidden, self.head_out
+        z = torch.relu(torch.addmm(hid.bias[head], z, hid.weight[head]))
+        return torch.addmm(out.bias[head], z, out.weight[head])
 
     def forward_all(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, in]: every head sees the same batch (trunk computed once). Returns [K, B, out]."""
@@ -87,28 +154,42 @@ class Actor(nn.Module):
     """pi_k(o, g) = max_u * tanh(head_k(trunk(norm(o, g))))."""
 
     def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_u: float, heads: int,
-                 hidden: int, shared_layers: int) -> None:
+                 hidden: int, shared_layers: int, trunk: str = "authors",
+                 init: str = "xavier") -> None:
         super().__init__()
-        self.net = MultiHeadMLP(obs_dim + goal_dim, act_dim, heads, hidden, shared_layers)
+        last = "tanh" if trunk == "authors" else "relu"
+        self.net = MultiHeadMLP(obs_dim + goal_dim, act_dim, heads, hidden, shared_layers,
+                                last, init)
         self.max_u = max_u
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, trunk: TrunkWeights | None = None) -> torch.Tensor:
         """x [K, B, o+g] normalized inputs; head k acts on x[k]."""
-        return self.max_u * torch.tanh(self.net(x))
+        return self.max_u * torch.tanh(self.net(x, trunk))
+
+    def forward_head(self, x: torch.Tensor, head: int) -> torch.Tensor:
+        return self.max_u * torch.tanh(self.net.forward_head(x, head))
 
 
 class Critic(nn.Module):
     """Q_k(o, g, u) = head_k(trunk([norm(o, g), u / max_u]))."""
 
     def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, max_u: float, heads: int,
-                 hidden: int, shared_layers: int) -> None:
+                 hidden: int, shared_layers: int, trunk: str = "authors",
+                 init: str = "xavier") -> None:
         super().__init__()
-        self.net = MultiHeadMLP(obs_dim + goal_dim + act_dim, 1, heads, hidden, shared_layers)
+        last = "none" if trunk == "authors" else "relu"
+        self.net = MultiHeadMLP(obs_dim + goal_dim + act_dim, 1, heads, hidden, shared_layers,
+                                last, init)
         self.max_u = max_u
 
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, u: torch.Tensor,
+                trunk: TrunkWeights | None = None) -> torch.Tensor:
         """x [K, B, o+g], u [K, B, act] -> Q [K, B]."""
-        return self.net(torch.cat([x, u / self.max_u], dim=-1)).squeeze(-1)
+        return self.net(torch.cat([x, u / self.max_u], dim=-1), trunk).squeeze(-1)
+
+    def forward_head(self, x: torch.Tensor, u: torch.Tensor, head: int) -> torch.Tensor:
+        """Head `head` alone: x [B, o+g], u [B, act] -> Q [B]."""
+        return self.net.forward_head(torch.cat([x, u / self.max_u], dim=-1), head).squeeze(-1)
 
     def forward_all(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Every head on the same batch: x [B, o+g], u [B, act] -> Q [K, B]."""

@@ -10,13 +10,18 @@ import numpy as np
 import torch
 
 from bher.common.config import AgentConfig
-from bher.common.networks import Actor, InputNorm
+from bher.common.networks import Actor, Critic, InputNorm
 from bher.common.types import EnvSpec
 
 
 def make_actor(spec: EnvSpec, cfg: AgentConfig) -> Actor:
     return Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_u, cfg.heads, cfg.hidden,
-                 cfg.shared_layers)
+                 cfg.shared_layers, cfg.trunk, cfg.init)
+
+
+def make_critic(spec: EnvSpec, cfg: AgentConfig) -> Critic:
+    return Critic(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_u, cfg.heads, cfg.hidden,
+                  cfg.shared_layers, cfg.trunk, cfg.init)
 
 
 def make_norm(spec: EnvSpec, cfg: AgentConfig) -> InputNorm:

@@ -8,7 +8,8 @@ under the TOML file and the command line).
 - `bher-high-variance`: BHER with higher variance first, p ~ (s2 - s2_min + eps)^T — Fig. 5.
 - `bher-no-original`: BHER without original data: every transition relabeled — Appendix C.
 - `her`: Hindsight Experience Replay (Andrychowicz et al. 2017) as in OpenAI baselines: one
-  head, 'future' relabeling with replay_k = 4, uniform sampling, no loss weights; 8 episodes per
+  head, ReLU after every hidden layer, no random-action warm-up, 'future' relabeling with
+  replay_k = 4, uniform sampling, no loss weights; 8 episodes per
   cycle (the paper runs baselines on 8 parallel environments so they see as much data as BHER's
   8 heads), the preset's batch size and updates per cycle.
 - `herebp`: Energy-Based Hindsight Experience Prioritization (Zhao & Tresp 2018): `her`, with
@@ -25,7 +26,9 @@ from __future__ import annotations
 from typing import Any
 
 _HER: dict[str, Any] = {
-    "agent": {"heads": 1},
+    # baselines' HER network: every hidden layer ReLU; no random-action warm-up episodes
+    "agent": {"heads": 1, "trunk": "relu"},
+    "random_init": 0,
     "rollouts_per_cycle": 8,
     "replay": {"priority": "uniform", "weight_by_priority": False},
 }

@@ -1,6 +1,17 @@
-"""Bootstrapped multi-head DDPG: every head updated on its own minibatch in one batched step.
+"""Bootstrapped multi-head DDPG: every head updated on its own minibatch.
 
-Pure algorithm: no bus, no files. The update reads top to bottom in `update`.
+Pure algorithm: no bus, no files. Three optimizer steps (`agent.update`), all with the same
+losses (per head k: critic (w * (Q_k - y_k)^2).mean(), actor (w * (-Q_k(pi_k) + l2 *
+|pi_k / max_u|^2)).mean(), w the minibatch's priority weights):
+- "sequential", the authors' loop and the reference (`_update_sequential`): one Adam per head
+  for the critic and one for the actor, each over the shared trunk plus that head; head k's
+  critic step, then its actor step, k = 0..K-1. The trunk takes K steps per update.
+- "batched", the fast form (`_update_batched`): the same K Adam optimizers, their gradients
+  from one batched forward/backward (each head's trunk gradient from its own copy of the
+  trunk), all K steps applied at once. It differs from "sequential" only in that head k's
+  gradient is taken before heads 0..k-1 have moved the trunk.
+- "summed" (`_update_summed`): the K losses summed into one Adam step over all parameters;
+  the trunk takes one step per update.
 """
 
 from __future__ import annotations
@@ -12,10 +23,11 @@ import numpy as np
 import torch
 
 from bher.common.config import AgentConfig
-from bher.common.networks import Critic
+from bher.common.networks import MultiHeadMLP, TrunkWeights
 from bher.common.normalizer import Normalizer
-from bher.common.policy import make_actor, make_norm
+from bher.common.policy import make_actor, make_critic, make_norm
 from bher.common.types import Batch, EnvSpec
+from bher.learner.optim import HeadAdam
 
 
 class UpdateStats(NamedTuple):
@@ -38,16 +50,21 @@ class MultiHeadDDPG:
         self.spec, self.cfg, self.gamma = spec, cfg, gamma
         self.device = torch.device(device)
         self.actor = make_actor(spec, cfg).to(self.device)
-        self.critic = Critic(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_u, cfg.heads,
-                             cfg.hidden, cfg.shared_layers).to(self.device)
+        self.critic = make_critic(spec, cfg).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.norm = make_norm(spec, cfg).to(self.device)
         self.o_stats = Normalizer(spec.obs_dim, cfg.norm_eps, cfg.norm_clip)
         self.g_stats = Normalizer(spec.goal_dim, cfg.norm_eps, cfg.norm_clip)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.updates = 0  # batched update steps (each steps all K heads)
+        self.actor_opt: torch.optim.Adam | HeadAdam
+        self.critic_opt: torch.optim.Adam | HeadAdam
+        if cfg.update == "summed":
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+            self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        else:
+            self.actor_opt = _head_adam(self.actor.net, cfg.actor_lr)
+            self.critic_opt = _head_adam(self.critic.net, cfg.critic_lr)
+        self.updates = 0  # update steps (each steps all K heads)
 
     def set_normalizer(self, o_state: dict, g_state: dict) -> None:
         """Take the statistics the replay computed over the data it holds."""
@@ -70,37 +87,85 @@ class MultiHeadDDPG:
         o, g, u, r, o2 = (self._tensor(a) for a in (tr.o, tr.g, tr.u, tr.r, tr.o2))
         w = self._tensor(batch.weights)
         x, x2 = self.norm(o, g), self.norm(o2, g)
-
-        # Critic: y = clip(r + gamma * Q'_k(o2, g, pi'_k(o2, g)), -1/(1-gamma), 0), per head.
+        # y = clip(r + gamma * Q'_k(o2, g, pi'_k(o2, g)), -1/(1-gamma), 0), per head; the
+        # targets do not move within an update.
         with torch.no_grad():
             q2 = self.critic_target(x2, self.actor_target(x2))
             y = torch.clamp(r + self.gamma * q2, -1.0 / (1.0 - self.gamma), 0.0)
-        q = self.critic(x, u)
-        # Sum over heads, mean over each head's batch: each head's gradient is its own loss's.
-        critic_loss = (w * (q - y).pow(2)).mean(dim=1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        # Actor: maximize Q_k(o, g, pi_k(o, g)) with an L2 penalty on the actions.
-        pi = self.actor(x)
-        q_pi = self.critic(x, pi)
-        l2 = (pi / self.spec.max_u).pow(2).mean(dim=(1, 2))
-        actor_loss = (-(w * q_pi).mean(dim=1) + self.cfg.action_l2 * l2).sum()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-
+        step = {"batched": self._update_batched, "sequential": self._update_sequential,
+                "summed": self._update_summed}[self.cfg.update]
+        critic_loss, actor_loss, q_mean = step(x, u, y, w)
         self.updates += 1
-        k = q.shape[0]
-        return UpdateStats(critic_loss.item() / k, actor_loss.item() / k, q.mean().item())
+        return UpdateStats(critic_loss, actor_loss, q_mean)
+
+    def _actor_loss(self, pi: torch.Tensor, q_pi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Per-head actor losses [..., B] -> [...]: maximize Q with an L2 action penalty, both
+        weighted by priority (as the authors weight them)."""
+        l2 = (pi / self.spec.max_u).pow(2).mean(dim=-1)
+        return (w * (self.cfg.action_l2 * l2 - q_pi)).mean(dim=-1)
+
+    def _update_batched(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor,
+                        w: torch.Tensor) -> tuple[float, float, float]:
+        critic_opt, actor_opt = self.critic_opt, self.actor_opt
+        assert isinstance(critic_opt, HeadAdam) and isinstance(actor_opt, HeadAdam)
+        # Critic: each head's trunk gradient from its own copy of the trunk, one backward.
+        trunk = self.critic.net.trunk_copies()
+        q = self.critic(x, u, trunk)
+        critic_loss = (w * (q - y).pow(2)).mean(dim=1)  # [K]
+        critic_opt.step_all(*_grads(critic_loss.sum(), trunk, critic_opt.heads))
+        # Actor: through the updated critic (critic step before actor step, as the reference).
+        trunk = self.actor.net.trunk_copies()
+        pi = self.actor(x, trunk)
+        actor_loss = self._actor_loss(pi, self.critic(x, pi), w)
+        actor_opt.step_all(*_grads(actor_loss.sum(), trunk, actor_opt.heads))
+        return critic_loss.mean().item(), actor_loss.mean().item(), q.mean().item()
+
+    def _update_sequential(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor,
+                           w: torch.Tensor) -> tuple[float, float, float]:
+        critic_opt, actor_opt = self.critic_opt, self.actor_opt
+        assert isinstance(critic_opt, HeadAdam) and isinstance(actor_opt, HeadAdam)
+        critic_opt.begin_update()
+        actor_opt.begin_update()
+        c_losses, a_losses, q_means = [], [], []
+        for k in range(x.shape[0]):
+            q = self.critic.forward_head(x[k], u[k], k)
+            loss = (w[k] * (q - y[k]).pow(2)).mean()
+            grads = torch.autograd.grad(loss, critic_opt.trunk + critic_opt.heads)
+            critic_opt.step_head(k, list(grads[:len(critic_opt.trunk)]),
+                                 list(grads[len(critic_opt.trunk):]))
+            pi = self.actor.forward_head(x[k], k)
+            a_loss = self._actor_loss(pi, self.critic.forward_head(x[k], pi, k), w[k])
+            grads = torch.autograd.grad(a_loss, actor_opt.trunk + actor_opt.heads)
+            actor_opt.step_head(k, list(grads[:len(actor_opt.trunk)]),
+                                list(grads[len(actor_opt.trunk):]))
+            c_losses.append(loss.item())
+            a_losses.append(a_loss.item())
+            q_means.append(q.mean().item())
+        return float(np.mean(c_losses)), float(np.mean(a_losses)), float(np.mean(q_means))
+
+    def _update_summed(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor,
+                       w: torch.Tensor) -> tuple[float, float, float]:
+        q = self.critic(x, u)
+        critic_loss = (w * (q - y).pow(2)).mean(dim=1)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+        pi = self.actor(x)
+        actor_loss = self._actor_loss(pi, self.critic(x, pi), w)
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.sum().backward()
+        self.actor_opt.step()
+        return critic_loss.mean().item(), actor_loss.mean().item(), q.mean().item()
 
     @torch.no_grad()
     def update_targets(self) -> None:
         tau = self.cfg.polyak
+        # The authors' K per-head target updates each include the shared trunk.
+        tau_trunk = tau ** self.cfg.heads if self.cfg.target_trunk_per_head else tau
         for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-            for p, tp in zip(net.parameters(), target.parameters(), strict=True):
-                tp.mul_(tau).add_(p, alpha=1.0 - tau)
+            for (name, p), tp in zip(net.named_parameters(), target.parameters(), strict=True):
+                t = tau_trunk if ".trunk." in name else tau
+                tp.mul_(t).add_(p, alpha=1.0 - t)
 
     def actor_state(self) -> dict[str, torch.Tensor]:
         return {k: v.detach().cpu() for k, v in self.actor.state_dict().items()}
@@ -132,3 +197,21 @@ class MultiHeadDDPG:
         self.g_stats.load_state_dict(state["g_stats"])
         self._push_norm()
         self.updates = int(state["updates"])
+
+
+def _head_adam(net: MultiHeadMLP, lr: float) -> HeadAdam:
+    trunk = [p for lin in net.trunk_linears() for p in (lin.weight, lin.bias)]
+    return HeadAdam(trunk, net.head_parameters(), net.heads, lr)
+
+
+def _grads(loss: torch.Tensor, trunk: TrunkWeights,
+           heads: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per-head trunk gradients in the trunk's own layout ([K, out, in], [K, out]) and the
+    stacked heads' gradients, from one backward of the summed per-head losses."""
+    copies = [t for pair in trunk for t in pair]
+    grads = torch.autograd.grad(loss, copies + heads)
+    k = heads[0].shape[0]
+    trunk_grads: list[torch.Tensor] = []
+    for gw, gb in zip(grads[:len(copies):2], grads[1:len(copies):2], strict=True):
+        trunk_grads += [gw.transpose(1, 2), gb.reshape(k, -1)]
+    return trunk_grads, list(grads[len(copies):])

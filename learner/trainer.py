@@ -116,6 +116,7 @@ class SyncTrainer:
         metrics = MetricsLog(self.run_dir, tensorboard=self.tensorboard)
         start = time.perf_counter()
         rates: list[float] = []
+        self._random_init()
         try:
             for epoch in range(cfg.epochs):
                 row = self._epoch(epoch, start)
@@ -129,6 +130,17 @@ class SyncTrainer:
         self.explorer.close()
         self.evaluator.close()
         return RunResult(self.run_dir, rates, self.agent)
+
+    def _random_init(self) -> None:
+        """The authors' random_init: episodes of random actions into B_o before training (as
+        many rounds of one episode per row as fit in cfg.random_init, at least one)."""
+        if not self.cfg.random_init:
+            return
+        rounds = max(1, self.cfg.random_init // len(self.explorer.envs))
+        for _ in range(rounds):
+            self.replay.insert(self.explorer.generate(explore=True, random_actions=True))
+        self.agent.set_normalizer(self.replay.o_stats.state_dict(),
+                                  self.replay.g_stats.state_dict())
 
     def _epoch(self, epoch: int, start: float) -> dict[str, float]:
         cfg, agent = self.cfg, self.agent

@@ -7,6 +7,7 @@ import torch
 
 from bher.common.config import AgentConfig
 from bher.common.networks import Critic, InputNorm, q_variance
+from bher.common.policy import make_critic
 from bher.common.types import EnvSpec, Transitions
 
 
@@ -22,8 +23,7 @@ def score(critic: Critic, norm: InputNorm, tr: Transitions,
 class VarianceScorer:
     def __init__(self, spec: EnvSpec, cfg: AgentConfig, device: torch.device | str = "cpu") -> None:
         self.device = torch.device(device)
-        self.critic = Critic(spec.obs_dim, spec.goal_dim, spec.act_dim, spec.max_u, cfg.heads,
-                             cfg.hidden, cfg.shared_layers).to(self.device)
+        self.critic = make_critic(spec, cfg).to(self.device)
         self.norm = InputNorm(spec.obs_dim, spec.goal_dim, cfg.clip_obs, cfg.norm_clip).to(
             self.device)
         self.version = -1  # no critic from the learner yet: scores come from a random critic

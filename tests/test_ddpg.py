@@ -1,14 +1,17 @@
 """The multi-head DDPG update on hand-made minibatches."""
 
+import copy
 import io
 
 import numpy as np
+import pytest
 import torch
 
 from bher.common.config import AgentConfig
 from bher.common.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Transitions
-from bher.learner.ddpg import MultiHeadDDPG
+from bher.learner.ddpg import MultiHeadDDPG, _grads
+from bher.learner.optim import HeadAdam
 
 SPEC = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=1.0, horizon=50)
 
@@ -50,27 +53,134 @@ def test_critic_fits_clipped_targets() -> None:
     assert abs(q.mean().item() + 2.0) < 0.15
 
 
-def test_polyak_target_update() -> None:
-    agent = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8, polyak=0.9), gamma=0.98)
+@pytest.mark.parametrize("per_head", [True, False])
+def test_polyak_target_update(per_head: bool) -> None:
+    """Heads move by polyak once per cycle; the shared trunk once per head (polyak^K), as the
+    authors' K per-head target updates do, or once with target_trunk_per_head off."""
+    cfg = AgentConfig(heads=2, hidden=8, polyak=0.9, target_trunk_per_head=per_head)
+    agent = MultiHeadDDPG(SPEC, cfg, gamma=0.98)
     with torch.no_grad():
         for p in agent.actor.parameters():
             p.add_(1.0)
     old = [p.clone() for p in agent.actor_target.parameters()]
     agent.update_targets()
-    for p, t, o in zip(agent.actor.parameters(), agent.actor_target.parameters(), old,
-                       strict=True):
-        torch.testing.assert_close(t, 0.9 * o + 0.1 * p)
+    for (name, p), t, o in zip(agent.actor.named_parameters(), agent.actor_target.parameters(),
+                               old, strict=True):
+        tau = 0.81 if per_head and ".trunk." in name else 0.9
+        torch.testing.assert_close(t, tau * o + (1 - tau) * p)
 
 
-def test_state_dict_round_trip() -> None:
+def _agent(update: str, heads: int, seed: int = 0, **kw: object) -> MultiHeadDDPG:
+    torch.manual_seed(seed)
+    return MultiHeadDDPG(SPEC, AgentConfig(heads=heads, hidden=16, update=update, **kw),
+                         gamma=0.98)
+
+
+def _params(agent: MultiHeadDDPG) -> list[torch.Tensor]:
+    return [p.detach().clone() for net in (agent.actor, agent.critic) for p in net.parameters()]
+
+
+def _trunk_delta(before: MultiHeadDDPG, after: MultiHeadDDPG) -> float:
+    """Largest change of a critic trunk parameter."""
+    return max((a - b).abs().max().item() for a, b in zip(
+        before.critic.net.trunk.parameters(), after.critic.net.trunk.parameters(), strict=True))
+
+
+def test_one_head_batched_sequential_and_summed_are_the_same_step() -> None:
+    """K = 1: one Adam over trunk + head whichever way it is computed."""
+    agents = [_agent(mode, heads=1) for mode in ("batched", "sequential", "summed")]
+    for i in range(3):
+        batch = _batch(1, 16, seed=i)
+        stats = [a.update(batch) for a in agents]
+        for st in stats[1:]:
+            assert st == pytest.approx(stats[0], rel=1e-5, abs=1e-6)
+    ref = _params(agents[0])
+    for other in agents[1:]:
+        for p, q in zip(ref, _params(other), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_batched_per_head_gradients_are_each_heads_own() -> None:
+    """The batched backward gives, for head k, exactly the trunk gradient of head k's loss
+    alone (what the authors' optimizer k sees before it steps)."""
+    agent = _agent("batched", heads=3)
+    x = torch.randn(3, 8, SPEC.obs_dim + SPEC.goal_dim)
+    u = torch.rand(3, 8, SPEC.act_dim) * 2 - 1
+    y = -torch.rand(3, 8)
+    trunk = agent.critic.net.trunk_copies()
+    losses = (agent.critic(x, u, trunk) - y).pow(2).mean(dim=1)
+    trunk_grads, _ = _grads(losses.sum(), trunk, agent.critic.net.head_parameters())
+    params = [p for lin in agent.critic.net.trunk_linears() for p in (lin.weight, lin.bias)]
+    for k in range(3):
+        loss = (agent.critic.forward_head(x[k], u[k], k) - y[k]).pow(2).mean()
+        own = torch.autograd.grad(loss, params)
+        for g_batched, g_own in zip(trunk_grads, own, strict=True):
+            torch.testing.assert_close(g_batched[k], g_own)
+
+
+def test_head_adam_step_all_equals_k_head_steps_with_the_same_gradients() -> None:
+    torch.manual_seed(5)
+    k = 4
+    trunk = [torch.randn(6, 5), torch.randn(6)]
+    heads = [torch.randn(k, 5, 3), torch.randn(k, 1, 3)]
+    a = HeadAdam([t.clone() for t in trunk], [h.clone() for h in heads], k, lr=0.01)
+    b = HeadAdam([t.clone() for t in trunk], [h.clone() for h in heads], k, lr=0.01)
+    for _ in range(3):
+        tg = [torch.randn(k, 6, 5), torch.randn(k, 6)]
+        hg = [torch.randn(k, 5, 3), torch.randn(k, 1, 3)]
+        a.step_all(tg, hg)
+        b.begin_update()
+        for i in range(k):
+            b.step_head(i, [g[i] for g in tg], hg)
+    for p, q in zip(a.trunk + a.heads, b.trunk + b.heads, strict=True):
+        torch.testing.assert_close(p, q)
+
+
+def test_trunk_takes_k_adam_steps_per_update_unless_summed() -> None:
+    """Adam's first step moves a parameter by at most lr: the trunk moves up to K * lr with one
+    optimizer per head, at most lr with the summed step."""
+    lr, k = 1e-3, 4
+    batch = _batch(k, 16)
+    moved = {}
+    for mode in ("batched", "sequential", "summed"):
+        agent = _agent(mode, heads=k, critic_lr=lr)
+        before = copy.deepcopy(agent)
+        agent.update(batch)
+        moved[mode] = _trunk_delta(before, agent)
+    assert moved["summed"] <= lr * 1.001
+    assert moved["batched"] > 2 * lr and moved["sequential"] > 2 * lr
+    assert moved["batched"] <= k * lr * 1.001
+
+
+def test_batched_and_sequential_differ_from_summed_and_stay_close_to_each_other() -> None:
+    """K > 1: the per-head forms move apart from the summed step; batched and sequential
+    differ only by when head k's gradient is taken, so they stay much closer."""
+    agents = {m: _agent(m, heads=3) for m in ("batched", "sequential", "summed")}
+    for i in range(5):
+        batch = _batch(3, 16, seed=i)
+        for a in agents.values():
+            a.update(batch)
+
+    def dist(a: str, b: str) -> float:
+        return max((p - q).abs().max().item()
+                   for p, q in zip(_params(agents[a]), _params(agents[b]), strict=True))
+
+    assert dist("batched", "summed") > 1e-3
+    assert dist("sequential", "summed") > 1e-3
+    assert 0 < dist("batched", "sequential") < 0.5 * dist("batched", "summed")
+
+
+@pytest.mark.parametrize("update", ["batched", "sequential", "summed"])
+def test_state_dict_round_trip(update: str) -> None:
+    """Networks, targets, every optimizer state and the normalizer come back whole."""
     torch.manual_seed(3)
-    a = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8), gamma=0.98)
+    a = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8, update=update), gamma=0.98)
     o_stats, g_stats = Normalizer(3), Normalizer(2)
     o_stats.update(np.random.rand(10, 3))
     g_stats.update(np.random.rand(10, 2))
     a.set_normalizer(o_stats.state_dict(), g_stats.state_dict())
     a.update(_batch(2, 4))
-    b = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8), gamma=0.98)
+    b = MultiHeadDDPG(SPEC, AgentConfig(heads=2, hidden=8, update=update), gamma=0.98)
     buf = io.BytesIO()  # through bytes, as a checkpoint file does (no shared tensors)
     torch.save(a.state_dict(), buf)
     buf.seek(0)
