@@ -148,15 +148,16 @@ class Point2DLargeEnv:
 class ReacherGoalEnv:
     """gymnasium MuJoCo Reacher-v5 as a goal env.
 
-    achieved_goal = fingertip xy, desired_goal = target xy (body positions, as Reacher's own
-    distance reward uses them); observation = cos/sin of the two joint angles and the two
-    joint velocities (Reacher's observation without the target and fingertip-minus-target,
-    so the goal is not leaked). Success: distance < 0.02 (the BHER authors' threshold).
+    The BHER authors' goal wrapper: achieved_goal = fingertip xy, desired_goal = target xy (body
+    positions, as Reacher's own distance reward uses them); the 8-d observation is cos/sin of
+    the two joint angles and the two joint velocities (`raw[[0, 1, 2, 3, 6, 7]]`, Reacher's
+    observation without the target and fingertip-minus-target, so the goal is not leaked) plus
+    the fingertip xy. Success: distance <= 0.02 (reward -1 only where distance > 0.02).
     """
 
     name = "Reacher"
     goal_dim = 2
-    observation_dim = 6
+    observation_dim = 8
     THRESHOLD = 0.02
     _OBS_INDEX = np.array([0, 1, 2, 3, 6, 7])
 
@@ -171,9 +172,9 @@ class ReacherGoalEnv:
         self._t = 0
 
     def _obs(self, raw: np.ndarray) -> Obs:
-        return {"observation": raw[self._OBS_INDEX],
-                "achieved_goal": self._mj.get_body_com("fingertip")[:2].copy(),
-                "desired_goal": self._goal.copy()}
+        tip = self._mj.get_body_com("fingertip")[:2].copy()
+        return {"observation": np.concatenate([raw[self._OBS_INDEX], tip]),
+                "achieved_goal": tip, "desired_goal": self._goal.copy()}
 
     def reset(self, seed: int | None = None) -> Obs:
         raw, _ = self._env.reset(seed=_pop_seed(self, seed))
@@ -190,7 +191,7 @@ class ReacherGoalEnv:
         return obs, reward, bool(terminated), truncated, {"is_success": reward + 1.0}
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
-        return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=False)
+        return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=True)
 
     def close(self) -> None:
         self._env.close()
