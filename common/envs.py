@@ -8,9 +8,11 @@ puts `is_success` (0.0/1.0) in every step's info, and has a vectorized sparse
 agrees with `is_success`. Actions live in [-max_u, max_u]^action_dim.
 
 Sources: Point2DLargeEnv is re-implemented here in numpy (multiworld's rules); Reacher wraps
-gymnasium's MuJoCo Reacher-v5; SawyerReach / SawyerDoor wrap Meta-World reach-v3 /
-door-open-v3; FetchReach, HandReach, HandManipulatePenRotate and any other registered
-gymnasium goal env (e.g. FetchPush-v4, PointMaze_UMaze-v3) go through `GymGoalEnv`.
+gymnasium's MuJoCo Reacher-v5 with the BHER authors' goal wrapper; SawyerReach is the authors'
+SawyerReachXYEnv-v1 (multiworld) rebuilt on Meta-World's Sawyer model; Meta-World's own
+reach-v3 / door-open-v3 keep their own ids; FetchReach, HandReach, HandManipulatePenRotate and
+any other registered gymnasium goal env (e.g. FetchPush-v4, PointMaze_UMaze-v3) go through
+`GymGoalEnv`.
 All MuJoCo envs are made without a render mode (headless).
 
 Arrays returned by reset/step are fresh copies (never views of the env's internal state).
@@ -37,7 +39,7 @@ _GYM_IDS = {"FetchReach": "FetchReach-v4", "HandReach": "HandReach-v3",
             "HandManipulatePenRotate": "HandManipulatePenRotate-v1"}
 _ALIASES: dict[str, str] = {
     "Point2DLargeEnv-v1": "Point2DLargeEnv", "Reacher-v5": "Reacher",
-    "reach-v3": "SawyerReach", "door-open-v3": "SawyerDoor",
+    "SawyerReachXYEnv-v1": "SawyerReach",
     **{env_id: name for name, env_id in _GYM_IDS.items()},
 }
 
@@ -261,15 +263,110 @@ class _SawyerGoalEnv:
         self._env.close()
 
 
-class SawyerReachGoalEnv(_SawyerGoalEnv):
-    """Meta-World reach-v3: move the gripper's tool-centre point to a random 3-D target.
+class SawyerReachXYGoalEnv:
+    """The BHER authors' SawyerReach (multiworld's SawyerReachXYEnv-v1) on Meta-World's Sawyer.
+
+    Meta-World's reach-v3 scene supplies the arm, its mocap weld and the table; its puck is
+    taken out of the scene (no gravity, no contacts, parked away from the arm). A step clips
+    the 2-d action to [-1, 1], moves the mocap by 0.02 m per unit in x and y with z held at
+    0.055, clips it to the hand box (-0.2, 0.55, 0.05)-(0.2, 0.75, 0.3), keeps the gripper
+    closed and runs 50 simulator substeps (0.125 s) so the hand follows the mocap. Reset puts
+    the hand at (0, 0.55, 0.055), the point of the box nearest multiworld's reset position.
+    Goals are uniform over x in [-0.2, 0.2], y in [0.55, 0.75], z = 0.055. Observation and
+    achieved goal = the hand body's position; success: distance < 0.06 (multiworld's
+    indicator threshold, Euclidean as in the -v1 registration).
+    """
+
+    name = "SawyerReach"
+    observation_dim = 3
+    goal_dim = 3
+    action_dim = 2
+    max_u = 1.0
+    THRESHOLD = 0.06
+    HAND_LOW = np.array([-0.2, 0.55, 0.05])
+    HAND_HIGH = np.array([0.2, 0.75, 0.3])
+    Z = 0.055
+    ACTION_SCALE = 0.02
+    SUBSTEPS = 50
+    RESET_HAND = np.array([0.0, 0.55, 0.055])
+
+    def __init__(self, seed: int | None = None, max_episode_steps: int = DEFAULT_T) -> None:
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        self._mujoco = mujoco
+        self.max_episode_steps = max_episode_steps
+        self._pending_seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._source: Any = ALL_V3_ENVIRONMENTS["reach-v3"]()  # owns the model and data
+        m = self._model = self._source.model
+        self._data = self._source.data
+        puck = m.body("obj").id
+        m.body_gravcomp[puck] = 1.0
+        for geom in np.flatnonzero(m.geom_bodyid == puck):
+            m.geom_contype[geom] = m.geom_conaffinity[geom] = 0
+        self._puck_qpos = int(m.jnt_qposadr[m.joint("objjoint").id])
+        self._hand = m.body("hand").id
+        self._goal = np.zeros(3)
+        self._t = 0
+
+    def _settle(self, substeps: int) -> None:
+        d = self._data
+        d.mocap_quat[0] = (1.0, 0.0, 1.0, 0.0)
+        d.ctrl[:] = (1.0, -1.0)  # gripper closed
+        self._mujoco.mj_step(self._model, d, nstep=substeps)
+
+    def _obs(self) -> Obs:
+        hand = self._data.xpos[self._hand].copy()
+        return {"observation": hand, "achieved_goal": hand.copy(),
+                "desired_goal": self._goal.copy()}
+
+    def reset(self, seed: int | None = None) -> Obs:
+        seed = _pop_seed(self, seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        m, d = self._model, self._data
+        self._mujoco.mj_resetData(m, d)
+        d.qpos[self._puck_qpos:self._puck_qpos + 3] = (0.0, 1.5, -0.5)
+        d.mocap_pos[0] = self.RESET_HAND
+        self._settle(500)
+        low, high = self.HAND_LOW.copy(), self.HAND_HIGH.copy()
+        low[2] = high[2] = self.Z
+        self._goal = self._rng.uniform(low, high)
+        self._t = 0
+        return self._obs()
+
+    def step(self, action: np.ndarray) -> StepResult:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        d = self._data
+        pos = d.mocap_pos[0].copy()
+        pos[:2] += a * self.ACTION_SCALE
+        pos[2] = self.Z
+        d.mocap_pos[0] = np.clip(pos, self.HAND_LOW, self.HAND_HIGH)
+        self._settle(self.SUBSTEPS)
+        self._t += 1
+        obs = self._obs()
+        reward = float(self.compute_reward(obs["achieved_goal"], self._goal))
+        truncated = self._t >= self.max_episode_steps
+        return obs, reward, False, truncated, {"is_success": reward + 1.0}
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=False)
+
+    def close(self) -> None:
+        self._source.close()
+
+
+class MetaWorldReachGoalEnv(_SawyerGoalEnv):
+    """Meta-World reach-v3 (its own id, not the paper's SawyerReach): move the gripper's
+    tool-centre point to a random 3-D target.
 
     achieved_goal = `env.tcp_center` (mean of the rightEndEffector / leftEndEffector sites),
     desired_goal = `env._target_pos` (hidden from the observation). Success: distance <= 0.05,
     exactly Meta-World's `evaluate_state` (`reach_dist <= 0.05`).
     """
 
-    name = "SawyerReach"
+    name = "reach-v3"
     goal_dim = 3
     _TASK = "reach-v3"
     THRESHOLD = 0.05
@@ -284,8 +381,9 @@ class SawyerReachGoalEnv(_SawyerGoalEnv):
         return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=True)
 
 
-class SawyerDoorGoalEnv(_SawyerGoalEnv):
-    """Meta-World door-open-v3: pull the door open until the handle reaches the target x.
+class MetaWorldDoorGoalEnv(_SawyerGoalEnv):
+    """Meta-World door-open-v3 (its own id): pull the door open until the handle reaches the
+    target x.
 
     The goal is 1-D: achieved_goal = the x coordinate of the door handle (`obs[4]`, the
     `handle` geom's xpos), desired_goal = `env._target_pos[0]`, where `_target_pos =
@@ -294,7 +392,7 @@ class SawyerDoorGoalEnv(_SawyerGoalEnv):
     the target are not used), so compute_reward(ag, g) == 0 iff info["success"] == 1.
     """
 
-    name = "SawyerDoor"
+    name = "door-open-v3"
     goal_dim = 1
     _TASK = "door-open-v3"
     THRESHOLD = 0.08
@@ -456,7 +554,8 @@ def make_env(name: str, seed: int | None = None, *,
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
     canon = canonical_name(name)
     own = {"Point2DLargeEnv": Point2DLargeEnv, "Reacher": ReacherGoalEnv,
-           "SawyerReach": SawyerReachGoalEnv, "SawyerDoor": SawyerDoorGoalEnv}.get(canon)
+           "SawyerReach": SawyerReachXYGoalEnv, "SawyerDoor": MetaWorldDoorGoalEnv,
+           "reach-v3": MetaWorldReachGoalEnv, "door-open-v3": MetaWorldDoorGoalEnv}.get(canon)
     if own is not None:
         return own(seed, max_episode_steps)
     _register_robotics()

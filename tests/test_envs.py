@@ -17,14 +17,16 @@ from bher.common.envs import (
     make_env,
 )
 
-ENVS = [*PAPER_ENVS, "FetchPush-v4", "PointMaze_UMaze-v3"]
+ENVS = [*PAPER_ENVS, "reach-v3", "door-open-v3", "FetchPush-v4", "PointMaze_UMaze-v3"]
 # Success threshold on ||ag - g|| (None: HandManipulatePenRotate, a rotation goal).
 THRESHOLDS: dict[str, float | None] = {
     "Point2DLargeEnv": 1.0,
     "Reacher": 0.02,
     "FetchReach": 0.05,
-    "SawyerReach": 0.05,
+    "SawyerReach": 0.06,
     "SawyerDoor": 0.08,
+    "reach-v3": 0.05,
+    "door-open-v3": 0.08,
     "HandReach": 0.01,
     "HandManipulatePenRotate": None,
     "FetchPush-v4": 0.05,
@@ -212,8 +214,76 @@ def test_fetch_reach_scripted_success() -> None:
     assert successes[-1] == 1.0
 
 
-def test_sawyer_reach_matches_meta_world() -> None:
+def _reacher_ik_policy(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """PD torques toward the two-link inverse kinematics solution nearest the current pose."""
+    o = obs["observation"]
+    q = np.arctan2(o[2:4], o[0:2])
+    gx, gy = obs["desired_goal"]
+    l1, l2 = 0.1, 0.11
+    c2 = np.clip((gx * gx + gy * gy - l1 * l1 - l2 * l2) / (2 * l1 * l2), -1, 1)
+    best = None
+    for sign in (1.0, -1.0):
+        t2 = sign * np.arccos(c2)
+        t1 = np.arctan2(gy, gx) - np.arctan2(l2 * np.sin(t2), l1 + l2 * np.cos(t2))
+        err = np.angle(np.exp(1j * (np.array([t1, t2]) - q)))
+        if best is None or np.abs(err).sum() < np.abs(best).sum():
+            best = err
+    assert best is not None
+    return np.clip(10.0 * best - 1.0 * o[4:6], -1.0, 1.0)
+
+
+def test_reacher_is_the_authors_task() -> None:
+    env: Any = make_env("Reacher", seed=0)
+    assert (env.observation_dim, env.goal_dim, env.action_dim) == (8, 2, 2)
+    obs, successes = env.reset(), []
+    mj = env._mj
+    np.testing.assert_array_equal(obs["desired_goal"], mj.get_body_com("target")[:2])
+    for episode in range(20):
+        obs = env.reset() if episode else obs
+        for _ in range(T):
+            obs, r, _, _, info = env.step(_reacher_ik_policy(obs))
+            np.testing.assert_array_equal(obs["observation"][6:], obs["achieved_goal"])
+            np.testing.assert_array_equal(obs["achieved_goal"], mj.get_body_com("fingertip")[:2])
+        successes.append(info["is_success"])
+    env.close()
+    assert np.mean(successes) >= 0.9
+    g = np.zeros(2)
+    assert env.compute_reward(np.array([0.02, 0.0]), g) == 0.0  # <= 0.02 succeeds
+    assert env.compute_reward(np.array([0.0201, 0.0]), g) == -1.0
+
+
+def test_sawyer_reach_is_the_authors_xy_task() -> None:
     env: Any = make_env("SawyerReach", seed=0)
+    assert (env.observation_dim, env.goal_dim, env.action_dim, env.max_u) == (3, 3, 2, 1.0)
+    goals = np.stack([env.reset()["desired_goal"] for _ in range(200)])
+    assert np.all(goals[:, 2] == 0.055)
+    assert goals[:, 0].min() >= -0.2 and goals[:, 0].max() <= 0.2
+    assert goals[:, 1].min() >= 0.55 and goals[:, 1].max() <= 0.75
+    assert np.ptp(goals[:, 0]) > 0.3 and np.ptp(goals[:, 1]) > 0.15  # spread over the box
+    obs = env.reset()
+    np.testing.assert_allclose(obs["observation"], [0.0, 0.55, 0.055], atol=0.006)
+    np.testing.assert_array_equal(obs["observation"], obs["achieved_goal"])
+    for _ in range(20):  # pushing past the box: the hand stays inside it, z held
+        obs, *_ = env.step(np.array([-5.0, 5.0]))
+    np.testing.assert_allclose(obs["observation"][:2], [-0.2, 0.75], atol=0.006)
+    assert abs(obs["observation"][2] - 0.055) < 0.006
+    successes = []
+    for _ in range(10):  # scripted: move straight at the goal
+        obs = env.reset()
+        for _ in range(T):
+            delta = obs["desired_goal"][:2] - obs["achieved_goal"][:2]
+            obs, r, _, _, info = env.step(np.clip(delta / 0.02, -1, 1))
+            assert info["is_success"] == r + 1.0
+        successes.append(info["is_success"])
+    env.close()
+    assert np.mean(successes) == 1.0
+    g = np.array([0.0, 0.6, 0.055])
+    assert env.compute_reward(g + [0.0599, 0, 0], g) == 0.0
+    assert env.compute_reward(g + [0.06, 0, 0], g) == -1.0
+
+
+def test_meta_world_reach_keeps_its_own_id() -> None:
+    env: Any = make_env("reach-v3", seed=0)
     first = env.reset()
     mw = env._env
     np.testing.assert_array_equal(first["desired_goal"], mw._target_pos)
@@ -230,8 +300,8 @@ def test_sawyer_reach_matches_meta_world() -> None:
     assert got[-1] == 1.0  # Meta-World's own success fired
 
 
-def test_sawyer_door_matches_meta_world() -> None:
-    env: Any = make_env("SawyerDoor", seed=0)
+def test_meta_world_door_keeps_its_own_id() -> None:
+    env: Any = make_env("door-open-v3", seed=0)
     obs, rng = env.reset(), np.random.default_rng(0)
     np.testing.assert_array_equal(obs["desired_goal"], env._env._target_pos[:1])
     for angle in (0.0, -0.5, -1.0, -1.3, -1.5, -1.6):  # open the door by hand
