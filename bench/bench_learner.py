@@ -1,17 +1,25 @@
-"""Learner updates per second: K heads batched in one step against K sequential per-head updates.
+"""Learner updates per second of the three optimizer steps, and the batched form's FLOP rate.
 
 Run by hand:  python bench/bench_learner.py [--heads 8] [--batches 64 256] [--seconds 5]
+                                            [--threads N] [--device cpu|cuda]
 
-Both sides use FetchReach's dimensions and the authors' network (2 shared layers + 1 per head,
-256 wide). "batched" is one MultiHeadDDPG.update on [K, B, ...]; "sequential" updates K
-single-head networks one after another, each on its own [1, B, ...] minibatch, which is what a
-per-head loop costs. One update = every head stepped once.
+FetchReach's dimensions and the authors' network (2 shared layers + 1 per head, 256 wide).
+One update = every head's critic and actor stepped once on its own minibatch ([K, B, ...]):
+- sequential: the authors' loop, head by head (the reference semantics);
+- batched: the same K per-head Adam optimizers, gradients from one batched pass;
+- summed: the K losses summed into one Adam step (the trunk takes one step).
+The FLOPs of one update are its matmuls, counted from the layer sizes (`update_flops`: the
+target pass, the critic's forward and backward, the actor's forward, the critic's forward
+and its input-gradient pass, the actor's backward); "matmul peak" is a plain
+[4096, 256] x [256, 256] float32 matmul timed in the same process, a ceiling for layers this
+wide.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -21,6 +29,7 @@ from bher.common.types import Batch, EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG
 
 SPEC = EnvSpec(obs_dim=10, goal_dim=3, act_dim=4, max_u=1.0, horizon=50)
+MODES = ("sequential", "batched", "summed")
 
 
 def make_batch(k: int, b: int, rng: np.random.Generator) -> Batch:
@@ -33,12 +42,27 @@ def make_batch(k: int, b: int, rng: np.random.Generator) -> Batch:
     return Batch(tr, np.ones((k, b), np.float32))
 
 
-def rate(step, seconds: float) -> float:
+def update_flops(k: int, b: int, hidden: int = 256) -> float:
+    """Matmul FLOPs of one update of every head (2 per multiply-add)."""
+    def forward(n_in: int, n_out: int) -> float:  # trunk 2 layers, head 1 layer + output
+        sizes = [(n_in, hidden), (hidden, hidden), (hidden, hidden), (hidden, n_out)]
+        return 2.0 * k * b * sum(i * o for i, o in sizes)
+
+    f_actor = forward(SPEC.obs_dim + SPEC.goal_dim, SPEC.act_dim)
+    f_critic = forward(SPEC.obs_dim + SPEC.goal_dim + SPEC.act_dim, 1)
+    # targets F_a + F_c; critic 3 F_c; actor F_a + F_c, then back through the critic's inputs
+    # (F_c) and the actor (2 F_a)
+    return 4 * f_actor + 6 * f_critic
+
+
+def rate(step: Callable[[], object], seconds: float, sync: Callable[[], None]) -> float:
     step()  # warm-up
+    sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         step()
         n += 1
+    sync()
     return n / (time.perf_counter() - t0)
 
 
@@ -47,27 +71,36 @@ def main() -> None:
     p.add_argument("--heads", type=int, default=8)
     p.add_argument("--batches", type=int, nargs="+", default=[64, 256])
     p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
     args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     k = args.heads
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
-    print(f"{'batch':>6} {'batched upd/s':>14} {'sequential upd/s':>17} {'ratio':>7}")
+    a = torch.randn(4096, 256, device=device)
+    w = torch.randn(256, 256, device=device)
+    peak = 2 * 4096 * 256 * 256 * rate(lambda: a @ w, args.seconds, sync) / 1e9
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}, "
+          f"K = {k}; matmul peak {peak:.0f} GFLOP/s")
+    print(f"| batch | {' | '.join(f'{m} upd/s' for m in MODES)} | batched / sequential "
+          f"| batched / summed | batched GFLOP/update | batched GFLOP/s | % of matmul peak |")
+    print("|---" * (len(MODES) + 6) + "|")
     for b in args.batches:
-        batched = MultiHeadDDPG(SPEC, AgentConfig(heads=k), 0.98, args.device)
-        singles = [MultiHeadDDPG(SPEC, AgentConfig(heads=1), 0.98, args.device) for _ in range(k)]
         batch = make_batch(k, b, rng)
-        per_head = [Batch(Transitions(*(a[i:i + 1] for a in batch.transitions)),
-                          batch.weights[i:i + 1]) for i in range(k)]
-
-        def sequential(singles=singles, per_head=per_head) -> None:
-            for agent, hb in zip(singles, per_head, strict=True):
-                agent.update(hb)
-
-        r_b = rate(lambda batched=batched, batch=batch: batched.update(batch), args.seconds)
-        r_s = rate(sequential, args.seconds)
-        print(f"{b:>6} {r_b:>14.1f} {r_s:>17.1f} {r_b / r_s:>6.2f}x")
+        rates = {}
+        for mode in MODES:
+            agent = MultiHeadDDPG(SPEC, AgentConfig(heads=k, update=mode), 0.98, device)
+            rates[mode] = rate(lambda agent=agent: agent.update(batch), args.seconds, sync)
+        gflop = update_flops(k, b) / 1e9
+        achieved = gflop * rates["batched"]
+        print(f"| {b} | {' | '.join(f'{rates[m]:.1f}' for m in MODES)} "
+              f"| {rates['batched'] / rates['sequential']:.2f}x "
+              f"| {rates['batched'] / rates['summed']:.2f}x | {gflop:.3f} | {achieved:.0f} "
+              f"| {100 * achieved / peak:.0f}% |")
 
 
 if __name__ == "__main__":
