@@ -30,3 +30,20 @@ def test_bher_solves_fetch_reach_within_10_epochs(tmp_path) -> None:
     # A random or frozen policy succeeds in ~3% of FetchReach episodes.
     rates = _train("FetchReach", tmp_path, epochs=10, seed=0, n_test_rollouts=5)
     assert max(rates) >= 0.9, rates
+
+
+@pytest.mark.slow
+def test_bher_solves_reacher_within_20_epochs(tmp_path) -> None:
+    # With the authors' per-head optimizers, network and observation, seeds 0-4 reach 0.9 after
+    # 12-16 epochs here; the summed one-step learner with ReLU trunk stays far below in 20
+    # (docs/results.md, "Which of the authors' details matter").
+    rates = _train("Reacher", tmp_path, epochs=20, seed=0)
+    assert max(rates) >= 0.9, rates
+
+
+@pytest.mark.slow
+def test_bher_solves_sawyer_reach_within_5_epochs(tmp_path) -> None:
+    # Random actions end within 0.06 of the goal in ~20% of episodes; the old Meta-World task
+    # under this name was never solved.
+    rates = _train("SawyerReach", tmp_path, epochs=5, seed=0)
+    assert max(rates) >= 0.9, rates

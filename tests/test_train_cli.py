@@ -29,7 +29,8 @@ def test_train_writes_run_directory_and_is_deterministic(tmp_path) -> None:
     for ra, rb in zip(a, b, strict=True):
         assert {k: v for k, v in ra.items() if k not in timing} == \
                {k: v for k, v in rb.items() if k not in timing}
-    assert a[-1]["env_steps"] == str(2 * 1 * 3 * 50) and a[-1]["updates"] == "10"
+    # random_init: 20 // 3 rounds of 3 random episodes, then 2 epochs x 1 cycle x 3 episodes
+    assert a[-1]["env_steps"] == str((20 // 3 * 3 + 2 * 1 * 3) * 50) and a[-1]["updates"] == "10"
     cfg = tomllib.loads((tmp_path / "a" / "config.toml").read_text())
     assert cfg["agent"]["heads"] == 3 and cfg["agent"]["gamma"] == 0.98
     assert cfg["replay"]["her_buffer_size"] == 64 * 5 * 3 and "torch" in cfg["versions"]
