@@ -382,7 +382,8 @@ class MetaWorldReachGoalEnv(_SawyerGoalEnv):
 
 
 class MetaWorldDoorGoalEnv(_SawyerGoalEnv):
-    """Meta-World door-open-v3 (its own id): pull the door open until the handle reaches the
+    """Meta-World door-open-v3 (its own id; for now also what "SawyerDoor" makes, which is not
+    yet the authors' SawyerDoorAngle-v1): pull the door open until the handle reaches the
     target x.
 
     The goal is 1-D: achieved_goal = the x coordinate of the door handle (`obs[4]`, the
