@@ -9,7 +9,8 @@ agrees with `is_success`. Actions live in [-max_u, max_u]^action_dim.
 
 Sources: Point2DLargeEnv is re-implemented here in numpy (multiworld's rules); Reacher wraps
 gymnasium's MuJoCo Reacher-v5 with the BHER authors' goal wrapper; SawyerReach is the authors'
-SawyerReachXYEnv-v1 (multiworld) rebuilt on Meta-World's Sawyer model; Meta-World's own
+SawyerReachXYEnv-v1 and SawyerDoor their SawyerDoorAngle-v1 (multiworld), rebuilt on Meta-World's
+Sawyer scenes; Meta-World's own
 reach-v3 / door-open-v3 keep their own ids; FetchReach, HandReach, HandManipulatePenRotate and
 any other registered gymnasium goal env (e.g. FetchPush-v4, PointMaze_UMaze-v3) go through
 `GymGoalEnv`.
@@ -39,7 +40,7 @@ _GYM_IDS = {"FetchReach": "FetchReach-v4", "HandReach": "HandReach-v3",
             "HandManipulatePenRotate": "HandManipulatePenRotate-v1"}
 _ALIASES: dict[str, str] = {
     "Point2DLargeEnv-v1": "Point2DLargeEnv", "Reacher-v5": "Reacher",
-    "SawyerReachXYEnv-v1": "SawyerReach",
+    "SawyerReachXYEnv-v1": "SawyerReach", "SawyerDoorAngle-v1": "SawyerDoor",
     **{env_id: name for name, env_id in _GYM_IDS.items()},
 }
 
@@ -263,32 +264,29 @@ class _SawyerGoalEnv:
         self._env.close()
 
 
-class SawyerReachXYGoalEnv:
-    """The BHER authors' SawyerReach (multiworld's SawyerReachXYEnv-v1) on Meta-World's Sawyer.
+class _MocapSawyer:
+    """The BHER authors' multiworld Sawyer tasks rebuilt on a Meta-World scene (its arm, mocap
+    weld and table), driven here through MuJoCo directly.
 
-    Meta-World's reach-v3 scene supplies the arm, its mocap weld and the table; its puck is
-    taken out of the scene (no gravity, no contacts, parked away from the arm). A step clips
-    the 2-d action to [-1, 1], moves the mocap by 0.02 m per unit in x and y with z held at
-    0.055, clips it to the hand box (-0.2, 0.55, 0.05)-(0.2, 0.75, 0.3), keeps the gripper
-    closed and runs 50 simulator substeps (0.125 s) so the hand follows the mocap. Reset puts
-    the hand at (0, 0.55, 0.055), the point of the box nearest multiworld's reset position.
-    Goals are uniform over x in [-0.2, 0.2], y in [0.55, 0.75], z = 0.055. Observation and
-    achieved goal = the hand body's position; success: distance < 0.06 (multiworld's
-    indicator threshold, Euclidean as in the -v1 registration).
+    A step clips the action to [-1, 1], moves the mocap by ACTION_SCALE m per unit along the
+    controlled axes, clips it to the hand box [HAND_LOW, HAND_HIGH], keeps the gripper closed and
+    runs SUBSTEPS simulator steps (0.125 s) so the hand follows the mocap. Reset drives the hand
+    to its start through RESET_PATH (the settled state is computed once and restored after
+    that: the scene has no randomness), then draws a goal.
     """
 
-    name = "SawyerReach"
-    observation_dim = 3
-    goal_dim = 3
-    action_dim = 2
+    name: str
+    observation_dim: int
+    goal_dim: int
+    action_dim: int
     max_u = 1.0
-    THRESHOLD = 0.06
-    HAND_LOW = np.array([-0.2, 0.55, 0.05])
-    HAND_HIGH = np.array([0.2, 0.75, 0.3])
-    Z = 0.055
+    THRESHOLD: float
+    _SCENE: str
+    HAND_LOW: np.ndarray
+    HAND_HIGH: np.ndarray
+    RESET_PATH: tuple[tuple[float, float, float], ...]
     ACTION_SCALE = 0.02
     SUBSTEPS = 50
-    RESET_HAND = np.array([0.0, 0.55, 0.055])
 
     def __init__(self, seed: int | None = None, max_episode_steps: int = DEFAULT_T) -> None:
         import mujoco
@@ -298,17 +296,16 @@ class SawyerReachXYGoalEnv:
         self.max_episode_steps = max_episode_steps
         self._pending_seed = seed
         self._rng = np.random.default_rng(seed)
-        self._source: Any = ALL_V3_ENVIRONMENTS["reach-v3"]()  # owns the model and data
-        m = self._model = self._source.model
-        self._data = self._source.data
-        puck = m.body("obj").id
-        m.body_gravcomp[puck] = 1.0
-        for geom in np.flatnonzero(m.geom_bodyid == puck):
-            m.geom_contype[geom] = m.geom_conaffinity[geom] = 0
-        self._puck_qpos = int(m.jnt_qposadr[m.joint("objjoint").id])
-        self._hand = m.body("hand").id
-        self._goal = np.zeros(3)
+        self._source: Any = ALL_V3_ENVIRONMENTS[self._SCENE]()  # owns the model and data
+        self._model, self._data = self._source.model, self._source.data
+        self._hand = self._model.body("hand").id
+        self._prepare_scene()
+        self._start: tuple[np.ndarray, ...] | None = None
+        self._goal = np.zeros(self.goal_dim)
         self._t = 0
+
+    def _prepare_scene(self) -> None:
+        """Edit the model and the initial state once (subclasses)."""
 
     def _settle(self, substeps: int) -> None:
         d = self._data
@@ -316,33 +313,50 @@ class SawyerReachXYGoalEnv:
         d.ctrl[:] = (1.0, -1.0)  # gripper closed
         self._mujoco.mj_step(self._model, d, nstep=substeps)
 
+    def _reset_state(self) -> None:
+        m, d = self._model, self._data
+        if self._start is None:
+            self._mujoco.mj_resetData(m, d)
+            self._initial_state()
+            for point in self.RESET_PATH:
+                d.mocap_pos[0] = point
+                self._settle(10 * self.SUBSTEPS)
+            self._start = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.mocap_pos.copy(),
+                           d.mocap_quat.copy(), d.ctrl.copy())
+        # every reset, the first included, restores the same state: same seed, same numbers
+        self._mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:], d.act[:], d.mocap_pos[:], d.mocap_quat[:], d.ctrl[:] = (
+            a.copy() for a in self._start)
+        self._mujoco.mj_forward(m, d)
+
+    def _initial_state(self) -> None:
+        """Set qpos before the hand is driven to its start (subclasses)."""
+
+    def hand(self) -> np.ndarray:
+        return self._data.xpos[self._hand].copy()
+
+    def _sample_goal(self) -> np.ndarray:
+        raise NotImplementedError
+
     def _obs(self) -> Obs:
-        hand = self._data.xpos[self._hand].copy()
-        return {"observation": hand, "achieved_goal": hand.copy(),
-                "desired_goal": self._goal.copy()}
+        raise NotImplementedError
+
+    def _move(self, a: np.ndarray) -> np.ndarray:
+        """The mocap target after action a (clipped to [-1, 1])."""
+        raise NotImplementedError
 
     def reset(self, seed: int | None = None) -> Obs:
         seed = _pop_seed(self, seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        m, d = self._model, self._data
-        self._mujoco.mj_resetData(m, d)
-        d.qpos[self._puck_qpos:self._puck_qpos + 3] = (0.0, 1.5, -0.5)
-        d.mocap_pos[0] = self.RESET_HAND
-        self._settle(500)
-        low, high = self.HAND_LOW.copy(), self.HAND_HIGH.copy()
-        low[2] = high[2] = self.Z
-        self._goal = self._rng.uniform(low, high)
+        self._reset_state()
+        self._goal = self._sample_goal()
         self._t = 0
         return self._obs()
 
     def step(self, action: np.ndarray) -> StepResult:
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        d = self._data
-        pos = d.mocap_pos[0].copy()
-        pos[:2] += a * self.ACTION_SCALE
-        pos[2] = self.Z
-        d.mocap_pos[0] = np.clip(pos, self.HAND_LOW, self.HAND_HIGH)
+        self._data.mocap_pos[0] = np.clip(self._move(a), self.HAND_LOW, self.HAND_HIGH)
         self._settle(self.SUBSTEPS)
         self._t += 1
         obs = self._obs()
@@ -351,10 +365,120 @@ class SawyerReachXYGoalEnv:
         return obs, reward, False, truncated, {"is_success": reward + 1.0}
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
-        return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=False)
+        raise NotImplementedError
 
     def close(self) -> None:
         self._source.close()
+
+
+class SawyerReachXYGoalEnv(_MocapSawyer):
+    """The BHER authors' SawyerReach (multiworld's SawyerReachXYEnv-v1) on Meta-World's Sawyer.
+
+    Meta-World's reach-v3 scene; its puck is taken out (no gravity, no contacts, parked away
+    from the arm). The 2-d action moves the mocap by 0.02 m per unit in x and y with z held at
+    0.055, inside the hand box (-0.2, 0.55, 0.05)-(0.2, 0.75, 0.3). Reset puts the hand at
+    (0, 0.55, 0.055), the point of the box nearest multiworld's reset position. Goals are
+    uniform over x in [-0.2, 0.2], y in [0.55, 0.75], z = 0.055. Observation and achieved goal
+    = the hand body's position; success: distance < 0.06 (multiworld's indicator threshold,
+    Euclidean as in the -v1 registration).
+    """
+
+    name = "SawyerReach"
+    observation_dim = 3
+    goal_dim = 3
+    action_dim = 2
+    THRESHOLD = 0.06
+    _SCENE = "reach-v3"
+    HAND_LOW = np.array([-0.2, 0.55, 0.05])
+    HAND_HIGH = np.array([0.2, 0.75, 0.3])
+    Z = 0.055
+    RESET_PATH = ((0.0, 0.55, 0.055),)
+
+    def _prepare_scene(self) -> None:
+        m = self._model
+        puck = m.body("obj").id
+        m.body_gravcomp[puck] = 1.0
+        for geom in np.flatnonzero(m.geom_bodyid == puck):
+            m.geom_contype[geom] = m.geom_conaffinity[geom] = 0
+        self._puck_qpos = int(m.jnt_qposadr[m.joint("objjoint").id])
+
+    def _initial_state(self) -> None:
+        self._data.qpos[self._puck_qpos:self._puck_qpos + 3] = (0.0, 1.5, -0.5)
+
+    def _sample_goal(self) -> np.ndarray:
+        low, high = self.HAND_LOW.copy(), self.HAND_HIGH.copy()
+        low[2] = high[2] = self.Z
+        return self._rng.uniform(low, high)
+
+    def _obs(self) -> Obs:
+        hand = self.hand()
+        return {"observation": hand, "achieved_goal": hand.copy(),
+                "desired_goal": self._goal.copy()}
+
+    def _move(self, a: np.ndarray) -> np.ndarray:
+        pos = self._data.mocap_pos[0].copy()
+        pos[:2] += a * self.ACTION_SCALE
+        pos[2] = self.Z
+        return pos
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        return _sparse_reward(achieved_goal, desired_goal, self.THRESHOLD, inclusive=False)
+
+
+class SawyerDoorAngleGoalEnv(_MocapSawyer):
+    """The BHER authors' SawyerDoor (multiworld's SawyerDoorAngle-v1) on Meta-World's door.
+
+    No pull-hook model ships with Meta-World, so the scene is door-open-v3's door with its
+    hinge angle as the goal: the door body fixed at (0, 0.9, 0.15) (the task's nominal
+    position), closed at reset; the hand starts behind the handle at handle height,
+    (0.19, 0.72, 0.15), where pulling it back opens the door, as the authors' hook starts at
+    the handle. The 3-d action moves the mocap by 0.02 m per unit inside the box
+    (-0.12, 0.40, 0.12)-(0.22, 0.73, 0.20): wide enough for the handle's arc from 0 to 60
+    degrees (this door's handle swings on a 0.39 m radius, so the authors' 0.1 x 0.2 m box
+    cannot hold it). Observation = hand xyz + door angle (4-d); achieved goal = the door angle
+    (rad, 0 closed, opening positive); goal uniform in [0, 1.0472]; success: |angle - goal|
+    < 0.02 rad.
+    """
+
+    name = "SawyerDoor"
+    observation_dim = 4
+    goal_dim = 1
+    action_dim = 3
+    THRESHOLD = 0.02
+    MAX_ANGLE = 1.0472
+    _SCENE = "door-open-v3"
+    DOOR_POS = (0.0, 0.9, 0.15)
+    HAND_LOW = np.array([-0.12, 0.40, 0.12])
+    HAND_HIGH = np.array([0.22, 0.73, 0.20])
+    RESET_PATH = ((0.0, 0.6, 0.25), (0.19, 0.72, 0.25), (0.19, 0.72, 0.15))
+
+    def _prepare_scene(self) -> None:
+        m = self._model
+        m.body("door").pos = self.DOOR_POS
+        self._door_qpos = int(m.jnt_qposadr[m.joint("doorjoint").id])
+        self.hinge = self._source.data.xpos[m.body("door_link").id].copy()  # updated at reset
+
+    def angle(self) -> float:
+        return float(-self._data.qpos[self._door_qpos])
+
+    def _reset_state(self) -> None:
+        super()._reset_state()
+        self.hinge = self._data.xpos[self._model.body("door_link").id].copy()
+
+    def _sample_goal(self) -> np.ndarray:
+        return self._rng.uniform(0.0, self.MAX_ANGLE, size=1)
+
+    def _obs(self) -> Obs:
+        angle = np.array([self.angle()])
+        return {"observation": np.concatenate([self.hand(), angle]), "achieved_goal": angle,
+                "desired_goal": self._goal.copy()}
+
+    def _move(self, a: np.ndarray) -> np.ndarray:
+        return self._data.mocap_pos[0] + a * self.ACTION_SCALE
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        diff = np.abs(np.asarray(achieved_goal) - np.asarray(desired_goal))[..., 0]
+        return -np.asarray(diff >= self.THRESHOLD, dtype=np.float32)
 
 
 class MetaWorldReachGoalEnv(_SawyerGoalEnv):
@@ -382,9 +506,8 @@ class MetaWorldReachGoalEnv(_SawyerGoalEnv):
 
 
 class MetaWorldDoorGoalEnv(_SawyerGoalEnv):
-    """Meta-World door-open-v3 (its own id; for now also what "SawyerDoor" makes, which is not
-    yet the authors' SawyerDoorAngle-v1): pull the door open until the handle reaches the
-    target x.
+    """Meta-World door-open-v3 (its own id, not the paper's SawyerDoor): pull the door open
+    until the handle reaches the target x.
 
     The goal is 1-D: achieved_goal = the x coordinate of the door handle (`obs[4]`, the
     `handle` geom's xpos), desired_goal = `env._target_pos[0]`, where `_target_pos =
@@ -555,7 +678,7 @@ def make_env(name: str, seed: int | None = None, *,
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
     canon = canonical_name(name)
     own = {"Point2DLargeEnv": Point2DLargeEnv, "Reacher": ReacherGoalEnv,
-           "SawyerReach": SawyerReachXYGoalEnv, "SawyerDoor": MetaWorldDoorGoalEnv,
+           "SawyerReach": SawyerReachXYGoalEnv, "SawyerDoor": SawyerDoorAngleGoalEnv,
            "reach-v3": MetaWorldReachGoalEnv, "door-open-v3": MetaWorldDoorGoalEnv}.get(canon)
     if own is not None:
         return own(seed, max_episode_steps)

@@ -24,7 +24,7 @@ THRESHOLDS: dict[str, float | None] = {
     "Reacher": 0.02,
     "FetchReach": 0.05,
     "SawyerReach": 0.06,
-    "SawyerDoor": 0.08,
+    "SawyerDoor": 0.02,
     "reach-v3": 0.05,
     "door-open-v3": 0.08,
     "HandReach": 0.01,
@@ -280,6 +280,47 @@ def test_sawyer_reach_is_the_authors_xy_task() -> None:
     g = np.array([0.0, 0.6, 0.055])
     assert env.compute_reward(g + [0.0599, 0, 0], g) == 0.0
     assert env.compute_reward(g + [0.06, 0, 0], g) == -1.0
+
+
+def _door_policy(env: Any, obs: dict[str, np.ndarray], start: np.ndarray) -> np.ndarray:
+    """Keep the hand behind the handle on its arc and pull it, slowing down near the goal."""
+    angle, goal = obs["achieved_goal"][0], obs["desired_goal"][0]
+    if angle >= goal - 0.004:
+        return np.zeros(3)
+    to = angle + min(0.12, 0.4 * (goal - angle))
+    c, s = np.cos(to), np.sin(to)
+    r = start[:2] - env.hinge[:2]
+    xy = env.hinge[:2] + np.array([c * r[0] + s * r[1], -s * r[0] + c * r[1]])
+    return np.clip((np.append(xy, start[2]) - obs["observation"][:3]) / 0.02, -1, 1)
+
+
+def test_sawyer_door_is_the_authors_angle_task() -> None:
+    env: Any = make_env("SawyerDoor", seed=0)
+    assert (env.observation_dim, env.goal_dim, env.action_dim, env.max_u) == (4, 1, 3, 1.0)
+    goals = np.stack([env.reset()["desired_goal"] for _ in range(200)])[:, 0]
+    assert goals.min() >= 0.0 and goals.max() <= 1.0472 and np.ptp(goals) > 0.9
+    obs = env.reset()
+    np.testing.assert_allclose(obs["observation"][:3], [0.19, 0.72, 0.15], atol=0.006)
+    assert abs(obs["achieved_goal"][0]) < 0.002  # door closed
+    np.testing.assert_array_equal(obs["observation"][3:], obs["achieved_goal"])
+    for _ in range(20):  # pull straight back: the hook-like hand opens the door
+        obs, *_ = env.step(np.array([0.0, -1.0, 0.0]))
+    assert obs["achieved_goal"][0] > 0.3
+    for _ in range(20):  # the hand stays in its box
+        obs, *_ = env.step(np.array([-5.0, -5.0, 5.0]))
+    np.testing.assert_allclose(obs["observation"][:3], [-0.12, 0.40, 0.20], atol=0.008)
+    successes = []
+    for _ in range(20):
+        obs = env.reset()
+        start = obs["observation"][:3].copy()
+        for _ in range(T):
+            obs, r, _, _, info = env.step(_door_policy(env, obs, start))
+            assert info["is_success"] == r + 1.0
+        successes.append(info["is_success"])
+    env.close()
+    assert np.mean(successes) >= 0.8
+    assert env.compute_reward(np.array([0.519]), np.array([0.5])) == 0.0
+    assert env.compute_reward(np.array([0.52]), np.array([0.5])) == -1.0
 
 
 def test_meta_world_reach_keeps_its_own_id() -> None:
