@@ -94,7 +94,8 @@ def main() -> None:
         rates = {}
         for mode in MODES:
             agent = MultiHeadDDPG(SPEC, AgentConfig(heads=k, update=mode), 0.98, device)
-            rates[mode] = rate(lambda agent=agent: agent.update(batch), args.seconds, sync)
+            rates[mode] = rate(lambda agent=agent, batch=batch: agent.update(batch), args.seconds,
+                               sync)
         gflop = update_flops(k, b) / 1e9
         achieved = gflop * rates["batched"]
         print(f"| {b} | {' | '.join(f'{rates[m]:.1f}' for m in MODES)} "
