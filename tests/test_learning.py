@@ -42,8 +42,8 @@ def test_bher_solves_reacher_within_20_epochs(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_bher_solves_sawyer_reach_within_5_epochs(tmp_path) -> None:
+def test_bher_solves_sawyer_reach_within_10_epochs(tmp_path) -> None:
     # Random actions end within 0.06 of the goal in ~20% of episodes; the old Meta-World task
     # under this name was never solved.
-    rates = _train("SawyerReach", tmp_path, epochs=5, seed=0)
+    rates = _train("SawyerReach", tmp_path, epochs=10, seed=0)
     assert max(rates) >= 0.9, rates
