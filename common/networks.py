@@ -13,6 +13,7 @@ after every trunk layer. Weights start Xavier-uniform with zero biases (the auth
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -20,8 +21,34 @@ from torch import nn
 TRUNK_STYLES = ("authors", "relu")
 INITS = ("xavier", "torch")
 
-TrunkWeights = list[tuple[torch.Tensor, torch.Tensor]]
-"""Per-head copies of the trunk's Linear layers: (weight [K, in, out], bias [K, 1, out])."""
+TrunkProbes = list[tuple[torch.Tensor, torch.Tensor]]
+"""Per trunk Linear layer, (weight [K, out, in], bias [K, out]) stand-ins whose gradients are
+each head's own gradient of that layer (`MultiHeadMLP.trunk_probes`)."""
+
+
+class _PerHeadLinear(torch.autograd.Function):
+    """A shared Linear on [K, B, in] (one matmul) whose weight gradient is kept per head: the
+    backward hands head k's gradient, x_k^T dy_k, to the probes instead of summing over k."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                probe_w: torch.Tensor, probe_b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        k, b, n = x.shape
+        return torch.addmm(bias, x.reshape(k * b, n), weight.t()).reshape(k, b, -1)
+
+    @staticmethod
+    def backward(ctx: Any, gy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        k, b, n = x.shape
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = (gy.reshape(k * b, -1) @ weight).reshape(k, b, n)
+        if ctx.needs_input_grad[3]:
+            gw = torch.bmm(gy.transpose(1, 2), x)
+        if ctx.needs_input_grad[4]:
+            gb = gy.sum(dim=1)
+        return gx, None, None, gw, gb
 
 
 class StackedLinear(nn.Module):
@@ -81,31 +108,33 @@ class MultiHeadMLP(nn.Module):
         return [self.head_hidden.weight, self.head_hidden.bias, self.head_out.weight,
                 self.head_out.bias]
 
-    def trunk_copies(self) -> TrunkWeights:
-        """Per-head leaf copies of the trunk (same values), so that one backward gives every
-        head's own trunk gradient in `.grad[k]` (`forward(x, trunk=...)`)."""
+    def trunk_probes(self) -> TrunkProbes:
+        """Stand-ins for the trunk's parameters, one row per head: `forward(x, trunk=probes)`
+        then `torch.autograd.grad(loss, probes)` gives every head's own trunk gradient from one
+        backward (their values are never read; they are zero-stride views)."""
         out = []
         for lin in self.trunk_linears():
-            w = lin.weight.detach().t().unsqueeze(0).repeat(self.heads, 1, 1).requires_grad_()
-            b = lin.bias.detach().view(1, 1, -1).repeat(self.heads, 1, 1).requires_grad_()
-            out.append((w, b))
+            zero = torch.zeros((), dtype=lin.weight.dtype, device=lin.weight.device,
+                               requires_grad=True)
+            out.append((zero.expand(self.heads, *lin.weight.shape),
+                        zero.expand(self.heads, *lin.bias.shape)))
         return out
 
     def _heads(self, z: torch.Tensor) -> torch.Tensor:
         return self.head_out(torch.relu(self.head_hidden(z)))
 
-    def forward(self, x: torch.Tensor, trunk: TrunkWeights | None = None) -> torch.Tensor:
-        """x [K, B, in]: head k sees x[k]. Returns [K, B, out]. With `trunk` (per-head copies
-        from `trunk_copies`), head k's rows go through its own copy."""
+    def forward(self, x: torch.Tensor, trunk: TrunkProbes | None = None) -> torch.Tensor:
+        """x [K, B, in]: head k sees x[k]. Returns [K, B, out]. With `trunk` (from
+        `trunk_probes`), the trunk's weight gradients go per head to the probes."""
         k, b, _ = x.shape
         if trunk is None:
             z = self.trunk(x.reshape(k * b, -1)).reshape(k, b, -1)
         else:
-            z, weights = x, iter(trunk)
+            z, probes = x, iter(trunk)
             for m in self.trunk:
                 if isinstance(m, nn.Linear):
-                    w, bias = next(weights)
-                    z = torch.baddbmm(bias, z, w)
+                    pw, pb = next(probes)
+                    z = _PerHeadLinear.apply(z, m.weight, m.bias, pw, pb)
                 else:
                     z = m(z)
         return self._heads(z)
@@ -162,7 +191,7 @@ class Actor(nn.Module):
                                 last, init)
         self.max_u = max_u
 
-    def forward(self, x: torch.Tensor, trunk: TrunkWeights | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, trunk: TrunkProbes | None = None) -> torch.Tensor:
         """x [K, B, o+g] normalized inputs; head k acts on x[k]."""
         return self.max_u * torch.tanh(self.net(x, trunk))
 
@@ -183,7 +212,7 @@ class Critic(nn.Module):
         self.max_u = max_u
 
     def forward(self, x: torch.Tensor, u: torch.Tensor,
-                trunk: TrunkWeights | None = None) -> torch.Tensor:
+                trunk: TrunkProbes | None = None) -> torch.Tensor:
         """x [K, B, o+g], u [K, B, act] -> Q [K, B]."""
         return self.net(torch.cat([x, u / self.max_u], dim=-1), trunk).squeeze(-1)
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from bher.common.config import AgentConfig
-from bher.common.networks import MultiHeadMLP, TrunkWeights
+from bher.common.networks import MultiHeadMLP, TrunkProbes
 from bher.common.normalizer import Normalizer
 from bher.common.policy import make_actor, make_critic, make_norm
 from bher.common.types import Batch, EnvSpec
@@ -108,13 +108,13 @@ class MultiHeadDDPG:
                         w: torch.Tensor) -> tuple[float, float, float]:
         critic_opt, actor_opt = self.critic_opt, self.actor_opt
         assert isinstance(critic_opt, HeadAdam) and isinstance(actor_opt, HeadAdam)
-        # Critic: each head's trunk gradient from its own copy of the trunk, one backward.
-        trunk = self.critic.net.trunk_copies()
+        # Critic: each head's own trunk gradient (probes), all from one backward.
+        trunk = self.critic.net.trunk_probes()
         q = self.critic(x, u, trunk)
         critic_loss = (w * (q - y).pow(2)).mean(dim=1)  # [K]
         critic_opt.step_all(*_grads(critic_loss.sum(), trunk, critic_opt.heads))
         # Actor: through the updated critic (critic step before actor step, as the reference).
-        trunk = self.actor.net.trunk_copies()
+        trunk = self.actor.net.trunk_probes()
         pi = self.actor(x, trunk)
         actor_loss = self._actor_loss(pi, self.critic(x, pi), w)
         actor_opt.step_all(*_grads(actor_loss.sum(), trunk, actor_opt.heads))
@@ -204,14 +204,10 @@ def _head_adam(net: MultiHeadMLP, lr: float) -> HeadAdam:
     return HeadAdam(trunk, net.head_parameters(), net.heads, lr)
 
 
-def _grads(loss: torch.Tensor, trunk: TrunkWeights,
+def _grads(loss: torch.Tensor, trunk: TrunkProbes,
            heads: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Per-head trunk gradients in the trunk's own layout ([K, out, in], [K, out]) and the
-    stacked heads' gradients, from one backward of the summed per-head losses."""
-    copies = [t for pair in trunk for t in pair]
-    grads = torch.autograd.grad(loss, copies + heads)
-    k = heads[0].shape[0]
-    trunk_grads: list[torch.Tensor] = []
-    for gw, gb in zip(grads[:len(copies):2], grads[1:len(copies):2], strict=True):
-        trunk_grads += [gw.transpose(1, 2), gb.reshape(k, -1)]
-    return trunk_grads, list(grads[len(copies):])
+    """Per-head trunk gradients ([K, out, in], [K, out] per layer) and the stacked heads'
+    gradients, from one backward of the summed per-head losses."""
+    probes = [t for pair in trunk for t in pair]
+    grads = torch.autograd.grad(loss, probes + heads)
+    return list(grads[:len(probes)]), list(grads[len(probes):])

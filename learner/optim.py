@@ -14,7 +14,8 @@ Two ways to step them, with the same state:
 They agree exactly for K = 1 and for gradients that do not change between heads.
 
 The arithmetic is torch.optim.Adam's (L2-free, amsgrad off):
-p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps); `step_all` runs torch's fused
+Adam itself, `step_head` the same formula on one head's slice of its state.
 """
 
 from __future__ import annotations
@@ -32,39 +33,50 @@ class HeadAdam:
                 raise ValueError(f"head parameter of shape {tuple(p.shape)} is not stacked by {k}")
         self.trunk, self.heads, self.k = trunk, heads, k
         self.lr, self.betas, self.eps = lr, betas, eps
-        self.t = 0
-        self.trunk_m = [torch.zeros((k, *p.shape), dtype=p.dtype, device=p.device) for p in trunk]
-        self.trunk_v = [torch.zeros_like(m) for m in self.trunk_m]
-        self.head_m = [torch.zeros_like(p) for p in heads]
-        self.head_v = [torch.zeros_like(p) for p in heads]
+        # Row k of delta i is head k's Adam step for trunk parameter i: one fused torch Adam over
+        # these [K, *S] stand-ins and the stacked heads runs all K optimizers in one kernel.
+        self._delta = [torch.zeros((k, *p.shape), dtype=p.dtype, device=p.device,
+                                   requires_grad=True) for p in trunk]
+        self._opt = torch.optim.Adam(self._delta + heads, lr=lr, betas=betas, eps=eps,
+                                     fused=True)
 
-    def _factors(self) -> tuple[float, float]:
-        b1, b2 = self.betas
-        return self.lr / (1.0 - b1 ** self.t), math.sqrt(1.0 - b2 ** self.t)
+    def _state(self) -> list[dict[str, torch.Tensor]]:
+        """Moments and step count of every stand-in and head (torch.optim.Adam's layout)."""
+        out = []
+        for p in self._delta + self.heads:
+            st = self._opt.state[p]
+            if not st:
+                st["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            out.append(st)
+        return out
 
-    @staticmethod
-    def _moments(m: torch.Tensor, v: torch.Tensor, g: torch.Tensor, b1: float,
-                 b2: float) -> None:
-        m.mul_(b1).add_(g, alpha=1.0 - b1)
-        v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+    @property
+    def t(self) -> int:
+        """Steps taken by each of the K optimizers."""
+        states = [self._opt.state[p] for p in self._delta + self.heads]
+        return int(states[0]["step"].item()) if states and states[0] else 0
 
     @torch.no_grad()
     def step_all(self, trunk_grads: list[torch.Tensor], head_grads: list[torch.Tensor]) -> None:
         """Every head's optimizer steps once. trunk_grads[i] is [K, *S] (row k: head k's own
         gradient), head_grads[i] has its parameter's stacked shape."""
-        self.t += 1
-        b1, b2 = self.betas
-        step, bc2 = self._factors()
-        for p, m, v, g in zip(self.trunk, self.trunk_m, self.trunk_v, trunk_grads, strict=True):
-            self._moments(m, v, g, b1, b2)
-            p.sub_((m / (v.sqrt() / bc2 + self.eps)).sum(dim=0), alpha=step)
-        for p, m, v, g in zip(self.heads, self.head_m, self.head_v, head_grads, strict=True):
-            self._moments(m, v, g, b1, b2)
-            p.addcdiv_(m, v.sqrt() / bc2 + self.eps, value=-step)
+        for d, g in zip(self._delta, trunk_grads, strict=True):
+            d.zero_()
+            d.grad = g.contiguous()
+        for p, g in zip(self.heads, head_grads, strict=True):
+            p.grad = g.contiguous()
+        self._opt.step()
+        for p, d in zip(self.trunk, self._delta, strict=True):
+            p.add_(d.sum(dim=0))
+        for t in self._delta + self.heads:
+            t.grad = None
 
     def begin_update(self) -> None:
         """Before the K `step_head` calls of one update: every optimizer's step count moves."""
-        self.t += 1
+        for st in self._state():
+            st["step"] += 1
 
     @torch.no_grad()
     def step_head(self, k: int, trunk_grads: list[torch.Tensor],
@@ -72,27 +84,21 @@ class HeadAdam:
         """Head k's optimizer steps: trunk_grads[i] has the trunk parameter's shape, head_grads[i]
         the stacked shape (only slice k is read)."""
         b1, b2 = self.betas
-        step, bc2 = self._factors()
-        for p, m, v, g in zip(self.trunk, self.trunk_m, self.trunk_v, trunk_grads, strict=True):
-            self._moments(m[k], v[k], g, b1, b2)
-            p.addcdiv_(m[k], v[k].sqrt() / bc2 + self.eps, value=-step)
-        for p, m, v, g in zip(self.heads, self.head_m, self.head_v, head_grads, strict=True):
-            self._moments(m[k], v[k], g[k], b1, b2)
-            p[k].addcdiv_(m[k], v[k].sqrt() / bc2 + self.eps, value=-step)
+        states = self._state()
+        t = float(states[0]["step"].item())
+        step, bc2 = self.lr / (1.0 - b1 ** t), math.sqrt(1.0 - b2 ** t)
+        n = len(self.trunk)
+        pairs = [(p, st, g) for p, st, g in zip(self.trunk, states[:n], trunk_grads, strict=True)]
+        pairs += [(p[k], st, g[k]) for p, st, g in
+                  zip(self.heads, states[n:], head_grads, strict=True)]
+        for p, st, g in pairs:
+            m, v = st["exp_avg"][k], st["exp_avg_sq"][k]
+            m.mul_(b1).add_(g, alpha=1.0 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+            p.addcdiv_(m, v.sqrt() / bc2 + self.eps, value=-step)
 
     def state_dict(self) -> dict[str, object]:
-        return {"t": self.t, "trunk_m": [m.clone() for m in self.trunk_m],
-                "trunk_v": [v.clone() for v in self.trunk_v],
-                "head_m": [m.clone() for m in self.head_m],
-                "head_v": [v.clone() for v in self.head_v]}
+        return self._opt.state_dict()
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        for name in ("trunk_m", "trunk_v", "head_m", "head_v"):
-            mine: list[torch.Tensor] = getattr(self, name)
-            theirs = state[name]
-            if not isinstance(theirs, list) or len(theirs) != len(mine) or any(
-                    tuple(a.shape) != tuple(b.shape) for a, b in zip(mine, theirs, strict=True)):
-                raise ValueError(f"optimizer state {name} does not match the network")
-            for a, b in zip(mine, theirs, strict=True):
-                a.copy_(b)
-        self.t = int(state["t"])  # type: ignore[call-overload]
+        self._opt.load_state_dict(state)

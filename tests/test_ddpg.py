@@ -107,7 +107,7 @@ def test_batched_per_head_gradients_are_each_heads_own() -> None:
     x = torch.randn(3, 8, SPEC.obs_dim + SPEC.goal_dim)
     u = torch.rand(3, 8, SPEC.act_dim) * 2 - 1
     y = -torch.rand(3, 8)
-    trunk = agent.critic.net.trunk_copies()
+    trunk = agent.critic.net.trunk_probes()
     losses = (agent.critic(x, u, trunk) - y).pow(2).mean(dim=1)
     trunk_grads, _ = _grads(losses.sum(), trunk, agent.critic.net.head_parameters())
     params = [p for lin in agent.critic.net.trunk_linears() for p in (lin.weight, lin.bias)]
