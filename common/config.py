@@ -134,7 +134,8 @@ class TrainConfig:
     """Episodes per cycle; 0 means one per head (K). HER-style baselines play 8 with one head."""
     random_init: int = 20
     """Episodes of uniformly random actions stored before training (the authors' 20, split
-    over the heads: random_init // K per head, at least one each); 0 for none."""
+    over the heads: random_init // K per head, at least one each); 0 for none. bher train
+    only: the distributed actors start with the policy."""
     n_test_rollouts: int = 10
     """Evaluation rollouts per epoch; in each rollout every head plays one noise-free episode."""
     seed: int = 0
