@@ -17,6 +17,7 @@ losses (per head k: critic (w * (Q_k - y_k)^2).mean(), actor (w * (-Q_k(pi_k) + 
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -182,7 +183,9 @@ class MultiHeadDDPG:
             "actor_target": self.actor_target.state_dict(),
             "critic_target": self.critic_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "o_stats": self.o_stats.state_dict(), "g_stats": self.g_stats.state_dict(),
+            # tensors, not numpy arrays, so that checkpoints load with weights_only=True
+            "o_stats": _tensors(self.o_stats.state_dict()),
+            "g_stats": _tensors(self.g_stats.state_dict()),
             "updates": self.updates,
         }
 
@@ -193,10 +196,32 @@ class MultiHeadDDPG:
         self.critic_target.load_state_dict(state["critic_target"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        self.o_stats.load_state_dict(state["o_stats"])
-        self.g_stats.load_state_dict(state["g_stats"])
+        self.o_stats.load_state_dict(_arrays(state["o_stats"]))
+        self.g_stats.load_state_dict(_arrays(state["g_stats"]))
         self._push_norm()
         self.updates = int(state["updates"])
+
+
+def _tensors(state: dict) -> dict:
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in state.items()}
+
+
+def _arrays(state: dict) -> dict:
+    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
+
+
+def load_checkpoint_file(path: str | Path, device: torch.device | str = "cpu") -> dict:
+    """A learner checkpoint, loaded without unpickling code (weights_only); a damaged or
+    foreign file is a ValueError naming it and what to do."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # BadZipFile, EOFError, RuntimeError, UnpicklingError, ...
+        raise ValueError(f"cannot read the checkpoint {path} ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else 'damaged'}); move it "
+                         "away to start afresh, or put back a good copy") from None
+    if not isinstance(state, dict) or "agent" not in state:
+        raise ValueError(f"{path} is not a bher checkpoint (no agent state)")
+    return state
 
 
 def _head_adam(net: MultiHeadMLP, lr: float) -> HeadAdam:

@@ -31,7 +31,7 @@ from bher.common.messages import (
     encode_weights,
 )
 from bher.common.types import EnvSpec
-from bher.learner.ddpg import MultiHeadDDPG
+from bher.learner.ddpg import MultiHeadDDPG, load_checkpoint_file
 from bher.learner.metrics import MetricsLog
 
 log = logging.getLogger("bher.learner")
@@ -288,8 +288,8 @@ class LearnerServer:
                      len(rows) - len(kept))
 
     def load_checkpoint(self, path: Path) -> None:
-        state = torch.load(path, map_location=self.agent.device, weights_only=False)
-        if state["spec"] != self.spec._asdict():
+        state = load_checkpoint_file(path, self.agent.device)
+        if state.get("spec") != self.spec._asdict():
             raise ValueError(f"checkpoint {path} is for env dims {state['spec']}, "
                              f"not {self.spec._asdict()}")
         self.agent.load_state_dict(state["agent"])

@@ -17,6 +17,8 @@ import hashlib
 import logging
 import threading
 import time
+import zipfile
+import zlib
 from collections import Counter, deque
 from pathlib import Path
 from typing import Any
@@ -321,10 +323,12 @@ class ReplayServer:
                 state = snapshot.load(path)
                 self.core.load_state_dict(state["core"])
                 self.limiter.load_state_dict(state["limiter"])
-            except (KeyError, ValueError, OSError) as exc:
-                raise ValueError(f"cannot restore the replay from {path}: {exc} (a checkpoint "
-                                 "of another configuration? move the data directory away)"
-                                 ) from exc
+            except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile,
+                    zlib.error) as exc:
+                raise ValueError(f"cannot restore the replay from {path}: "
+                                 f"{type(exc).__name__}: {exc} (damaged, or a checkpoint of "
+                                 "another configuration? move the data directory away to "
+                                 "start afresh)") from None
             self.last_seq = {(a, i): int(s) for a, i, s in state["last_seq"]}
             self.inserts_by_actor = Counter(state["inserts_by_actor"])
             self._refill_due = float(state["refill_due"])

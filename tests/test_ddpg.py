@@ -184,7 +184,7 @@ def test_state_dict_round_trip(update: str) -> None:
     buf = io.BytesIO()  # through bytes, as a checkpoint file does (no shared tensors)
     torch.save(a.state_dict(), buf)
     buf.seek(0)
-    b.load_state_dict(torch.load(buf, weights_only=False))
+    b.load_state_dict(torch.load(buf, weights_only=True))
     batch = _batch(2, 4, seed=9)
     sa, sb = a.update(batch), b.update(batch)
     assert sa == sb and b.updates == 2

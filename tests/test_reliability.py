@@ -134,14 +134,14 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
         procs["learner"].wait()
         import torch
 
-        saved = torch.load(out / "checkpoint.pt", weights_only=False)
+        saved = torch.load(out / "checkpoint.pt", weights_only=True)
         procs["learner"] = spawn("bher.learner.main", router, tmp_path / "learner.log", run,
                                  *learner_args, "--resume")
         assert procs["learner"].wait(timeout=300) == 0
         log = (tmp_path / "learner.log").read_text()
         assert f"version {saved['version']}" in log.split("resumed from", 1)[1].splitlines()[0]
         assert saved["version"] > 0
-        final = torch.load(out / "checkpoint.pt", weights_only=False)
+        final = torch.load(out / "checkpoint.pt", weights_only=True)
         assert final["version"] == 12 and final["epoch"] == 12
         epochs = [int(line.split(",")[0]) for line in
                   (out / "metrics.csv").read_text().splitlines()[1:]]

@@ -34,7 +34,7 @@ def test_train_writes_run_directory_and_is_deterministic(tmp_path) -> None:
     cfg = tomllib.loads((tmp_path / "a" / "config.toml").read_text())
     assert cfg["agent"]["heads"] == 3 and cfg["agent"]["gamma"] == 0.98
     assert cfg["replay"]["her_buffer_size"] == 64 * 5 * 3 and "torch" in cfg["versions"]
-    ckpt = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)
     assert ckpt["agent"]["updates"] == 10
     # another seed gives other numbers
     assert main(["train", *SMALL, "--seed", "4", "--out", str(tmp_path / "c")]) == 0
