@@ -156,9 +156,12 @@ class Inbox:
         self._entities.append(self.session.declare_queryable(
             key, lambda q, name=name: self._put((name, q))))
 
-    def subscriber(self, name: str, key: str) -> None:
+    def subscriber(self, name: str, key: str, with_key: bool = False) -> None:
+        """Enqueue (name, payload), or (name, (key, payload)) with `with_key`: the key names
+        the sender where a wildcard subscription cannot."""
         def on_sample(sample: zenoh.Sample, name: str = name) -> None:
-            self._put((name, bytes(sample.payload.to_bytes())))
+            payload = bytes(sample.payload.to_bytes())
+            self._put((name, (str(sample.key_expr), payload) if with_key else payload))
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 

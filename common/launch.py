@@ -19,7 +19,6 @@ from typing import Any
 from tqdm import tqdm
 
 from bher.common import bus
-from bher.common.codec import ProtocolError
 from bher.common.config import TrainConfig, save_toml
 from bher.common.keys import Keys
 from bher.common.messages import decode_metrics, encode_control
@@ -133,7 +132,7 @@ class Launcher:
         monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                                   multicast=False))
         inbox = bus.Inbox(monitor)
-        inbox.subscriber("metrics", self.keys.all_metrics)
+        inbox.subscriber("metrics", self.keys.all_metrics, with_key=True)
         control = bus.publisher(monitor, self.keys.control)
         children = self._children(endpoint)
         previous = signal.signal(signal.SIGINT, lambda *_: self.stop.set())
@@ -187,10 +186,11 @@ class Launcher:
                     break
                 item = inbox.get(timeout=0.2)
                 while item is not None:
-                    try:
-                        self._on_metrics(*decode_metrics(item[1]))
-                    except (ProtocolError, KeyError, ValueError, TypeError) as exc:
-                        log.warning("ignored a metrics message: %s", exc)
+                    key, payload = item[1]
+                    try:  # the sender is the key's last segment, never a payload field
+                        self._on_metrics(*decode_metrics(payload, key.rsplit("/", 1)[-1]))
+                    except Exception as exc:  # no message may stop the monitor
+                        log.warning("ignored a metrics message on %s: %s", key, exc)
                     item = inbox.get(0.0)
         finally:
             if self._bar is not None:

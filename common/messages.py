@@ -173,13 +173,38 @@ def encode_metrics(who: str, event: str, values: dict[str, Any]) -> bytes:
     return encode("metrics", {"who": who, "event": event, "values": values})
 
 
-def decode_metrics(payload: bytes) -> tuple[str, str, dict[str, float | int | str]]:
+# The fields a receiver reads, per event: (type, lowest, highest). Other fields are
+# informational: numbers (NaN allowed: "not measured") or strings.
+_METRIC_FIELDS: dict[str, dict[str, tuple[type, float, float]]] = {
+    "eval": {"epoch": (int, 1, 1e9), "success_rate": (float, 0.0, 1.0)},
+    "cycle": {"epoch": (int, 1, 1e9), "updates": (int, 0, 2.0**62)},
+    "episodes": {"steps_per_s": (float, 0.0, 1e12)},
+}
+
+
+def decode_metrics(payload: bytes,
+                   source: str | None = None) -> tuple[str, str, dict[str, float | int | str]]:
+    """(who, event, values). `source` is the sender's name taken from the message's key
+    (metrics/<who>); when given it is returned as `who`, whatever the payload says."""
     msg = decode(payload, "metrics")
     values = field(msg, "values", dict)
+    event = field(msg, "event", str)
     for k, v in values.items():
         if not isinstance(k, str) or not isinstance(v, int | float | str) or isinstance(v, bool):
             raise ProtocolError("bad_field", f"metric {k!r} must be a number or a string")
-    return field(msg, "who", str), field(msg, "event", str), values
+        if isinstance(v, int) and not -(2**63) <= v < 2**63:
+            raise ProtocolError("bad_field", f"metric {k!r} is out of the int64 range")
+    for name, (kind, lo, hi) in _METRIC_FIELDS.get(event, {}).items():
+        v = values.get(name)
+        ok = isinstance(v, int) and not isinstance(v, bool) if kind is int else (
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v))
+        if not ok or not lo <= v <= hi:  # type: ignore[operator]
+            raise ProtocolError("bad_field", f"{event} metric {name!r} must be "
+                                f"{'an integer' if kind is int else 'a finite number'} in "
+                                f"[{lo:g}, {hi:g}], got {v!r}")
+        values[name] = int(v) if kind is int else float(v)  # type: ignore[arg-type]
+    who = source if source is not None else field(msg, "who", str)
+    return who, event, values
 
 
 def encode_control(command: str) -> bytes:

@@ -18,7 +18,7 @@ import torch
 import zenoh
 
 from bher.common import bus
-from bher.common.codec import ProtocolError, encode
+from bher.common.codec import encode
 from bher.common.config import TrainConfig, to_dict
 from bher.common.keys import Keys
 from bher.common.messages import (
@@ -91,14 +91,14 @@ class LearnerServer:
                                                               "error": "no weights yet"}))
                     else:
                         bus.reply(obj, payload)
-                elif name == "eval":
-                    who, event, values = decode_metrics(obj)
+                elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
+                    _, event, values = decode_metrics(obj, "evaluator")
                     if event == "eval":
                         with self._lock:
                             self._evals[int(values["epoch"])] = float(values["success_rate"])
                 elif name == "control" and decode_control(obj) == "stop":
                     self.stop_requested.set()
-            except (ProtocolError, KeyError, ValueError) as exc:
+            except Exception as exc:  # no message may stop this thread
                 log.warning("ignored a bad %s message: %s", name, exc)
 
     # -- weights ------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import msgpack
 import numpy as np
@@ -292,3 +293,34 @@ def corrupt(name: str, flips: list[tuple[int, int]]) -> bytes:
     st.tuples(st.integers(0), st.integers(0, 255)), min_size=1, max_size=4)))
 def test_random_and_corrupted_bytes(payload: bytes) -> None:
     decode_everywhere(payload)
+
+
+@pytest.mark.parametrize("event,values", [
+    ("eval", {"epoch": math.inf, "success_rate": 0.5}),
+    ("eval", {"epoch": 2**63, "success_rate": 0.5}),
+    ("eval", {"epoch": 1.5, "success_rate": 0.5}),
+    ("eval", {"epoch": 0, "success_rate": 0.5}),
+    ("eval", {"epoch": 3, "success_rate": math.nan}),
+    ("eval", {"epoch": 3, "success_rate": 1.5}),
+    ("eval", {"epoch": 3}),
+    ("cycle", {"epoch": -1, "updates": 4}),
+    ("cycle", {"epoch": 2, "updates": math.inf}),
+    ("episodes", {"steps_per_s": -math.inf}),
+    ("epoch", {"updates": 2**64 - 1}),
+])
+def test_metrics_fields_a_receiver_reads_are_validated(event: str, values: dict) -> None:
+    """The learner and `bher run` read these fields: anything they cannot use is refused with
+    a ProtocolError (a handler catches it), never an OverflowError deep in a handler."""
+    with pytest.raises(ProtocolError):
+        m.decode_metrics(m.encode_metrics("evaluator", event, values))
+
+
+def test_metrics_sender_is_the_key_not_the_payload() -> None:
+    payload = m.encode_metrics("evaluator", "eval", {"epoch": 2, "success_rate": 1.0})
+    assert m.decode_metrics(payload, "actor-3")[0] == "actor-3"
+    assert m.decode_metrics(payload)[0] == "evaluator"
+    who, event, values = m.decode_metrics(payload, "evaluator")
+    assert (event, values) == ("eval", {"epoch": 2, "success_rate": 1.0})
+    # numbers that only inform (NaN: "not measured") still pass
+    row = m.decode_metrics(m.encode_metrics("learner", "epoch", {"critic_loss": math.nan}))
+    assert math.isnan(row[2]["critic_loss"])
