@@ -3,6 +3,7 @@ and the learner crash nothing, store nothing, and are counted."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -176,3 +177,23 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
         while replay.stats()["errors_total"] <= errors_before and time.monotonic() < wait:
             time.sleep(0.02)
         assert replay.stats()["errors_total"] > errors_before, "fault not counted"
+
+
+@pytest.mark.slow
+def test_learner_survives_metrics_it_cannot_use(services) -> None:
+    """epoch inf once killed the learner's inbox thread (OverflowError): every one of these is
+    ignored, and a good evaluation sent after them is still taken."""
+    replay, learner, s, spec, thread = services
+    bad = [{"epoch": math.inf, "success_rate": 0.5}, {"epoch": 2**63, "success_rate": 0.5},
+           {"epoch": 1, "success_rate": math.nan}, {"epoch": 1, "success_rate": 7.0},
+           {"epoch": "1", "success_rate": 0.5}, {"success_rate": 0.5}]
+    for values in bad:
+        s.put(KEYS.metrics("evaluator"), encode_metrics("evaluator", "eval", values))
+    s.put(KEYS.metrics("evaluator"), encode_metrics("evaluator", "eval",
+                                                    {"epoch": 1, "success_rate": 0.25}))
+    deadline = time.monotonic() + 5
+    while not learner._evals and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert learner._evals == {1: 0.25}
+    assert decode(bus.request(s, KEYS.policy_weights, None, timeout=5.0))["type"] == "weights"
+    learner._evals.clear()  # the fixture is shared with the fuzz test
