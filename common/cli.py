@@ -74,9 +74,10 @@ def _run_in_child(raw: list[str]) -> int:
     import signal
     import subprocess
 
+    from bher.common.process import PARENT_ENV
     from bher.common.shm import prune_orphans
 
-    env = {**os.environ, "BHER_RUN_CHILD": "1"}
+    env = {**os.environ, "BHER_RUN_CHILD": "1", PARENT_ENV: str(os.getpid())}
     child = subprocess.Popen([sys.executable, "-m", "bher.common.cli", *raw], env=env)
 
     def forward(signum: int, _frame: object) -> None:
@@ -94,6 +95,11 @@ def _run(args: argparse.Namespace) -> int:
 
     if os.environ.get("BHER_RUN_CHILD") != "1":
         return _run_in_child(args.raw_argv)
+    import signal
+
+    from bher.common.process import watch_parent
+
+    watch_parent(signal.SIGINT)  # `bher run` killed: stop as on Ctrl-C, children included
     cfg = build_config(file=args.config, overrides=overrides_from_args(args))
     if args.actors < 1:
         raise ConfigError("--actors must be >= 1")

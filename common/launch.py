@@ -6,6 +6,7 @@ progress, writes the run directory, and stops every process at the end or on Ctr
 from __future__ import annotations
 
 import logging
+import os
 import re
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from bher.common import bus
 from bher.common.config import TrainConfig, save_toml
 from bher.common.keys import Keys
 from bher.common.messages import decode_metrics, encode_control
+from bher.common.process import PARENT_ENV
 from bher.common.shm import prune_orphans
 
 log = logging.getLogger("bher.run")
@@ -110,8 +112,10 @@ class Launcher:
         child.log_path = self.run_dir / "logs" / f"{child.name}.log"
         fh = child.log_path.open("a")
         # own session: Ctrl-C reaches us only, and we stop the children in order
+        # the child stops itself (and checkpoints) if this launcher dies, even by kill -9
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}
         child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh, stderr=subprocess.STDOUT,
-                                      start_new_session=True)
+                                      start_new_session=True, env=env)
         fh.close()
 
     def _supervise(self, child: Child) -> None:

@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -92,6 +93,34 @@ def resolve(args: argparse.Namespace) -> Context:
     return Context(args, resolve_derived(cfg, spec.horizon), spec, env, Keys(args.run))
 
 
+PARENT_ENV = "BHER_PARENT_PID"
+"""Set by `bher run` for the processes it starts: the pid of the process they must not outlive."""
+
+
+def watch_parent(signum: int = signal.SIGTERM) -> None:
+    """If this process was started with $BHER_PARENT_PID, send ourselves `signum` when that
+    parent dies, even by kill -9, so that we stop cleanly instead of training on as an
+    orphan: Linux's parent-death signal where there is one, else a thread watching getppid."""
+    parent = os.environ.get(PARENT_ENV, "")
+    if not parent.isdigit():
+        return
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signum), 0, 0, 0)
+        if os.getppid() != int(parent):  # it died before the signal was armed
+            os.kill(os.getpid(), signum)
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(parent):
+            time.sleep(1.0)
+        os.kill(os.getpid(), signum)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def run_process(name: str, parser: argparse.ArgumentParser, argv: list[str] | None,
                 start: Callable[[Context, Any, threading.Event], None]) -> int:
     """Parse, set up, open the session, run `start(ctx, session, stop)`, close everything."""
@@ -113,6 +142,7 @@ def run_process(name: str, parser: argparse.ArgumentParser, argv: list[str] | No
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    watch_parent()
     try:
         session = bus.open_session(bus_options(args))
     except Exception as exc:  # zenoh raises ZError for bad endpoints and configs

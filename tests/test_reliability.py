@@ -189,3 +189,36 @@ def test_resume_reconciles_metrics_written_after_the_checkpoint(tmp_path) -> Non
     rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows] == ["epoch", "1", "2", "3", "4", "5", "6", "7"]
     assert fake.pending == {}
+
+
+def _run_tree(out: Path) -> list[int]:
+    """Pids of the processes working for the run in `out` (launcher and children)."""
+    found = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout
+    return [int(p) for p in found.split()]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["bher run", "launcher"])
+def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: str) -> None:
+    """Children notice that the process above them is gone and stop cleanly, checkpointing."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([PY, "-m", "bher.common.cli", "run", "--env", "Point2DLargeEnv",
+                             "--epochs", "200", "--out", str(out), "--no-progress"],
+                            stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: (out / "metrics.csv").exists() and
+                 len((out / "metrics.csv").read_text().splitlines()) >= 2, 180, "an epoch")
+        if victim == "bher run":
+            proc.kill()
+        else:
+            launcher = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                      text=True).stdout.split()
+            assert len(launcher) == 1
+            subprocess.run(["kill", "-9", launcher[0]], check=True)
+        wait_for(lambda: not _run_tree(out), 30, "every process of the run to stop")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in _run_tree(out):
+            subprocess.run(["kill", "-9", str(pid)])
+    assert (out / "checkpoint.pt").exists() and (out / "replay" / "replay.npz").exists()
