@@ -52,6 +52,11 @@ from bher.replay.scorer import VarianceScorer
 log = logging.getLogger("bher.replay")
 
 
+SAMPLED_RECORD = encode("sampled", {})
+"""Episode-log record of one minibatch served: replayed on restart, it restores the rate
+limiter's sample count exactly (the batch's contents are not needed again)."""
+
+
 class ReplayServer:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn,
                  session: zenoh.Session, keys: Keys, *, tolerance: float, ident: str = "0",
@@ -75,7 +80,7 @@ class ReplayServer:
         self.stopped = threading.Event()
         self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
         self.log: EpisodeLog | None = None
-        self.restored = {"checkpoint_episodes": 0, "log_episodes": 0}
+        self.restored = {"checkpoint_episodes": 0, "log_episodes": 0, "log_samples": 0}
         if data_dir is not None:
             self.log = EpisodeLog(Path(data_dir) / "log")
             self._restore()
@@ -147,11 +152,19 @@ class ReplayServer:
         else:
             self.parked.append((kind, query, req, since))
 
+    def _reply_after_sync(self, query: zenoh.Query, payload: bytes) -> None:
+        if self.log is not None:
+            self._acks.append((query, payload))  # after the fsync of this batch (_flush_acks)
+        else:
+            bus.reply(query, payload)
+
     def _try_sample(self, query: zenoh.Query, req: SampleRequest, since: float) -> bool:
         if not self.limiter.can_sample() or self.core.her.size == 0:
             return False
         batch = self.core.sample(req.heads, req.batch_size)
         self.limiter.sample()
+        if self.log is not None:  # the limiter's sample count survives a crash too
+            self.log.append(SAMPLED_RECORD)
         waited = time.monotonic() - since
         self.wait_s["sample"] += waited
         rel, orig = self.core.her.variance_by_origin()
@@ -160,7 +173,7 @@ class ReplayServer:
                 "critic_version": self.scorer.version, "her_variance_relabeled": rel,
                 "her_variance_original": orig}
         norm = encode_norm(self.core.o_stats.state_dict(), self.core.g_stats.state_dict())
-        bus.reply(query, encode_batch(batch, norm, info))
+        self._reply_after_sync(query, encode_batch(batch, norm, info))
         return True
 
     def stats(self, digest: bool = False) -> dict[str, Any]:
@@ -169,6 +182,7 @@ class ReplayServer:
         return {**extra,
             "restored_checkpoint_episodes": self.restored["checkpoint_episodes"],
             "restored_log_episodes": self.restored["log_episodes"],
+            "restored_log_samples": self.restored["log_samples"],
             "log_bytes": self.log.size_bytes() if self.log is not None else 0,
             "inserted_episodes": self.limiter.inserted, "sampled_batches": self.limiter.sampled,
             "original_episodes": self.core.original.size,
@@ -336,6 +350,10 @@ class ReplayServer:
             self.restored["checkpoint_episodes"] = self.core.original.size
         replayed = 0
         for payload in self.log.read_from(pos):
+            if payload == SAMPLED_RECORD:
+                self.limiter.sample()
+                self.restored["log_samples"] += 1
+                continue
             req = decode_insert(payload, self.spec, self.cfg.agent.heads,
                                 self.cfg.cycle_episodes())
             self._apply_insert(req)

@@ -16,7 +16,7 @@ from helpers import stop_processes, wait_for
 from bher.common import bus
 from bher.common.codec import decode, encode
 from bher.common.keys import Keys
-from bher.common.messages import encode_insert
+from bher.common.messages import encode_insert, encode_sample_request
 from bher.common.shm import is_orphan, zenoh_segments
 from bher.common.types import Episodes
 
@@ -73,11 +73,16 @@ def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) 
             acked.append(ep)
             if i == 11:
                 time.sleep(2.0)  # a checkpoint happens here; the rest lives only in the log
+        for _ in range(5):  # the sample count must survive the crash as well
+            reply = decode(bus.request(s, Keys(run).sample,
+                                       encode_sample_request("t", 2, 8), 10.0))
+            assert reply["type"] == "batch", reply
         replay.send_signal(signal.SIGKILL)
         replay.wait()
         replay = spawn("bher.replay.main", router, tmp_path / "replay.log", run, *args)
         st = wait_for(lambda: stats(s, run, digest=True), 60, "the restarted replay")
         assert st["original_episodes"] == 48 and st["inserted_episodes"] == 48
+        assert st["sampled_batches"] == 5
         assert st["original_digest"] == digest_of(acked), "stored episodes differ from the acked"
         assert st["restored_checkpoint_episodes"] >= 24 and st["restored_log_episodes"] > 0
         # a resend of an acknowledged insert is recognised after the restart too
