@@ -348,6 +348,11 @@ class ReplayServer:
             self._refill_due = float(state["refill_due"])
             pos = LogPosition(int(state["log_segment"]), int(state["log_offset"]))
             self.restored["checkpoint_episodes"] = self.core.original.size
+        segments = self.log.segments()
+        if not path.exists() and segments and segments[0] > 0:
+            log.error("%s is missing but the episode log starts at segment %d: the inserts of "
+                      "the earlier segments, which only that checkpoint held, are lost; "
+                      "restoring what the log has", path, segments[0])
         replayed = 0
         for payload in self.log.read_from(pos):
             if payload == SAMPLED_RECORD:
