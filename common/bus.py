@@ -84,6 +84,10 @@ class RemoteError(RuntimeError):
         self.code = code
 
 
+RETRYABLE = frozenset({"disk_full"})
+"""Error codes that refuse a request for now, not for good: the request is sent again."""
+
+
 class NoReply(TimeoutError):
     """Nobody answered (the server is not there, or took longer than the timeout)."""
 
@@ -108,7 +112,8 @@ def request(session: zenoh.Session, key: str, payload: bytes | None,
 def request_until_served(session: zenoh.Session, key: str, payload: bytes, timeout: float,
                          stop: Any, what: str, logger: logging.Logger,
                          retry_s: float = 1.0) -> tuple[dict[str, Any], float]:
-    """Repeat a query while the server is absent or answers 'busy' (backpressure).
+    """Repeat a query while the server is absent, answers 'busy' (backpressure) or refuses
+    for a passing reason (RETRYABLE error codes, e.g. its disk is full).
 
     Returns the decoded reply and the seconds spent waiting. `stop` is a threading.Event; when
     it is set, raises InterruptedError. Waiting is logged once per change of reason.
@@ -119,6 +124,10 @@ def request_until_served(session: zenoh.Session, key: str, payload: bytes, timeo
             msg = decode(request(session, key, payload, timeout))
         except NoReply:
             reason = f"waiting for the {what} (no reply on {key})"
+        except RemoteError as exc:
+            if exc.code not in RETRYABLE:
+                raise
+            reason = f"the {what} refused for now ({exc}); retrying"
         else:
             if msg.get("type") != "busy":
                 if last_reason:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import threading
 import time
 import zipfile
@@ -62,7 +63,7 @@ class ReplayServer:
                  session: zenoh.Session, keys: Keys, *, tolerance: float, ident: str = "0",
                  park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
                  data_dir: Path | None = None, checkpoint_s: float = 60.0,
-                 max_parked: int = 4096) -> None:
+                 max_parked: int = 4096, min_free_bytes: int = 16 << 20) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
         self.core = ReplayCore(cfg, spec, reward_fn, np.random.default_rng(cfg.seed + 1))
         self.scorer = VarianceScorer(spec, cfg.agent, device)
@@ -81,6 +82,8 @@ class ReplayServer:
         self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
         self.log: EpisodeLog | None = None
         self.restored = {"checkpoint_episodes": 0, "log_episodes": 0, "log_samples": 0}
+        self.min_free_bytes = min_free_bytes
+        self._disk_full = False
         if data_dir is not None:
             self.log = EpisodeLog(Path(data_dir) / "log")
             self._restore()
@@ -124,6 +127,12 @@ class ReplayServer:
             return True
         if not self.limiter.can_insert(req.episodes.n_episodes):
             return False
+        if self.log is not None and not self._disk_room(len(raw)):
+            self.errors["disk_full"] += 1
+            bus.reply_error(query, error_reply(
+                "disk_full", f"the replay's data directory {self.data_dir} is full: the insert "
+                "was not stored; send it again once there is room"))
+            return True
         if self.log is not None:
             self.log.append(raw)  # durable before the acknowledgement goes out
         self._apply_insert(req)
@@ -134,6 +143,19 @@ class ReplayServer:
             "stored": req.episodes.n_episodes, "duplicate": False, "seq": req.seq,
             "total_episodes": self.limiter.inserted, "waited_s": waited})))
         return True
+
+    def _disk_room(self, n_bytes: int) -> bool:
+        """Room on the data directory's disk for n_bytes more of log, with a reserve: inserts
+        are refused (not crashed on) while the disk is full, and taken again after."""
+        st = os.statvfs(self.data_dir)  # type: ignore[arg-type]
+        ok = st.f_bavail * st.f_frsize >= n_bytes + self.min_free_bytes
+        if ok == self._disk_full:  # a change: say it once
+            self._disk_full = not ok
+            (log.error if not ok else log.info)(
+                "data directory %s: %s", self.data_dir,
+                "disk full, refusing inserts (samples are still served)" if not ok
+                else "room again, taking inserts")
+        return ok
 
     def _flush_acks(self) -> None:
         """Group commit: one fsync for every insert handled since the last flush, then acks."""
@@ -323,7 +345,13 @@ class ReplayServer:
                  "inserts_by_actor": dict(self.inserts_by_actor),
                  "refill_due": self._refill_due, "log_segment": pos.segment,
                  "log_offset": pos.offset}
-        size = snapshot.save(Path(self.data_dir) / "replay.npz", state)  # type: ignore[arg-type]
+        try:
+            size = snapshot.save(Path(self.data_dir) / "replay.npz", state)  # type: ignore[arg-type]
+        except OSError as exc:  # e.g. a full disk: the log still holds every acknowledged insert
+            log.error("checkpoint failed (%s); the episode log keeps everything, retrying at the "
+                      "next checkpoint", exc)
+            Path(self.data_dir, "replay.npz.tmp").unlink(missing_ok=True)
+            return
         self.log.drop_before(pos)
         log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
                  size / 1e6, time.monotonic() - t0)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -137,3 +140,53 @@ def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -
     # and the replay still serves good requests
     ack = _ask(s, keys.insert, encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
     assert ack["stored"] == 2
+
+
+@pytest.fixture
+def small_disk(tmp_path) -> Iterator[Path]:
+    """An 8 MiB tmpfs (root only; skipped elsewhere)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_full_disk_refuses_inserts_keeps_sampling_and_recovers(small_disk, client) -> None:
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+                                                             "n_batches": 2}), T)
+    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
+                          park_s=0.3, data_dir=small_disk / "data", checkpoint_s=1000.0,
+                          min_free_bytes=1 << 20)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    s = client()
+    try:
+        def insert(seq: int) -> dict:
+            return _ask(s, Keys("t").insert, encode_insert("a", "i", seq, [0, 1],
+                                                           _episodes(spec, 2, seq), 0))
+
+        assert insert(0)["type"] == "insert_ok"
+        st = os.statvfs(small_disk)
+        filler = small_disk / "filler"
+        filler.write_bytes(bytes(st.f_bavail * st.f_frsize - (1 << 20)))  # ~1 MiB left
+        with pytest.raises(bus.RemoteError) as info:
+            insert(1)
+        assert info.value.code == "disk_full" and info.value.code in bus.RETRYABLE
+        reply = _ask(s, Keys("t").sample, encode_sample_request("l", K, 8))
+        assert reply["type"] == "batch"  # samples are still served
+        assert _stats(s)["original_episodes"] == 2  # the refused insert changed nothing
+        filler.unlink()
+        assert insert(1)["type"] == "insert_ok"  # room again: inserts are taken
+        assert _stats(s)["original_episodes"] == 4 and thread.is_alive()
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
