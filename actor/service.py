@@ -33,6 +33,10 @@ from bher.learner.trainer import rows_for
 log = logging.getLogger("bher.actor")
 
 
+MAX_QUEUED_EPOCHS = 64
+"""Epoch weights the evaluator holds at most while it catches up."""
+
+
 class _WeightsClient:
     """Keeps the newest policy weights: from the subscription, or asked for when joining."""
 
@@ -71,6 +75,10 @@ class _WeightsClient:
             self.instance = w.instance
             self.received += 1
         if w.epoch > 0 and self.keep_epoch_weights:
+            if len(self.epoch_weights) >= MAX_QUEUED_EPOCHS:  # bounded: the oldest goes
+                dropped = self.epoch_weights.popleft()
+                log.warning("evaluation of epoch %d skipped: %d epochs' weights already wait",
+                            dropped.epoch, MAX_QUEUED_EPOCHS)
             self.epoch_weights.append(w)
 
     def poll(self, timeout: float = 0.0) -> None:

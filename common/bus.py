@@ -11,6 +11,7 @@ import json
 import logging
 import queue
 import socket
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from bher.common.codec import ProtocolError, decode
+from bher.common.codec import MAX_MESSAGE_BYTES, ProtocolError, decode
 
 log = logging.getLogger("bher.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -143,34 +144,64 @@ def request_until_served(session: zenoh.Session, key: str, payload: bytes, timeo
 
 
 class Inbox:
-    """Queryables and subscribers whose callbacks only enqueue (name, query-or-payload)."""
+    """Queryables and subscribers whose callbacks only enqueue (name, query-or-payload).
 
-    def __init__(self, session: zenoh.Session, maxsize: int = 1024) -> None:
+    Bounded in count and in bytes: a payload larger than `max_item_bytes` is refused before it
+    is copied (a query is answered `too_large` by its handler, which sees it with an empty
+    payload marker; a publication is dropped), and items that would take the queued payloads
+    past `max_bytes` are dropped (a query then gets no reply and its client asks again)."""
+
+    def __init__(self, session: zenoh.Session, maxsize: int = 1024,
+                 max_bytes: int = 512 << 20, max_item_bytes: int = MAX_MESSAGE_BYTES) -> None:
         self.session = session
-        # bounded: a flood of requests cannot grow memory; what does not fit is dropped (a
-        # query then gets no reply and its client asks again)
         self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize)
+        self.max_bytes, self.max_item_bytes = max_bytes, max_item_bytes
+        self.queued_bytes = 0
         self.dropped = 0
+        self.oversized = 0
+        self._sizes: dict[int, int] = {}  # id(item) -> bytes it holds
+        self._lock = threading.Lock()
         self._entities: list[Any] = []
 
-    def _put(self, item: tuple[str, Any]) -> None:
-        try:
-            self.queue.put_nowait(item)
-        except queue.Full:
+    def _put(self, item: tuple[str, Any], nbytes: int = 0) -> None:
+        with self._lock:
+            room = self.queued_bytes + nbytes <= self.max_bytes
+            if room:
+                try:
+                    self.queue.put_nowait(item)
+                except queue.Full:
+                    room = False
+                else:
+                    self.queued_bytes += nbytes
+                    self._sizes[id(item)] = nbytes
+        if not room:
             self.dropped += 1
-            if isinstance(item[1], zenoh.Query):
-                item[1].drop()
+            held = item[1].query if isinstance(item[1], OversizedQuery) else item[1]
+            if isinstance(held, zenoh.Query):
+                held.drop()
 
     def queryable(self, name: str, key: str) -> None:
-        self._entities.append(self.session.declare_queryable(
-            key, lambda q, name=name: self._put((name, q))))
+        def on_query(q: zenoh.Query, name: str = name) -> None:
+            n = len(q.payload) if q.payload is not None else 0
+            if n > self.max_item_bytes:  # its handler answers too_large without reading it
+                self.oversized += 1
+                self._put((name, OversizedQuery(q, n)))
+            else:
+                self._put((name, q), n)
+
+        self._entities.append(self.session.declare_queryable(key, on_query))
 
     def subscriber(self, name: str, key: str, with_key: bool = False) -> None:
         """Enqueue (name, payload), or (name, (key, payload)) with `with_key`: the key names
         the sender where a wildcard subscription cannot."""
         def on_sample(sample: zenoh.Sample, name: str = name) -> None:
+            n = len(sample.payload)
+            if n > self.max_item_bytes:  # dropped before it is copied
+                self.oversized += 1
+                self.dropped += 1
+                return
             payload = bytes(sample.payload.to_bytes())
-            self._put((name, (str(sample.key_expr), payload) if with_key else payload))
+            self._put((name, (str(sample.key_expr), payload) if with_key else payload), n)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
@@ -184,9 +215,12 @@ class Inbox:
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
         try:
-            return self.queue.get(timeout=timeout)
+            item = self.queue.get(timeout=timeout)
         except queue.Empty:
             return None
+        with self._lock:
+            self.queued_bytes -= self._sizes.pop(id(item), 0)
+        return item
 
     def close(self) -> None:
         for entity in self._entities:
@@ -197,7 +231,9 @@ class Inbox:
         self._entities.clear()
 
 
-def reply(query: zenoh.Query, payload: bytes) -> None:
+def reply(query: zenoh.Query | OversizedQuery, payload: bytes) -> None:
+    if isinstance(query, OversizedQuery):
+        query = query.query
     try:
         # a reply travels with the congestion control of its query (BLOCK, see `request`)
         query.reply(query.key_expr, zenoh.ZBytes(payload))
@@ -205,14 +241,25 @@ def reply(query: zenoh.Query, payload: bytes) -> None:
         query.drop()
 
 
-def reply_error(query: zenoh.Query, payload: bytes) -> None:
+def reply_error(query: zenoh.Query | OversizedQuery, payload: bytes) -> None:
+    if isinstance(query, OversizedQuery):
+        query = query.query
     try:
         query.reply_err(zenoh.ZBytes(payload))
     finally:
         query.drop()
 
 
-def query_payload(query: zenoh.Query) -> bytes:
+class OversizedQuery:
+    """A query whose payload was too large to copy: `query_payload` raises too_large."""
+
+    def __init__(self, query: zenoh.Query, nbytes: int) -> None:
+        self.query, self.nbytes = query, nbytes
+
+
+def query_payload(query: zenoh.Query | OversizedQuery) -> bytes:
+    if isinstance(query, OversizedQuery):
+        raise ProtocolError("too_large", f"message of {query.nbytes} bytes exceeds the limit")
     return bytes(query.payload.to_bytes()) if query.payload is not None else b""
 
 

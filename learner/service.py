@@ -93,7 +93,7 @@ class LearnerServer:
                         bus.reply(obj, payload)
                 elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
                     _, event, values = decode_metrics(obj, "evaluator")
-                    if event == "eval":
+                    if event == "eval" and int(values["epoch"]) <= self.cfg.epochs:  # bounded
                         with self._lock:
                             self._evals[int(values["epoch"])] = float(values["success_rate"])
                 elif name == "control" and decode_control(obj) == "stop":

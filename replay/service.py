@@ -53,6 +53,10 @@ from bher.replay.scorer import VarianceScorer
 log = logging.getLogger("bher.replay")
 
 
+MAX_DEDUP_ENTRIES = 4096
+"""(actor, instance) pairs whose last sequence number is kept for deduplication; a restarted
+actor is a new instance, so the table would otherwise grow with every restart."""
+
 SAMPLED_RECORD = encode("sampled", {})
 """Episode-log record of one minibatch served: replayed on restart, it restores the rate
 limiter's sample count exactly (the batch's contents are not needed again)."""
@@ -110,7 +114,11 @@ class ReplayServer:
         self.core.insert(req.episodes)
         self.limiter.insert(n)
         self.inserts_by_actor[req.actor] += n
-        self.last_seq[(req.actor, req.instance)] = req.seq
+        key = (req.actor, req.instance)
+        self.last_seq.pop(key, None)  # most recently inserting last: the oldest go first
+        self.last_seq[key] = req.seq
+        while len(self.last_seq) > MAX_DEDUP_ENTRIES:
+            self.last_seq.pop(next(iter(self.last_seq)))
         self._refill_due += n * self.cfg.refill() / self.cfg.cycle_episodes()
         if self._refill_due >= self.cfg.refill() - 1e-6:  # one cycle's worth of episodes is in
             self.core.refill(self.scorer)
@@ -219,6 +227,9 @@ class ReplayServer:
 
     def _handle(self, name: str, item: Any) -> None:
         now = time.monotonic()
+        if isinstance(item, bus.OversizedQuery):  # refused before its payload was copied
+            return self._fault(item, ProtocolError("too_large", f"message of {item.nbytes} "
+                                                   "bytes exceeds the limit"), f"{name} request")
         if name == "stats":
             raw = bus.query_payload(item)
             try:
@@ -316,7 +327,7 @@ class ReplayServer:
         except Exception as exc:  # one bad request must never take the replay down
             log.exception("error while handling %s", item[0])
             self.errors["internal"] += 1
-            if isinstance(item[1], zenoh.Query):
+            if isinstance(item[1], zenoh.Query | bus.OversizedQuery):
                 bus.reply_error(item[1], error_reply("internal", repr(exc)[:500]))
 
     # -- durability ---------------------------------------------------------------------------

@@ -190,3 +190,30 @@ def test_full_disk_refuses_inserts_keeps_sampling_and_recovers(small_disk, clien
         stop.set()
         thread.join(timeout=5)
         server.close()
+
+
+def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypatch) -> None:
+    import bher.replay.service as service
+
+    monkeypatch.setattr(service, "MAX_DEDUP_ENTRIES", 3)
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K}}), T)
+    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0)
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    s = client()
+    try:
+        for i in range(5):  # five actor restarts: five instances
+            ack = _ask(s, Keys("t").insert, encode_insert("a", f"inst{i}", 0, [0, 1],
+                                                          _episodes(spec, 2, i), 0))
+            assert ack["type"] == "insert_ok" and not ack["duplicate"]
+        assert list(server.last_seq) == [("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
+        again = _ask(s, Keys("t").insert, encode_insert("a", "inst4", 0, [0, 1],
+                                                        _episodes(spec, 2, 4), 0))
+        assert again["duplicate"]  # the latest instances are still deduplicated
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
