@@ -23,6 +23,7 @@ from bher.common.messages import (
     Weights,
     decode_control,
     decode_weights,
+    encode_evaluations,
     encode_insert,
     encode_metrics,
 )
@@ -210,6 +211,31 @@ class EvaluatorServer:
         self.worker = RolloutWorker([make_env(cfg.env) for _ in rows], self.policy, rows,
                                     seed=cfg.seed + 10_000)
         self.pub = bus.publisher(session, keys.metrics("evaluator"))
+        # Every result so far, for a learner that missed publications (it was restarting).
+        self.results: dict[int, tuple[float, str]] = {}  # epoch: (success, learner instance)
+        self.current: int | None = None
+        self._lock = threading.Lock()
+        self._queries = bus.Inbox(session, maxsize=64)
+        self._queries.queryable("evaluations", keys.evaluations)
+        self._serving = threading.Event()
+        self._server = threading.Thread(target=self._serve, name="evaluations", daemon=True)
+        self._server.start()
+
+    def _serve(self) -> None:
+        """Answer evaluations queries at once, also while an evaluation is running."""
+        while not self._serving.is_set():
+            item = self._queries.get(timeout=0.2)
+            if item is None:
+                continue
+            with self._lock:
+                pending = [w.epoch for w in list(self.weights.epoch_weights)]
+                if self.current is not None:
+                    pending.append(self.current)
+                payload = encode_evaluations(dict(self.results), pending)
+            try:
+                bus.reply(item[1], payload)
+            except Exception as exc:  # a vanished querier must not stop this thread
+                log.warning("could not answer an evaluations query: %s", exc)
 
     def run(self, stop: threading.Event) -> None:
         stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
@@ -217,16 +243,24 @@ class EvaluatorServer:
         while not stop_any.is_set():
             self.weights.poll(timeout=0.2)
             while self.weights.epoch_weights and not stop_any.is_set():
-                w = self.weights.epoch_weights.popleft()
+                with self._lock:
+                    w = self.weights.epoch_weights.popleft()
+                    self.current = w.epoch
                 self.policy.load_weights(w.params, w.norm, w.version)
                 t0 = time.perf_counter()
                 success = self.worker.evaluate(self.cfg.n_test_rollouts)
+                with self._lock:
+                    self.results[w.epoch] = (success, w.instance)
+                    self.current = None
                 self.pub.put(encode_metrics("evaluator", "eval", {
                     "epoch": w.epoch, "version": w.version, "success_rate": success,
                     "eval_s": time.perf_counter() - t0}))
                 log.info("epoch %d (weights %d): success %.3f", w.epoch, w.version, success)
 
     def close(self) -> None:
+        self._serving.set()
+        self._server.join(timeout=2.0)
+        self._queries.close()
         self.worker.close()
         self.weights.close()
         bus.undeclare_all([self.pub])

@@ -8,6 +8,7 @@
 | weights/policy                   | publisher, queryable | learner: actor network + normalizer |
 | weights/critic                   | publisher, queryable | learner: critic network + normalizer |
 | metrics/<who>                    | publisher            | every component; `bher run` gathers |
+| evaluations                      | queryable            | evaluator: every result so far    |
 | control                          | publisher            | learner or `bher run`: stop       |
 | alive/<role>/<id>                | liveliness token     | every component                   |
 """
@@ -65,6 +66,10 @@ class Keys:
     @property
     def all_metrics(self) -> str:
         return f"{self.root}/metrics/*"
+
+    @property
+    def evaluations(self) -> str:
+        return f"{self.root}/evaluations"
 
     @property
     def control(self) -> str:

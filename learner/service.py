@@ -18,12 +18,13 @@ import torch
 import zenoh
 
 from bher.common import bus
-from bher.common.codec import encode
+from bher.common.codec import ProtocolError, encode
 from bher.common.config import TrainConfig, to_dict
 from bher.common.keys import Keys
 from bher.common.messages import (
     decode_batch,
     decode_control,
+    decode_evaluations,
     decode_metrics,
     encode_control,
     encode_metrics,
@@ -188,6 +189,8 @@ class LearnerServer:
         self._stats, self._info = [], {}
         self._epoch_t0, self._epoch_updates0 = time.perf_counter(), self.agent.updates
         self.publish_weights()
+        if self.resumed:  # evaluations published while this learner was down
+            self._fetch_evaluations()
         log.info("learner publishing weights on %s; training %d epochs x %d cycles x %d "
                  "updates%s", self.keys.policy_weights, cfg.epochs, cfg.n_cycles, cfg.n_batches,
                  f" from epoch {self.epoch}, version {self.version}" if self.resumed else "")
@@ -205,9 +208,7 @@ class LearnerServer:
                     last_ckpt = self.agent.updates
             finished = self.version >= total
             if finished:
-                alive = self._evaluator_alive()
-                self._flush(metrics, written, wait_s=self.eval_wait_s if alive else 0.0,
-                            stop=stop)
+                self._await_evaluations(metrics, written, stop)
         except InterruptedError:
             pass
         finally:
@@ -220,6 +221,52 @@ class LearnerServer:
                          self.epoch, self.version)
             metrics.close()
         return written
+
+    def _fetch_evaluations(self) -> list[int] | None:
+        """Ask the evaluator for every result it has and take those this run needs: evaluations
+        published while this learner was down are otherwise lost. A result counts for an epoch
+        this learner no longer retrains (one in `pending`, closed before the checkpoint), or for
+        one whose weights came from this instance. Returns the evaluator's pending epochs, or
+        None when no evaluator answered."""
+        try:
+            payload = bus.request(self.session, self.keys.evaluations, None, timeout=2.0)
+            results, pending = decode_evaluations(payload, self.cfg.epochs)
+        except (bus.NoReply, bus.RemoteError, ProtocolError) as exc:
+            log.debug("no evaluations from the evaluator: %s", exc)
+            return None
+        with self._lock:
+            for epoch, (rate, instance) in results.items():
+                if epoch not in self._evals and (epoch in self.pending
+                                                 or instance == self.instance):
+                    self._evals[epoch] = rate
+        return pending
+
+    def _await_evaluations(self, metrics: MetricsLog, written: list[float],
+                           stop: threading.Event) -> None:
+        """At the end: write the rows as their evaluations come, for as long as one can still
+        come (an evaluator is up and holds those epochs' weights), at most eval_wait_s."""
+        deadline = time.monotonic() + self.eval_wait_s
+        while self.pending and not stop.is_set() and time.monotonic() < deadline:
+            self._flush(metrics, written, wait_s=0.0)
+            if not self.pending:
+                return
+            pending = self._fetch_evaluations()
+            self._flush(metrics, written, wait_s=0.0)
+            missing = set(self.pending) - set(self._evals)
+            if not missing:
+                continue
+            if pending is None and not self._evaluator_alive():
+                log.warning("no evaluator: epochs %s stay without a success rate",
+                            sorted(missing))
+                return
+            if pending is not None and not missing & set(pending):
+                time.sleep(1.0)  # their weights may still be on the way; then give up
+                if self._fetch_evaluations() is not None and missing & set(self._evals):
+                    continue
+                log.warning("the evaluator holds no weights of epochs %s: they stay without "
+                            "a success rate", sorted(missing - set(self._evals)))
+                return
+            time.sleep(0.2)
 
     def _evaluator_alive(self) -> bool:
         try:

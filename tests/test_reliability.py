@@ -99,8 +99,7 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
     cfg = ("--agent.heads", "2", "--epochs", "12", "--n-test-rollouts", "1")
     out = tmp_path / "run"
     replay_args = ("--data-dir", str(tmp_path / "data"), *cfg)
-    learner_args = ("--out", str(out), "--no-tensorboard", "--checkpoint-every", "5",
-                    "--eval-wait", "20", *cfg)
+    learner_args = ("--out", str(out), "--no-tensorboard", "--checkpoint-every", "5", *cfg)
     procs = {
         "replay": spawn("bher.replay.main", router, tmp_path / "replay.log", run, *replay_args),
         "learner": spawn("bher.learner.main", router, tmp_path / "learner.log", run,
@@ -142,7 +141,8 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
         saved = torch.load(out / "checkpoint.pt", weights_only=True)
         procs["learner"] = spawn("bher.learner.main", router, tmp_path / "learner.log", run,
                                  *learner_args, "--resume")
-        assert procs["learner"].wait(timeout=300) == 0
+        # well inside the default 300 s evaluation wait: nothing waits for what cannot come
+        assert procs["learner"].wait(timeout=150) == 0
         log = (tmp_path / "learner.log").read_text()
         assert f"version {saved['version']}" in log.split("resumed from", 1)[1].splitlines()[0]
         assert saved["version"] > 0
@@ -151,6 +151,10 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
         epochs = [int(line.split(",")[0]) for line in
                   (out / "metrics.csv").read_text().splitlines()[1:]]
         assert epochs == sorted(set(epochs)) and epochs[-1] == 12, epochs  # continued, once each
+        # evaluations that arrived after the last checkpoint came back from the evaluator
+        rates = [line.split(",")[3] for line in
+                 (out / "metrics.csv").read_text().splitlines()[1:]]
+        assert "nan" not in [r.lower() for r in rates], rates
     finally:
         stop_processes(list(procs.values()))
 
