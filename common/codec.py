@@ -40,7 +40,8 @@ def _default(obj: Any) -> Any:
 
 
 def _hook(obj: dict) -> Any:
-    if obj.get("__nd__") != 1:
+    marker = obj.get("__nd__")
+    if type(marker) is not int or marker != 1:  # true == 1 is no array marker (§2.1: bools)
         return obj
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
     if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:

@@ -220,8 +220,8 @@ class ReplayServer:
             "her_size": self.core.her.size, "critic_version": self.scorer.version,
             "parked": len(self.parked), "errors": dict(self.errors),
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
-            self.counts["duplicate_inserts"], "insert_wait_s": self.wait_s["insert"],
-            "sample_wait_s": self.wait_s["sample"], "her_variance_relabeled": rel,
+            self.counts["duplicate_inserts"], "insert_wait_s": float(self.wait_s["insert"]),
+            "sample_wait_s": float(self.wait_s["sample"]), "her_variance_relabeled": rel,
             "her_variance_original": orig, "inserts_by_actor": dict(self.inserts_by_actor),
         }
 
