@@ -34,24 +34,34 @@ class Policy:
         self.actor = make_actor(spec, cfg)
         self.norm = make_norm(spec, cfg)
         self.version = -1
+        # each row's head weights, gathered once per weights and row layout, not every step
+        self._rows: tuple[bytes, tuple[torch.Tensor, ...]] | None = None
 
     def load_weights(self, actor_state: dict[str, torch.Tensor],
                      norm_state: dict[str, torch.Tensor], version: int) -> None:
         self.actor.load_state_dict(actor_state)
         self.norm.load_state_dict(norm_state)
         self.version = version
+        self._rows = None
+
+    def _row_weights(self, heads: np.ndarray) -> tuple[torch.Tensor, ...]:
+        key = np.ascontiguousarray(heads, np.int64).tobytes()
+        if self._rows is None or self._rows[0] != key:
+            h = torch.as_tensor(np.frombuffer(key, np.int64).copy())
+            hid, out = self.actor.net.head_hidden, self.actor.net.head_out
+            self._rows = (key, tuple(t.detach()[h] for t in (hid.weight, hid.bias, out.weight,
+                                                              out.bias)))
+        return self._rows[1]
 
     @torch.no_grad()
     def greedy(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray) -> np.ndarray:
         """Noise-free action of head heads[i] for row i: [n, act_dim]."""
         x = self.norm(torch.as_tensor(o, dtype=torch.float32),
                       torch.as_tensor(g, dtype=torch.float32))
-        net = self.actor.net
-        h = torch.as_tensor(heads, dtype=torch.long)
-        z = net.trunk(x).unsqueeze(1)  # [n, 1, width]
-        hid, out = net.head_hidden, net.head_out
-        z = torch.relu(torch.baddbmm(hid.bias[h], z, hid.weight[h]))
-        y = torch.baddbmm(out.bias[h], z, out.weight[h]).squeeze(1)
+        w_hid, b_hid, w_out, b_out = self._row_weights(heads)
+        z = self.actor.net.trunk(x).unsqueeze(1)  # [n, 1, width]
+        z = torch.relu(torch.baddbmm(b_hid, z, w_hid))
+        y = torch.baddbmm(b_out, z, w_out).squeeze(1)
         return (self.actor.max_u * torch.tanh(y)).numpy()
 
     def act(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray, explore: bool,

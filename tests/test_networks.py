@@ -97,3 +97,18 @@ def test_policy_rows_use_their_own_heads() -> None:
     noisy = policy.act(o, g, heads, explore=True, rng=rng)
     assert noisy.shape == (4, 2) and np.all(np.abs(noisy) <= 1.0)
     assert not np.allclose(noisy, u)
+
+
+def test_policy_row_weights_follow_new_weights() -> None:
+    """The per-row head weights are gathered once per weights: new weights are used at once."""
+    torch.manual_seed(3)
+    spec = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=1.0, horizon=5)
+    cfg = AgentConfig(heads=4, hidden=16)
+    policy, other = Policy(spec, cfg), Policy(spec, cfg)
+    o, g, heads = np.random.rand(4, 3), np.random.rand(4, 2), np.array([3, 0, 2, 1])
+    before = policy.greedy(o, g, heads)
+    policy.load_weights(other.actor.state_dict(), other.norm.state_dict(), version=1)
+    np.testing.assert_allclose(policy.greedy(o, g, heads), other.greedy(o, g, heads), rtol=1e-6)
+    assert not np.allclose(before, policy.greedy(o, g, heads))
+    np.testing.assert_allclose(policy.greedy(o, g, heads[::-1].copy()),
+                               other.greedy(o, g, heads[::-1].copy()), rtol=1e-6)
