@@ -130,8 +130,9 @@ def _still_valid(kind: str, payload: bytes, spec: EnvSpec, learner) -> bool:
             decode_weights(payload, "critic", learner.agent.critic_state(),
                            learner.agent.norm_state())
         elif kind == "eval":
-            _, event, values = decode_metrics(payload)
-            return event == "eval" and "epoch" in values
+            # the learner names the sender by the key: a mutated `who` does not matter
+            _, event, values = decode_metrics(payload, "evaluator")
+            return event == "eval"
         else:
             decode_control(payload)
         return True
