@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,6 +28,26 @@ from bher.common.process import PARENT_ENV
 from bher.common.shm import prune_orphans
 
 log = logging.getLogger("bher.run")
+
+
+MAX_LOG_BYTES = 64 << 20
+"""A child's log in the run directory is cut to `<name>.log.1` past this size (two at most)."""
+
+
+def cap_log(path: Path, max_bytes: int) -> bool:
+    """Bound a log that a child appends to: past max_bytes its content moves to `<path>.1`
+    (replacing the older one) and the file starts again empty. The child opened it with
+    O_APPEND, so its next write lands at the new end. Returns whether it was cut."""
+    try:
+        if path.stat().st_size <= max_bytes:
+            return False
+        shutil.copyfile(path, path.with_name(path.name + ".1"))
+        with path.open("r+b") as fh:
+            fh.truncate(0)
+    except OSError as exc:
+        log.warning("could not cap %s: %s", path, exc)
+        return False
+    return True
 
 
 @dataclass
@@ -83,6 +104,7 @@ class Launcher:
         self.shm, self.progress = shm, progress
         self.child_args = child_args or []
         self.max_restarts = 3
+        self.max_log_bytes = MAX_LOG_BYTES
         self.until_success = until_success  # tests: stop once an evaluation reaches it
         self.stop = threading.Event()
         self.evals: dict[int, float] = {}
@@ -177,6 +199,7 @@ class Launcher:
         self._bar: Any = None
         self._epoch_shown = 0
         self._steps: dict[str, float] = {}
+        next_log_check = time.monotonic() + 10.0
         try:
             while not self.stop.is_set():
                 for child in children:
@@ -188,6 +211,11 @@ class Launcher:
                                            f"{child.log_path}")
                 if learner.proc is not None and learner.proc.poll() == 0:
                     break
+                if time.monotonic() >= next_log_check:
+                    for child in children:
+                        if child.log_path is not None:
+                            cap_log(child.log_path, self.max_log_bytes)
+                    next_log_check = time.monotonic() + 10.0
                 item = inbox.get(timeout=0.2)
                 while item is not None:
                     key, payload = item[1]

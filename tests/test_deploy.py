@@ -429,3 +429,31 @@ def test_compose_cluster_trains_through_a_first_epoch(tmp_path, router, processe
     stop_actors(processes, [n for n in processes.procs if n.startswith("actor-")])
     for index in range(1, replicas + 1):
         assert f"playing heads [{index - 1}]" in processes.log(f"actor-{index}", 100_000)
+
+
+def test_child_logs_are_capped_and_the_child_keeps_writing(tmp_path) -> None:
+    """A child writes its log with O_APPEND (as `bher run` starts it); past the cap the log
+    moves to .1 and the file starts again, and later lines land in the new file."""
+    import subprocess
+    import sys
+
+    from bher.common.launch import cap_log
+
+    path = tmp_path / "learner.log"
+    writer = subprocess.Popen(
+        [sys.executable, "-u", "-c",
+         "import sys, time\n"
+         "for i in range(400):\n"
+         "    print('line', i, 'x' * 200, flush=True)\n"
+         "    time.sleep(0.005)\n"],
+        stdout=path.open("a"), stderr=subprocess.STDOUT)
+    cut = 0
+    while writer.poll() is None:
+        cut += cap_log(path, 20_000)
+    writer.wait()
+    assert cut >= 1
+    older = (tmp_path / "learner.log.1").read_text()
+    assert older.startswith("line") and len(older) > 20_000
+    latest = path.read_text()
+    assert "line 399" in latest and len(latest) < 400 * 220
+    assert not latest.startswith("\0")  # appends land at the new end, no hole
