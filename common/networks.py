@@ -103,6 +103,10 @@ class MultiHeadMLP(nn.Module):
     def trunk_linears(self) -> list[nn.Linear]:
         return [m for m in self.trunk if isinstance(m, nn.Linear)]
 
+    def trunk_parameters(self) -> list[nn.Parameter]:
+        """Weight and bias of each trunk Linear, in the order `trunk_probes` lays them out."""
+        return [p for lin in self.trunk_linears() for p in (lin.weight, lin.bias)]
+
     def head_parameters(self) -> list[nn.Parameter]:
         """The stacked head parameters, each [K, ...] (slice k belongs to head k alone)."""
         return [self.head_hidden.weight, self.head_hidden.bias, self.head_out.weight,

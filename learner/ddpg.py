@@ -225,8 +225,7 @@ def load_checkpoint_file(path: str | Path, device: torch.device | str = "cpu") -
 
 
 def _head_adam(net: MultiHeadMLP, lr: float) -> HeadAdam:
-    trunk = [p for lin in net.trunk_linears() for p in (lin.weight, lin.bias)]
-    return HeadAdam(trunk, net.head_parameters(), net.heads, lr)
+    return HeadAdam(net.trunk_parameters(), net.head_parameters(), net.heads, lr)
 
 
 def _grads(loss: torch.Tensor, trunk: TrunkProbes,

@@ -52,12 +52,6 @@ class HeadAdam:
             out.append(st)
         return out
 
-    @property
-    def t(self) -> int:
-        """Steps taken by each of the K optimizers."""
-        states = [self._opt.state[p] for p in self._delta + self.heads]
-        return int(states[0]["step"].item()) if states and states[0] else 0
-
     @torch.no_grad()
     def step_all(self, trunk_grads: list[torch.Tensor], head_grads: list[torch.Tensor]) -> None:
         """Every head's optimizer steps once. trunk_grads[i] is [K, *S] (row k: head k's own

@@ -94,9 +94,10 @@ class LearnerServer:
                         bus.reply(obj, payload)
                 elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
                     _, event, values = decode_metrics(obj, "evaluator")
-                    if event == "eval" and int(values["epoch"]) <= self.cfg.epochs:  # bounded
+                    epoch = int(values["epoch"]) if event == "eval" else 0  # checked by decode
+                    if 1 <= epoch <= self.cfg.epochs:  # bounded: only this run's epochs
                         with self._lock:
-                            self._evals[int(values["epoch"])] = float(values["success_rate"])
+                            self._evals[epoch] = float(values["success_rate"])
                 elif name == "control" and decode_control(obj) == "stop":
                     self.stop_requested.set()
             except Exception as exc:  # no message may stop this thread
@@ -201,7 +202,7 @@ class LearnerServer:
                 self._cycle(stop_any)
                 if self.version % cfg.n_cycles == 0:
                     self._end_epoch(start)
-                self._flush(metrics, written, wait_s=0.0)  # rows whose evaluation is in
+                self._flush(metrics, written)  # rows whose evaluation is in
                 if (self.version % cfg.n_cycles == 0
                         or self.agent.updates - last_ckpt >= self.checkpoint_every):
                     self.save_checkpoint(start)
@@ -212,10 +213,10 @@ class LearnerServer:
         except InterruptedError:
             pass
         finally:
-            self._flush(metrics, written, wait_s=0.0)
+            self._flush(metrics, written)
             self.save_checkpoint(start)  # holds the rows still waiting for an evaluation
             if finished:
-                self._flush(metrics, written, wait_s=0.0, final=True)
+                self._flush(metrics, written, final=True)
             else:
                 log.info("learner stopped at epoch %d, version %d (checkpoint saved)",
                          self.epoch, self.version)
@@ -247,11 +248,11 @@ class LearnerServer:
         come (an evaluator is up and holds those epochs' weights), at most eval_wait_s."""
         deadline = time.monotonic() + self.eval_wait_s
         while self.pending and not stop.is_set() and time.monotonic() < deadline:
-            self._flush(metrics, written, wait_s=0.0)
+            self._flush(metrics, written)
             if not self.pending:
                 return
             pending = self._fetch_evaluations()
-            self._flush(metrics, written, wait_s=0.0)
+            self._flush(metrics, written)
             missing = set(self.pending) - set(self._evals)
             if not missing:
                 continue
@@ -276,20 +277,16 @@ class LearnerServer:
             return False
         return any(r.ok is not None for r in replies)
 
-    def _flush(self, metrics: MetricsLog, written: list[float], wait_s: float,
-               final: bool = False, stop: threading.Event | None = None) -> None:
-        """Write epoch rows in order as their evaluations arrive (or blank ones at the end)."""
-        deadline = time.monotonic() + wait_s
+    def _flush(self, metrics: MetricsLog, written: list[float], final: bool = False) -> None:
+        """Write the epoch rows, in order, whose evaluations are in (with `final`, all of them,
+        NaN where none came); waiting for more is `_await_evaluations`'s job."""
         pending = self.pending
         while pending:
             epoch = min(pending)
             with self._lock:
                 success = self._evals.get(epoch)
             if success is None and not final:
-                if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
-                    return
-                time.sleep(0.05)
-                continue
+                return
             row = pending.pop(epoch)
             row["success_rate"] = math.nan if success is None else success
             metrics.write(row)

@@ -110,7 +110,7 @@ def test_batched_per_head_gradients_are_each_heads_own() -> None:
     trunk = agent.critic.net.trunk_probes()
     losses = (agent.critic(x, u, trunk) - y).pow(2).mean(dim=1)
     trunk_grads, _ = _grads(losses.sum(), trunk, agent.critic.net.head_parameters())
-    params = [p for lin in agent.critic.net.trunk_linears() for p in (lin.weight, lin.bias)]
+    params = agent.critic.net.trunk_parameters()
     for k in range(3):
         loss = (agent.critic.forward_head(x[k], u[k], k) - y[k]).pow(2).mean()
         own = torch.autograd.grad(loss, params)
