@@ -8,7 +8,7 @@ import threading
 from typing import Any
 
 from bher.actor.replica import HEAD_ENV, head_of
-from bher.common.process import Context, add_config_arguments, base_parser, run_process
+from bher.common.bus.process import Context, add_config_arguments, base_parser, run_process
 
 
 def make_parser():

@@ -10,8 +10,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bher.common.envs import GoalEnv
-from bher.common.policy import Policy
+from bher.common.envs.registry import GoalEnv
+from bher.common.nets.policy import Policy
 from bher.common.types import Episodes
 
 

@@ -14,12 +14,10 @@ from typing import Any
 import zenoh
 
 from bher.actor.rollout import RolloutWorker
-from bher.common import bus
-from bher.common.codec import ProtocolError
-from bher.common.config import TrainConfig
-from bher.common.envs import make_env
-from bher.common.keys import Keys
-from bher.common.messages import (
+from bher.common.bus import session as bus
+from bher.common.bus.codec import ProtocolError
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import (
     Weights,
     decode_control,
     decode_weights,
@@ -27,9 +25,10 @@ from bher.common.messages import (
     encode_insert,
     encode_metrics,
 )
-from bher.common.policy import Policy
+from bher.common.config.settings import TrainConfig, rows_for
+from bher.common.envs.registry import make_env
+from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec, Episodes
-from bher.learner.trainer import rows_for
 
 log = logging.getLogger("bher.actor")
 

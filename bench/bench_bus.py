@@ -26,15 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bher.common import bus
-from bher.common.codec import decode
-from bher.common.config import build_config
-from bher.common.envs import make_env
-from bher.common.keys import Keys
-from bher.common.messages import decode_batch, encode_insert, encode_sample_request
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import decode_batch, encode_insert, encode_sample_request
+from bher.common.config.settings import build_config, resolve
+from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.ddpg import MultiHeadDDPG
-from bher.learner.trainer import resolve
 from bher.replay.core import ReplayCore
 
 K, B, T, E = 8, 256, 50, 8
@@ -121,7 +120,7 @@ def _quiet():
 
 
 def actor_round(env, epochs: int) -> tuple[float, float]:
-    from bher.common.launch import Launcher
+    from bher.common.app.launch import Launcher
 
     rng = np.random.default_rng(0)
     env.reset(seed=0)

@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from bher.common.config import AgentConfig
+from bher.common.config.settings import AgentConfig
 from bher.common.types import Batch, EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG
 

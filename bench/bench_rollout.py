@@ -16,10 +16,9 @@ import numpy as np
 import torch
 
 from bher.actor.rollout import RolloutWorker
-from bher.common.config import AgentConfig
-from bher.common.envs import make_env
-from bher.common.policy import Policy
-from bher.learner.trainer import env_spec
+from bher.common.config.settings import AgentConfig
+from bher.common.envs.registry import env_spec, make_env
+from bher.common.nets.policy import Policy
 
 
 def main() -> None:

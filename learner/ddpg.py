@@ -23,10 +23,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from bher.common.config import AgentConfig
-from bher.common.networks import MultiHeadMLP, TrunkProbes
-from bher.common.normalizer import Normalizer
-from bher.common.policy import make_actor, make_critic, make_norm
+from bher.common.config.settings import AgentConfig
+from bher.common.nets.networks import MultiHeadMLP, TrunkProbes
+from bher.common.nets.normalizer import Normalizer
+from bher.common.nets.policy import make_actor, make_critic, make_norm
 from bher.common.types import Batch, EnvSpec
 from bher.learner.optim import HeadAdam
 
@@ -35,14 +35,6 @@ class UpdateStats(NamedTuple):
     critic_loss: float
     actor_loss: float
     q_mean: float
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device cuda requested but torch sees no CUDA device")
-    return torch.device(name)
 
 
 class MultiHeadDDPG:

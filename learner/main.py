@@ -7,7 +7,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from bher.common.process import Context, add_config_arguments, base_parser, run_process
+from bher.common.bus.process import Context, add_config_arguments, base_parser, run_process
 
 
 def make_parser():
@@ -28,10 +28,10 @@ def make_parser():
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
-    from bher.common.config import save_toml
-    from bher.learner.ddpg import resolve_device
+    from bher.common.config.settings import save_toml
+    from bher.common.nets.device import resolve_device
+    from bher.common.rundir import library_versions
     from bher.learner.service import LearnerServer
-    from bher.learner.trainer import library_versions
 
     args = ctx.args
     run_dir = Path(ctx.cfg.out or f"runs/{args.run}")

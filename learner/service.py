@@ -17,11 +17,10 @@ import numpy as np
 import torch
 import zenoh
 
-from bher.common import bus
-from bher.common.codec import ProtocolError, encode
-from bher.common.config import TrainConfig, to_dict
-from bher.common.keys import Keys
-from bher.common.messages import (
+from bher.common.bus import session as bus
+from bher.common.bus.codec import ProtocolError, encode
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import (
     decode_batch,
     decode_control,
     decode_evaluations,
@@ -31,6 +30,7 @@ from bher.common.messages import (
     encode_sample_request,
     encode_weights,
 )
+from bher.common.config.settings import TrainConfig, to_dict
 from bher.common.types import EnvSpec
 from bher.learner.ddpg import MultiHeadDDPG, load_checkpoint_file
 from bher.learner.metrics import MetricsLog

@@ -10,8 +10,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bher.common.config import TrainConfig
-from bher.common.normalizer import Normalizer
+from bher.common.config.settings import TrainConfig
+from bher.common.nets.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay import cher
 from bher.replay.energy import episode_probs, goal_layout, trajectory_energy

@@ -34,7 +34,7 @@ _LAYOUTS = {"Point2DLargeEnv": "planar", "Reacher": "planar", "FetchReach": "poi
 
 
 def goal_layout(env_name: str, goal_dim: int) -> str:
-    from bher.common.envs import canonical_name
+    from bher.common.envs.registry import canonical_name
 
     name = canonical_name(env_name)
     if name in _LAYOUTS:

@@ -7,7 +7,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from bher.common.process import Context, add_config_arguments, base_parser, run_process
+from bher.common.bus.process import Context, add_config_arguments, base_parser, run_process
 
 
 def make_parser():
@@ -31,7 +31,7 @@ def make_parser():
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
-    from bher.learner.ddpg import resolve_device
+    from bher.common.nets.device import resolve_device
     from bher.replay.service import ReplayServer
 
     args = ctx.args

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bher.common.config import PRIORITY_MODES
+from bher.common.config.settings import PRIORITY_MODES
 
 
 def eq2_priority(variance: np.ndarray, temperature: float, eps: float = 1e-6) -> np.ndarray:

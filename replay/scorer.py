@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from bher.common.config import AgentConfig
-from bher.common.networks import Critic, InputNorm, q_variance
-from bher.common.policy import make_critic
+from bher.common.config.settings import AgentConfig
+from bher.common.nets.networks import Critic, InputNorm, q_variance
+from bher.common.nets.policy import make_critic
 from bher.common.types import EnvSpec, Transitions
 
 

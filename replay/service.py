@@ -27,11 +27,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bher.common import bus, memory
-from bher.common.codec import ProtocolError, decode, encode, error_reply
-from bher.common.config import TrainConfig
-from bher.common.keys import Keys
-from bher.common.messages import (
+from bher.common.bus import session as bus
+from bher.common.bus.codec import ProtocolError, decode, encode, error_reply
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import (
     InsertRequest,
     SampleRequest,
     decode_control,
@@ -42,6 +41,8 @@ from bher.common.messages import (
     encode_metrics,
     encode_norm,
 )
+from bher.common.config import memory
+from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
 from bher.replay import snapshot
 from bher.replay.core import ReplayCore

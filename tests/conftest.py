@@ -7,7 +7,7 @@ from collections.abc import Callable, Iterator
 import pytest
 import zenoh
 
-from bher.common import bus
+from bher.common.bus import session as bus
 
 
 @pytest.fixture

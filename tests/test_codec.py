@@ -6,9 +6,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from bher.common import codec
-from bher.common.codec import ProtocolError, array, decode, encode, error_reply, field
-from bher.common.keys import Keys, check_name
+from bher.common.bus import codec
+from bher.common.bus.codec import ProtocolError, array, decode, encode, error_reply, field
+from bher.common.bus.keys import Keys, check_name
 
 DTYPES = sorted(codec.ALLOWED_DTYPES)
 SHAPES = [(0,), (3,), (2, 3), (0, 4), (2, 0, 3), (1, 1, 1, 2)]

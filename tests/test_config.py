@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from bher.common.config import (
+from bher.common.config.settings import (
     PRESETS,
     ConfigError,
     TrainConfig,
@@ -33,7 +33,7 @@ def test_presets_follow_the_paper_and_the_authors() -> None:
 def test_every_field_has_a_docstring() -> None:
     import dataclasses
 
-    from bher.common.config import AgentConfig, ReplayConfig
+    from bher.common.config.settings import AgentConfig, ReplayConfig
 
     for cls in (TrainConfig, AgentConfig, ReplayConfig):
         docs = field_docs(cls)
@@ -64,7 +64,7 @@ def test_toml_file_then_cli_override(tmp_path) -> None:
 ])
 def test_bad_options_fail_clearly(overrides, match) -> None:
     if match is None:
-        from bher.common.envs import make_env
+        from bher.common.envs.registry import make_env
 
         build_config(overrides=overrides)  # names are checked when the env is made
         with pytest.raises(ValueError, match="Point2DLargeEnv"):

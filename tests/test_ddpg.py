@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from bher.common.config import AgentConfig
-from bher.common.normalizer import Normalizer
+from bher.common.config.settings import AgentConfig
+from bher.common.nets.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Transitions
 from bher.learner.ddpg import MultiHeadDDPG, _grads
 from bher.learner.optim import HeadAdam

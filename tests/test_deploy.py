@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 ROUTER = "tcp/router:7447"
 ENTRY_POINTS = {"bher-replay": "bher.replay.main", "bher-learner": "bher.learner.main",
-                "bher-actor": "bher.actor.main", "bher-router": "bher.common.router"}
+                "bher-actor": "bher.actor.main", "bher-router": "bher.common.app.router"}
 BHER_SERVICES = ("replay", "learner", "actor", "evaluator")
 # a short run: what `BHER_ENV=Point2DLargeEnv BHER_HEADS=2 BHER_EPOCHS=1 docker compose up` runs
 SHORT = {"BHER_ENV": "Point2DLargeEnv", "BHER_HEADS": "2", "BHER_EPOCHS": "1",
@@ -270,7 +270,7 @@ def test_remote_override_points_actors_at_the_first_machine() -> None:
 
 
 def test_router_configurations_load_and_the_plain_one_routes(tmp_path) -> None:
-    from bher.common import bus
+    from bher.common.bus import session as bus
 
     for name in ("router.json5", "router-secure.json5", "client-tls.json5"):
         zenoh.Config.from_file(str(DEPLOY / name))  # valid JSON5 with zenoh's schema
@@ -437,7 +437,7 @@ def test_child_logs_are_capped_and_the_child_keeps_writing(tmp_path) -> None:
     import subprocess
     import sys
 
-    from bher.common.launch import cap_log
+    from bher.common.app.launch import cap_log
 
     path = tmp_path / "learner.log"
     writer = subprocess.Popen(

@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 from helpers import stop_processes, wait_for
 
-from bher.common import bus
-from bher.common.codec import decode
-from bher.common.config import build_config
-from bher.common.keys import Keys
-from bher.common.launch import Launcher
+from bher.common.app.launch import Launcher
+from bher.common.app.trainer import SyncTrainer
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode
+from bher.common.bus.keys import Keys
+from bher.common.config.settings import build_config
 from bher.learner.metrics import read_metrics
-from bher.learner.trainer import SyncTrainer
 
 
 def _launch(env: str, out: Path, *, sync: bool, epochs: int, until: float | None = 0.9,

@@ -1,4 +1,4 @@
-"""Tests of bher.common.envs: the GoalEnv interface, rewards versus is_success, seeding."""
+"""Tests of bher.common.envs.registry: the GoalEnv interface, rewards versus is_success, seeding."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pytest
 
-from bher.common.envs import (
+from bher.common.envs.registry import (
     PAPER_ENVS,
     GoalEnv,
     GymGoalEnv,

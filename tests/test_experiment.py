@@ -1,6 +1,6 @@
 """`bher experiment` runs and resumes a grid; `bher plot` draws it and tabulates it."""
 
-from bher.common.cli import main
+from bher.common.app.cli import main
 
 SMALL = ["--epochs", "1", "--n-test-rollouts", "1", "--agent.hidden", "16", "--heads", "2",
          "--n-batches", "1"]

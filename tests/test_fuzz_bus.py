@@ -14,21 +14,21 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bher.common import bus
-from bher.common.codec import decode
-from bher.common.config import build_config
-from bher.common.envs import make_env
-from bher.common.keys import Keys
-from bher.common.messages import (
+from bher.common.app.trainer import resolve
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import (
     encode_control,
     encode_insert,
     encode_metrics,
     encode_sample_request,
     encode_weights,
 )
+from bher.common.config.settings import build_config
+from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.service import LearnerServer
-from bher.learner.trainer import resolve
 from bher.replay.service import ReplayServer
 
 K, T = 2, 50
@@ -113,7 +113,7 @@ def _mutate(data: st.DataObject, payload: bytes) -> bytes:
 
 def _still_valid(kind: str, payload: bytes, spec: EnvSpec, learner) -> bool:
     """A mutation can leave a message valid; those are not faults and are skipped."""
-    from bher.common.messages import (
+    from bher.common.bus.messages import (
         decode_control,
         decode_insert,
         decode_metrics,

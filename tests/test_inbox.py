@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from bher.common import bus
-from bher.common.codec import ProtocolError, encode
+from bher.common.bus import session as bus
+from bher.common.bus.codec import ProtocolError, encode
 
 
 def _drain(inbox: bus.Inbox) -> list:

@@ -2,8 +2,8 @@
 
 import pytest
 
-from bher.common.config import build_config
-from bher.learner.trainer import SyncTrainer
+from bher.common.app.trainer import SyncTrainer
+from bher.common.config.settings import build_config
 
 
 def _train(env: str, tmp_path, until: float | None = 0.9, **overrides) -> list[float]:

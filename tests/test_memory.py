@@ -2,11 +2,11 @@
 
 import numpy as np
 
-from bher.common import memory
-from bher.common.config import build_config
+from bher.common.app.trainer import resolve
+from bher.common.config import memory
+from bher.common.config.settings import build_config
 from bher.common.types import EnvSpec
 from bher.learner.ddpg import MultiHeadDDPG
-from bher.learner.trainer import resolve
 from bher.replay.core import ReplayCore
 
 

@@ -13,11 +13,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from bher.common import codec
-from bher.common import messages as m
-from bher.common.codec import ProtocolError, encode
-from bher.common.networks import InputNorm
-from bher.common.normalizer import Normalizer
+from bher.common.bus import codec
+from bher.common.bus import messages as m
+from bher.common.bus.codec import ProtocolError, encode
+from bher.common.nets.networks import InputNorm
+from bher.common.nets.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 
 SPEC = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=2.0, horizon=4)

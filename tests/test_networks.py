@@ -4,10 +4,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from bher.common.config import AgentConfig
-from bher.common.networks import MultiHeadMLP
-from bher.common.normalizer import Normalizer
-from bher.common.policy import Policy
+from bher.common.config.settings import AgentConfig
+from bher.common.nets.networks import MultiHeadMLP
+from bher.common.nets.normalizer import Normalizer
+from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec
 
 

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from bher.common.codec import ProtocolError, decode, encode
-from bher.common.config import AgentConfig
-from bher.common.messages import (
+from bher.common.bus.codec import ProtocolError, decode, encode
+from bher.common.bus.messages import (
     decode_insert,
     encode_insert,
     encode_sample_request,
     encode_weights,
 )
+from bher.common.config.settings import AgentConfig
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.ddpg import MultiHeadDDPG
 

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from helpers import stop_processes, wait_for
 
-from bher.common import bus
-from bher.common.codec import decode, encode
-from bher.common.keys import Keys
-from bher.common.messages import encode_insert, encode_sample_request
-from bher.common.shm import is_orphan, zenoh_segments
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode, encode
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import encode_insert, encode_sample_request
+from bher.common.bus.shm import is_orphan, zenoh_segments
 from bher.common.types import Episodes
 
 PY = sys.executable
@@ -163,7 +163,7 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
 def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) -> None:
     out = tmp_path / "run"
     before = zenoh_segments()
-    proc = subprocess.Popen([PY, "-m", "bher.common.cli", "run", "--env", "Point2DLargeEnv",
+    proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "200", "--out", str(out), "--no-progress"],
                             stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
     try:
@@ -211,7 +211,7 @@ def _run_tree(out: Path) -> list[int]:
 def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: str) -> None:
     """Children notice that the process above them is gone and stop cleanly, checkpointing."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([PY, "-m", "bher.common.cli", "run", "--env", "Point2DLargeEnv",
+    proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "200", "--out", str(out), "--no-progress"],
                             stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
     try:

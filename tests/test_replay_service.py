@@ -13,18 +13,18 @@ import msgpack
 import numpy as np
 import pytest
 
-from bher.common import bus
-from bher.common.codec import decode, encode
-from bher.common.config import build_config
-from bher.common.envs import make_env
-from bher.common.keys import Keys
-from bher.common.messages import (
+from bher.common.app.trainer import resolve
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode, encode
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import (
     decode_batch,
     encode_insert,
     encode_sample_request,
 )
+from bher.common.config.settings import build_config
+from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
-from bher.learner.trainer import resolve
 from bher.replay.service import ReplayServer
 
 K, T = 2, 50

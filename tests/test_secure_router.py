@@ -33,18 +33,18 @@ from test_deploy import (
     stop_actors,
 )
 
-from bher.common import bus
-from bher.common.codec import decode
-from bher.common.config import build_config
-from bher.common.envs import make_env
-from bher.common.messages import (
+from bher.common.bus import session as bus
+from bher.common.bus.codec import decode
+from bher.common.bus.messages import (
     encode_control,
     encode_insert,
     encode_metrics,
     encode_sample_request,
     encode_weights,
 )
-from bher.common.policy import Policy
+from bher.common.config.settings import build_config
+from bher.common.envs.registry import make_env
+from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.metrics import read_metrics
 

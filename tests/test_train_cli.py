@@ -7,7 +7,7 @@ import tomllib
 
 import torch
 
-from bher.common.cli import main
+from bher.common.app.cli import main
 
 SMALL = ["--env", "Point2DLargeEnv", "--epochs", "2", "--heads", "3", "--n-test-rollouts", "2",
          "--agent.hidden", "32", "--no-progress"]
@@ -48,7 +48,7 @@ def test_bad_option_is_a_clear_error(capsys) -> None:
 
 
 def test_console_script_help() -> None:
-    out = subprocess.run([sys.executable, "-m", "bher.common.cli", "train", "--help"],
+    out = subprocess.run([sys.executable, "-m", "bher.common.app.cli", "train", "--help"],
                          capture_output=True, text=True, check=True).stdout
     assert "--priority" in out and "paper eq. 2" in out and "--heads" in out
 

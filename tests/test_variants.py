@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from bher.common.config import ConfigError, build_config
+from bher.common.app.trainer import resolve
+from bher.common.config.settings import ConfigError, build_config
+from bher.common.config.variants import VARIANTS
 from bher.common.types import EnvSpec, Episodes
-from bher.common.variants import VARIANTS
-from bher.learner.trainer import resolve
 from bher.replay import cher
 from bher.replay.core import ReplayCore
 from bher.replay.energy import GRAVITY, episode_probs, goal_layout, trajectory_energy

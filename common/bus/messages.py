@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from bher.common.codec import ProtocolError, array, decode, encode, field
+from bher.common.bus.codec import ProtocolError, array, decode, encode, field
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 
 MAX_BATCH = 65_536

@@ -6,7 +6,7 @@ it fills; the estimates below are exact for those arrays.
 
 from __future__ import annotations
 
-from bher.common.config import TrainConfig
+from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
 
 F32 = 4

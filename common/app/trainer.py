@@ -8,9 +8,6 @@ versions), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
 from __future__ import annotations
 
 import copy
-import importlib.metadata
-import platform
-import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,52 +17,16 @@ import torch
 from tqdm import tqdm
 
 from bher.actor.rollout import RolloutWorker
-from bher.common.config import TrainConfig, save_toml
-from bher.common.envs import GoalEnv, make_env
-from bher.common.policy import Policy
-from bher.common.types import EnvSpec, Transitions
-from bher.learner.ddpg import MultiHeadDDPG, resolve_device
+from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml, to_dict
+from bher.common.envs.registry import env_spec, make_env
+from bher.common.nets.device import resolve_device
+from bher.common.nets.policy import Policy
+from bher.common.rundir import library_versions, seed_everything
+from bher.common.types import Transitions
+from bher.learner.ddpg import MultiHeadDDPG
 from bher.learner.metrics import MetricsLog
 from bher.replay.core import ReplayCore
 from bher.replay.scorer import score
-
-LIBRARIES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco",
-             "eclipse-zenoh")
-
-
-def library_versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in LIBRARIES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def env_spec(env: GoalEnv) -> EnvSpec:
-    return EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u,
-                   env.max_episode_steps)
-
-
-def rows_for(heads: list[int], cfg: TrainConfig) -> list[int]:
-    """The head of each environment row: every head `cycle_episodes / K` times."""
-    per_head = cfg.cycle_episodes() // cfg.agent.heads
-    return [h for h in heads for _ in range(per_head)]
-
-
-def resolve(cfg: TrainConfig, horizon: int) -> TrainConfig:
-    """Replace the 'derived' zeros (gamma, B_h size, refill) by the values used, in place."""
-    cfg.agent.gamma = cfg.gamma(horizon)
-    cfg.replay.her_buffer_size = cfg.her_buffer_size()
-    cfg.replay.refill = cfg.refill()
-    return cfg
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 @dataclass
@@ -187,8 +148,6 @@ class SyncTrainer:
         return row
 
     def save_checkpoint(self, path: Path) -> None:
-        from bher.common.config import to_dict
-
         tmp = path.with_suffix(".tmp")
         torch.save({"agent": self.agent.state_dict(), "config": to_dict(self.cfg),
                     "spec": self.spec._asdict()}, tmp)

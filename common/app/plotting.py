@@ -29,7 +29,7 @@ class RunData:
 
 
 def find_runs(dirs: list[Path]) -> list[RunData]:
-    from bher.common.envs import canonical_name
+    from bher.common.envs.registry import canonical_name
     from bher.learner.metrics import read_metrics
 
     out = []

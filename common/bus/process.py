@@ -18,16 +18,16 @@ from typing import Any, NamedTuple
 
 import torch
 
-from bher.common import bus
-from bher.common.config import (
+from bher.common.bus import session as bus
+from bher.common.bus.keys import Keys
+from bher.common.config.settings import (
     ConfigError,
     TrainConfig,
     add_arguments,
     build_config,
     overrides_from_args,
 )
-from bher.common.envs import GoalEnv, UnknownEnvironmentError, make_env
-from bher.common.keys import Keys
+from bher.common.envs.registry import GoalEnv, UnknownEnvironmentError, make_env
 from bher.common.types import EnvSpec
 
 
@@ -88,7 +88,7 @@ def resolve(args: argparse.Namespace) -> Context:
     env = make_env(cfg.env)
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u,
                    env.max_episode_steps)
-    from bher.learner.trainer import resolve as resolve_derived
+    from bher.common.config.settings import resolve as resolve_derived
 
     return Context(args, resolve_derived(cfg, spec.horizon), spec, env, Keys(args.run))
 

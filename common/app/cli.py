@@ -6,8 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from bher.common.config import ConfigError, add_arguments, build_config, overrides_from_args
-from bher.common.envs import UnknownEnvironmentError
+from bher.common.config.settings import (
+    ConfigError,
+    add_arguments,
+    build_config,
+    overrides_from_args,
+)
+from bher.common.envs.registry import UnknownEnvironmentError
 
 
 def _train_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +35,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     cfg = build_config(file=args.config, overrides=overrides_from_args(args))
-    from bher.learner.trainer import train
+    from bher.common.app.trainer import train
 
     print(f"bher train: env {cfg.env}, {cfg.agent.heads} heads, {cfg.epochs} epochs x "
           f"{cfg.n_cycles} cycles x {cfg.n_batches} updates (batch {cfg.batch_size}), priority "
@@ -74,11 +79,11 @@ def _run_in_child(raw: list[str]) -> int:
     import signal
     import subprocess
 
-    from bher.common.process import PARENT_ENV
-    from bher.common.shm import prune_orphans
+    from bher.common.bus.process import PARENT_ENV
+    from bher.common.bus.shm import prune_orphans
 
     env = {**os.environ, "BHER_RUN_CHILD": "1", PARENT_ENV: str(os.getpid())}
-    child = subprocess.Popen([sys.executable, "-m", "bher.common.cli", *raw], env=env)
+    child = subprocess.Popen([sys.executable, "-m", "bher.common.app.cli", *raw], env=env)
 
     def forward(signum: int, _frame: object) -> None:
         child.send_signal(signum)  # Ctrl-C and SIGTERM go to the launcher, which stops cleanly
@@ -97,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
         return _run_in_child(args.raw_argv)
     import signal
 
-    from bher.common.process import watch_parent
+    from bher.common.bus.process import watch_parent
 
     watch_parent(signal.SIGINT)  # `bher run` killed: stop as on Ctrl-C, children included
     cfg = build_config(file=args.config, overrides=overrides_from_args(args))
@@ -105,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError("--actors must be >= 1")
     if args.tolerance < 0:
         raise ConfigError("--tolerance must be >= 0")
-    from bher.common.launch import Launcher
+    from bher.common.app.launch import Launcher
 
     print(f"bher run: env {cfg.env}, {cfg.agent.heads} heads on {args.actors} actor processes, "
           f"{cfg.epochs} epochs, priority {cfg.replay.priority}, "
@@ -127,7 +132,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _experiment_parser(sub: argparse._SubParsersAction) -> None:
-    from bher.common.variants import VARIANTS
+    from bher.common.config.variants import VARIANTS
 
     p = sub.add_parser(
         "experiment", help="run a grid of environments x variants x seeds (resumable)",
@@ -152,8 +157,8 @@ def _experiment_parser(sub: argparse._SubParsersAction) -> None:
 def _experiment(args: argparse.Namespace, extra: list[str]) -> int:
     import os
 
-    from bher.common.experiment import grid, run_grid
-    from bher.common.variants import VARIANTS
+    from bher.common.app.experiment import grid, run_grid
+    from bher.common.config.variants import VARIANTS
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
@@ -163,7 +168,7 @@ def _experiment(args: argparse.Namespace, extra: list[str]) -> int:
         raise ConfigError("--seeds and --jobs must be >= 1")
     for env in args.envs:  # fail before starting anything
         build_config(env, overrides={"variant": variants[0]})
-        from bher.common.envs import make_env
+        from bher.common.envs.registry import make_env
 
         make_env(env).close()
     jobs = min(args.jobs, os.cpu_count() or 1)
@@ -191,7 +196,7 @@ def _plot_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from bher.common.plotting import find_runs, plot_runs, table
+    from bher.common.app.plotting import find_runs, plot_runs, table
 
     runs = find_runs([Path(d) for d in args.dirs])
     if not runs:

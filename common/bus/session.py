@@ -19,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from bher.common.codec import MAX_MESSAGE_BYTES, ProtocolError, decode
+from bher.common.bus.codec import MAX_MESSAGE_BYTES, ProtocolError, decode
 
 log = logging.getLogger("bher.bus")
 BLOCK = zenoh.CongestionControl.BLOCK

@@ -20,12 +20,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from bher.common import bus
-from bher.common.config import TrainConfig, save_toml
-from bher.common.keys import Keys
-from bher.common.messages import decode_metrics, encode_control
-from bher.common.process import PARENT_ENV
-from bher.common.shm import prune_orphans
+from bher.common.bus import session as bus
+from bher.common.bus.keys import Keys
+from bher.common.bus.messages import decode_metrics, encode_control
+from bher.common.bus.process import PARENT_ENV
+from bher.common.bus.shm import prune_orphans
+from bher.common.config.settings import TrainConfig, save_toml
 
 log = logging.getLogger("bher.run")
 
@@ -86,8 +86,9 @@ class Launcher:
                  tolerance: float = 1.0, shm: bool = True, progress: bool = True,
                  child_args: list[str] | None = None,
                  until_success: float | None = None) -> None:
-        from bher.common.envs import make_env
-        from bher.learner.trainer import library_versions, resolve
+        from bher.common.config.settings import resolve
+        from bher.common.envs.registry import make_env
+        from bher.common.rundir import library_versions
 
         env = make_env(cfg.env)  # fails early, with the list of names, if unknown
         horizon = env.max_episode_steps
@@ -185,7 +186,7 @@ class Launcher:
         outcome.returncodes = {c.name: c.proc.returncode if c.proc else None for c in children}
         metrics = self.run_dir / "metrics.csv"
         if metrics.exists():
-            from bher.common.plotting import plot_success
+            from bher.common.app.plotting import plot_success
             from bher.learner.metrics import read_metrics
 
             outcome.success_rates = [r["success_rate"] for r in read_metrics(metrics)]

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from bher.common.config import AgentConfig
-from bher.common.networks import Actor, Critic, InputNorm
+from bher.common.config.settings import AgentConfig
+from bher.common.nets.networks import Actor, Critic, InputNorm
 from bher.common.types import EnvSpec
 
 

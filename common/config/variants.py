@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from bher.common.config.errors import ConfigError
+
 _HER: dict[str, Any] = {
     # baselines' HER network: every hidden layer ReLU; no random-action warm-up episodes
     "agent": {"heads": 1, "trunk": "relu"},
@@ -45,8 +47,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def variant_settings(name: str) -> dict[str, Any]:
-    from bher.common.config import ConfigError
-
     if name not in VARIANTS:
         raise ConfigError(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
     return {"variant": name, **VARIANTS[name]}

@@ -42,7 +42,7 @@ def grid(envs: list[str], variants: list[str], seeds: int, out: Path,
 
 
 def command(run: GridRun, extra: list[str]) -> list[str]:
-    cmd = [sys.executable, "-m", "bher.common.cli", "train", "--env", run.env, "--variant",
+    cmd = [sys.executable, "-m", "bher.common.app.cli", "train", "--env", run.env, "--variant",
            run.variant, "--seed", str(run.seed), "--out", str(run.out), "--torch-threads", "1",
            "--no-progress", *extra]
     if run.temperature is not None:

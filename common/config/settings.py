@@ -19,6 +19,9 @@ from typing import Any, get_type_hints
 
 import tomli_w
 
+from bher.common.config.errors import ConfigError
+from bher.common.config.variants import variant_settings
+
 PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
 UPDATE_MODES = ("batched", "sequential", "summed")
 EPISODE_PRIORITIES = ("uniform", "energy")
@@ -118,7 +121,7 @@ class TrainConfig:
 
     variant: str = "bher"
     """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original, her, herebp, cher
-    (see bher.common.variants)."""
+    (see bher.common.config.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
     HandReach, HandManipulatePenRotate) or any gymnasium goal-env id."""
@@ -165,7 +168,7 @@ class TrainConfig:
         return Path(self.out or f"runs/{self.env}-{self.variant}-s{self.seed}")
 
 
-# The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches (DESIGN.md §1).
+# The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches.
 # 30 epochs for goal reaching (batch 64), 100 for robotics control (batch 256).
 _GOAL_REACHING = {"epochs": 30, "batch_size": 64, "n_batches": 5}
 _ROBOTICS = {"epochs": 100, "batch_size": 256, "n_batches": 40, "n_cycles": 50}
@@ -182,10 +185,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 DEFAULT_PRESET: dict[str, Any] = {**_ROBOTICS, "replay": {"temperature": 7.0}}
 """Any other gymnasium goal env gets the authors' robotics settings."""
-
-
-class ConfigError(ValueError):
-    """A configuration value or key that cannot be used."""
 
 
 @cache
@@ -294,7 +293,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 
 
 def preset_for(env: str) -> dict[str, Any]:
-    from bher.common.envs import canonical_name
+    from bher.common.envs.registry import canonical_name
 
     return PRESETS.get(canonical_name(env), DEFAULT_PRESET)
 
@@ -318,8 +317,6 @@ def build_config(
     overrides = overrides or {}
     name = overrides.get("env") or env or from_file.get("env") or TrainConfig.env
     variant = overrides.get("variant") or from_file.get("variant") or TrainConfig.variant
-    from bher.common.variants import variant_settings
-
     cfg = TrainConfig()
     _merge(cfg, preset_for(name), "preset.")
     _merge(cfg, variant_settings(variant), "variant.")
@@ -398,3 +395,17 @@ def overrides_from_args(args: Any) -> dict[str, Any]:
             node = node.setdefault(parent, {})
         node[leaf] = value
     return out
+
+
+def rows_for(heads: list[int], cfg: TrainConfig) -> list[int]:
+    """The head of each environment row: every head `cycle_episodes / K` times."""
+    per_head = cfg.cycle_episodes() // cfg.agent.heads
+    return [h for h in heads for _ in range(per_head)]
+
+
+def resolve(cfg: TrainConfig, horizon: int) -> TrainConfig:
+    """Replace the 'derived' zeros (gamma, B_h size, refill) by the values used, in place."""
+    cfg.agent.gamma = cfg.gamma(horizon)
+    cfg.replay.her_buffer_size = cfg.her_buffer_size()
+    cfg.replay.refill = cfg.refill()
+    return cfg

@@ -11,7 +11,7 @@ import signal
 import sys
 import threading
 
-from bher.common import bus
+from bher.common.bus import session as bus
 
 
 def main(argv: list[str] | None = None) -> int:

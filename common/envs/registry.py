@@ -29,6 +29,8 @@ from typing import Any, Protocol, cast, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
+from bher.common.types import EnvSpec
+
 Obs = dict[str, np.ndarray]
 StepResult = tuple[Obs, float, bool, bool, dict[str, Any]]
 
@@ -688,3 +690,9 @@ def make_env(name: str, seed: int | None = None, *,
     if name not in gym.registry:
         raise _unknown(name)
     return GymGoalEnv(name, seed, max_episode_steps)
+
+
+def env_spec(env: GoalEnv) -> EnvSpec:
+    """The dimensions every process agrees on, from a built environment."""
+    return EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u,
+                   env.max_episode_steps)

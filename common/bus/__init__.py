@@ -1,0 +1,1 @@
+"""The bus layer: Zenoh sessions, the wire codec, message schemas, keys, process bootstrap."""

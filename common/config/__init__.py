@@ -1,0 +1,1 @@
+"""Run configuration: typed dataclasses, the paper's variants, memory estimates."""

@@ -1,0 +1,1 @@
+"""Goal-conditioned environments behind one interface, and the registry of their names."""

@@ -1,0 +1,1 @@
+"""Networks, input normalizers and the acting policy (torch, no bus)."""
