@@ -8,7 +8,13 @@ import threading
 from typing import Any
 
 from bher.actor.replica import HEAD_ENV, head_of
-from bher.common.bus.process import Context, add_config_arguments, base_parser, run_process
+from bher.common.bus.process import (
+    Context,
+    add_config_arguments,
+    base_parser,
+    run_process,
+)
+from bher.common.config.flags import add_pacing
 
 
 def make_parser():
@@ -28,8 +34,7 @@ def make_parser():
                        help="several heads in one process, e.g. 0-7 or 0,2,4 (K itself is "
                        "--agent.heads)")
     which.add_argument("--eval", action="store_true", help="run the evaluator")
-    p.add_argument("--sync", action="store_true",
-                   help="lock-step Algorithm 2: after each insert wait for the next weights")
+    add_pacing(p, tolerance=False)
     p.add_argument("--id", default=None, help="id in liveliness tokens (default: from heads)")
     add_config_arguments(p, no_alias=("agent.heads",))
     return p

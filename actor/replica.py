@@ -10,10 +10,8 @@ to the container id only, so the query goes to the DNS server itself.
 from __future__ import annotations
 
 import logging
-import random
 import re
 import socket
-import struct
 
 HEAD_ENV = "BHER_HEAD"
 
@@ -21,67 +19,29 @@ _REPLICA = re.compile(r"[-_](\d+)$")
 _REPLICA_HEAD = re.compile(r"^replica(?:\+(\d+))?$")
 
 
-def nameserver(resolv_conf: str = "/etc/resolv.conf") -> str:
+def reverse_dns(ip: str, server: str | None = None, port: int = 53,
+                timeout: float = 2.0) -> str:
+    """The name a DNS server gives to an address (one PTR query; dnspython). `server` defaults
+    to the first nameserver of /etc/resolv.conf (in a container: Docker's embedded DNS)."""
+    import dns.exception
+    import dns.resolver
+    import dns.reversename
+
+    resolver = dns.resolver.Resolver(configure=server is None)
+    if server is not None:
+        resolver.nameservers = [server]
+    resolver.port = port
     try:
-        with open(resolv_conf) as fh:
-            for line in fh:
-                parts = line.split()
-                if len(parts) >= 2 and parts[0] == "nameserver":
-                    return parts[1]
-    except OSError:
-        pass
-    return "127.0.0.11"  # Docker's embedded DNS
-
-
-def _read_name(msg: bytes, pos: int) -> tuple[str, int]:
-    """A (possibly compressed) domain name at `pos`; returns it and the position after it."""
-    labels, end, jumps = [], None, 0
-    while True:
-        n = msg[pos]
-        if n & 0xC0 == 0xC0:  # pointer
-            if end is None:
-                end = pos + 2
-            pos = ((n & 0x3F) << 8) | msg[pos + 1]
-            jumps += 1
-            if jumps > 32:
-                raise ValueError("DNS name compression loop")
-        elif n == 0:
-            return ".".join(labels), end if end is not None else pos + 1
-        else:
-            labels.append(msg[pos + 1:pos + 1 + n].decode("ascii", "replace"))
-            pos += 1 + n
-
-
-def reverse_dns(ip: str, server: str, port: int = 53, timeout: float = 2.0) -> str:
-    """The name a DNS server gives to an IPv4 address (one PTR query over UDP)."""
-    qid = random.randrange(1 << 16)
-    qname = b"".join(bytes([len(p)]) + p.encode() for p in
-                     [*reversed(ip.split(".")), "in-addr", "arpa"]) + b"\0"
-    query = struct.pack(">HHHHHH", qid, 0x0100, 1, 0, 0, 0) + qname + struct.pack(">HH", 12, 1)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.settimeout(timeout)
-        s.sendto(query, (server, port))
-        msg = s.recv(4096)
-    rid, flags, qd, an = struct.unpack(">HHHH", msg[:8])
-    if rid != qid or flags & 0x000F:
-        raise OSError(f"no PTR record for {ip} (DNS rcode {flags & 0x000F})")
-    pos = 12
-    for _ in range(qd):
-        pos = _read_name(msg, pos)[1] + 4
-    for _ in range(an):
-        pos = _read_name(msg, pos)[1]
-        rtype, _cls, _ttl, rdlen = struct.unpack(">HHIH", msg[pos:pos + 10])
-        pos += 10
-        if rtype == 12:
-            return _read_name(msg, pos)[0]
-        pos += rdlen
-    raise OSError(f"no PTR record for {ip}")
+        answer = resolver.resolve(dns.reversename.from_address(ip), "PTR", lifetime=timeout)
+    except dns.exception.DNSException as exc:
+        raise OSError(f"no PTR record for {ip}: {exc}") from None
+    return str(answer[0].target).rstrip(".")
 
 
 def replica_index(ip: str | None = None, server: str | None = None, port: int = 53) -> int:
     """This container's compose replica index (1-based), from its DNS name."""
     ip = ip or socket.gethostbyname(socket.gethostname())
-    name = reverse_dns(ip, server or nameserver(), port)
+    name = reverse_dns(ip, server, port)
     m = _REPLICA.search(name.split(".", 1)[0])
     if not m:
         raise ValueError(f"the DNS name {name!r} of {ip} ends in no replica index")
@@ -98,7 +58,7 @@ def head_of(value: str, n_heads: int, index: int | None = None) -> str:
         return str((index - 1 + offset) % n_heads)
     try:
         index = replica_index()
-    except (OSError, ValueError, IndexError, struct.error) as exc:
+    except (OSError, ValueError) as exc:
         raise ValueError(f"--head {value}: cannot find this container's replica index ({exc}); "
                          f"set {HEAD_ENV}=N or pass --head N") from None
     head = (index - 1 + offset) % n_heads

@@ -10,8 +10,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bher.common.envs.registry import GoalEnv
+from bher.common.envs.base import GoalEnv
 from bher.common.nets.policy import Policy
+from bher.common.rundir import derived_seed
 from bher.common.types import Episodes
 
 
@@ -25,7 +26,7 @@ class RolloutWorker:
         self.heads = np.asarray(heads, np.int64)
         self.horizon = envs[0].max_episode_steps
         self.rng = np.random.default_rng(seed)
-        self._seeds: list[int | None] = [seed * 1000 + i for i in range(len(envs))]
+        self._seeds: list[int | None] = [derived_seed(seed, "env", i) for i in range(len(envs))]
         self.steps = 0  # environment steps taken
 
     def _reset(self) -> list[dict[str, np.ndarray]]:

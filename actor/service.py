@@ -20,41 +20,49 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     Weights,
     decode_control,
-    decode_weights,
     encode_evaluations,
     encode_insert,
     encode_metrics,
+    weights_bytes_bound,
 )
+from bher.common.bus.weights import WeightsFollower
 from bher.common.config.settings import TrainConfig, rows_for
 from bher.common.envs.registry import make_env
 from bher.common.nets.policy import Policy
+from bher.common.rundir import derived_seed
 from bher.common.types import EnvSpec, Episodes
 
 log = logging.getLogger("bher.actor")
 
 
-MAX_QUEUED_EPOCHS = 64
-"""Epoch weights the evaluator holds at most while it catches up."""
-
-
 class _WeightsClient:
-    """Keeps the newest policy weights: from the subscription, or asked for when joining."""
+    """The process's policy weights (a `WeightsFollower`) and the run's stop signal."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, policy: Policy, role: str,
                  ident: str, keep_epoch_weights: bool = False) -> None:
-        self.session, self.keys, self.policy = session, keys, policy
+        self.policy = policy
+        self.follower = WeightsFollower(
+            session, keys.policy_weights, "policy", policy.actor.state_dict(),
+            policy.norm.state_dict(), lambda w: policy.load_weights(w.params, w.norm, w.version),
+            keep_epochs=keep_epoch_weights)
+        self.key = keys.policy_weights
         self.inbox = bus.Inbox(session)
-        self.inbox.subscriber("weights", keys.policy_weights)
+        self.inbox.subscriber("weights", keys.policy_weights, max_item_bytes=weights_bytes_bound(
+            policy.actor.state_dict(), policy.norm.state_dict()))
         # stop is seen at once, also while an insert is being retried (a tiny message, decoded
         # in the callback; it only sets an Event)
         self._control = session.declare_subscriber(keys.control, self._on_control)
         self.token = session.liveliness().declare_token(keys.alive(role, ident))
         self.stop_requested = threading.Event()
         self.errors = 0
-        self.keep_epoch_weights = keep_epoch_weights  # only the evaluator queues them
-        self.epoch_weights: deque[Weights] = deque()
-        self.instance = ""  # the learner process the current weights came from
-        self.received = 0  # weights taken so far
+
+    @property
+    def epoch_weights(self) -> deque[Weights]:
+        return self.follower.epoch_weights
+
+    @property
+    def received(self) -> int:
+        return self.follower.received
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -64,52 +72,27 @@ class _WeightsClient:
             self.errors += 1
             log.warning("ignored bad control message: %s", exc)
 
-    def _accept(self, payload: bytes) -> None:
-        w = decode_weights(payload, "policy", self.policy.actor.state_dict(),
-                           self.policy.norm.state_dict())
-        # newer, or from a restarted learner (which resumes at its checkpoint's version)
-        if w.version > self.policy.version or w.instance != self.instance:
-            if self.instance and w.instance != self.instance:
-                log.info("weights from a new learner process (version %d)", w.version)
-            self.policy.load_weights(w.params, w.norm, w.version)
-            self.instance = w.instance
-            self.received += 1
-        if w.epoch > 0 and self.keep_epoch_weights:
-            if len(self.epoch_weights) >= MAX_QUEUED_EPOCHS:  # bounded: the oldest goes
-                dropped = self.epoch_weights.popleft()
-                log.warning("evaluation of epoch %d skipped: %d epochs' weights already wait",
-                            dropped.epoch, MAX_QUEUED_EPOCHS)
-            self.epoch_weights.append(w)
-
     def poll(self, timeout: float = 0.0) -> None:
         """Take whatever arrived (waiting up to `timeout` for the first item)."""
         item = self.inbox.get(timeout)
         while item is not None:
-            name, payload = item
             try:
-                if name == "weights":
-                    self._accept(payload)
+                self.follower.offer(item[1])
             except ProtocolError as exc:
                 self.errors += 1
-                log.warning("ignored bad %s message: %s", name, exc)
+                log.warning("ignored bad weights: %s", exc)
             item = self.inbox.get(0.0)
 
     def join(self, stop: threading.Event) -> None:
         """Wait for the first weights: ask the learner's queryable, or wait for a publication."""
         warned = False
-        while self.policy.version < 0 and not (stop.is_set() or self.stop_requested.is_set()):
-            try:
-                self._accept(bus.request(self.session, self.keys.policy_weights, None, 2.0))
-            except (bus.NoReply, bus.RemoteError):
-                if not warned:
-                    log.warning("waiting for the learner's weights on %s",
-                                self.keys.policy_weights)
-                    warned = True
-            except ProtocolError as exc:
-                log.warning("bad weights from the learner: %s", exc)
+        while self.follower.version < 0 and not (stop.is_set() or self.stop_requested.is_set()):
+            if not self.follower.fetch(2.0) and not warned:
+                log.warning("waiting for the learner's weights on %s", self.key)
+                warned = True
             self.poll(timeout=0.5)
-        if self.policy.version >= 0:
-            log.info("weights version %d received", self.policy.version)
+        if self.follower.version >= 0:
+            log.info("weights version %d received", self.follower.version)
 
     def wait_newer(self, received: int, stop: Any) -> None:
         """Until weights newer than the `received`-th arrive (Algorithm 2's lock-step)."""
@@ -135,8 +118,8 @@ class ActorServer:
         self.policy = Policy(spec, cfg.agent)
         self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
         self.rows = rows_for(heads, cfg)  # the head of each env (HER-style: one head, 8 envs)
-        envs = [make_env(cfg.env) for _ in self.rows]
-        seed = cfg.seed * 7919 + 1 + min(heads)  # distinct per actor, fixed per head set
+        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in self.rows]
+        seed = derived_seed(cfg.seed, "actor", min(heads))
         self.worker = RolloutWorker(envs, self.policy, self.rows, seed=seed)
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
         self.unacked: deque[tuple[int, Episodes, int]] = deque()  # resent until acknowledged
@@ -152,7 +135,8 @@ class ActorServer:
             payload = encode_insert(self.ident, self.instance, seq, self.rows, episodes,
                                     version)
             try:
-                msg, w = bus.request_until_served(self.session, self.keys.insert, payload,
+                msg, w = bus.request_until_served(self.session, self.keys.insert(self.ident),
+                                                  payload,
                                                   self.request_timeout_s, stop, "replay", log)
             except bus.RemoteError as exc:  # refused for good: resending cannot help
                 log.error("the replay refused episodes %d: %s (dropped)", seq, exc)
@@ -183,7 +167,8 @@ class ActorServer:
                     "episodes": self.inserted, "env_steps": self.worker.steps,
                     "steps_per_s": episodes.n_episodes * episodes.horizon / play_s,
                     "train_success": float(episodes.success.mean()), "version": version,
-                    "insert_wait_s": waited}))
+                    "insert_wait_s": waited, "refused": self.refused,
+                    "bad_messages": self.weights.errors}))
                 if self.sync:  # Algorithm 2: the next cycle's episodes use the next weights
                     self.weights.wait_newer(received, stop_any)
         except InterruptedError:
@@ -207,15 +192,16 @@ class EvaluatorServer:
         self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
                                       keep_epoch_weights=True)
         rows = rows_for(list(range(cfg.agent.heads)), cfg)
-        self.worker = RolloutWorker([make_env(cfg.env) for _ in rows], self.policy, rows,
-                                    seed=cfg.seed + 10_000)
+        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in rows]
+        self.worker = RolloutWorker(envs, self.policy, rows,
+                                    seed=derived_seed(cfg.seed, "evaluate"))
         self.pub = bus.publisher(session, keys.metrics("evaluator"))
         # Every result so far, for a learner that missed publications (it was restarting).
         self.results: dict[int, tuple[float, str]] = {}  # epoch: (success, learner instance)
         self.current: int | None = None
         self._lock = threading.Lock()
         self._queries = bus.Inbox(session, maxsize=64)
-        self._queries.queryable("evaluations", keys.evaluations)
+        self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
         self._serving = threading.Event()
         self._server = threading.Thread(target=self._serve, name="evaluations", daemon=True)
         self._server.start()

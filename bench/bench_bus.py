@@ -63,13 +63,13 @@ def bus_round(shm: bool, persist: bool, spec: EnvSpec,
     try:
         payloads = [encode_insert("bench", "b", i, list(range(E)), episodes(spec, rng), 0)
                     for i in range(args.inserts + 2)]
-        bus.request_until_served(session, keys.insert, payloads[0], 30.0, stop, "replay",
+        bus.request_until_served(session, keys.insert("bench"), payloads[0], 30.0, stop, "replay",
                                  _quiet())
-        bus.request_until_served(session, keys.insert, payloads[1], 30.0, stop, "replay",
+        bus.request_until_served(session, keys.insert("bench"), payloads[1], 30.0, stop, "replay",
                                  _quiet())
-        t0 = time.perf_counter()
+        t0, key = time.perf_counter(), keys.insert("bench")
         for p in payloads[2:]:
-            assert decode(bus.request(session, keys.insert, p, 30.0))["type"] == "insert_ok"
+            assert decode(bus.request(session, key, p, 30.0))["type"] == "insert_ok"
         out["insert_tr_s"] = args.inserts * E * T / (time.perf_counter() - t0)
         req = encode_sample_request("bench", K, B)
         lat = []

@@ -17,7 +17,8 @@ import torch
 
 from bher.actor.rollout import RolloutWorker
 from bher.common.config.settings import AgentConfig
-from bher.common.envs.registry import env_spec, make_env
+from bher.common.envs.base import env_spec
+from bher.common.envs.registry import make_env
 from bher.common.nets.policy import Policy
 
 

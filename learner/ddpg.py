@@ -17,7 +17,6 @@ losses (per head k: critic (w * (Q_k - y_k)^2).mean(), actor (w * (-Q_k(pi_k) + 
 from __future__ import annotations
 
 import copy
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -200,20 +199,6 @@ def _tensors(state: dict) -> dict:
 
 def _arrays(state: dict) -> dict:
     return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
-
-
-def load_checkpoint_file(path: str | Path, device: torch.device | str = "cpu") -> dict:
-    """A learner checkpoint, loaded without unpickling code (weights_only); a damaged or
-    foreign file is a ValueError naming it and what to do."""
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # BadZipFile, EOFError, RuntimeError, UnpicklingError, ...
-        raise ValueError(f"cannot read the checkpoint {path} ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else 'damaged'}); move it "
-                         "away to start afresh, or put back a good copy") from None
-    if not isinstance(state, dict) or "agent" not in state:
-        raise ValueError(f"{path} is not a bher checkpoint (no agent state)")
-    return state
 
 
 def _head_adam(net: MultiHeadMLP, lr: float) -> HeadAdam:

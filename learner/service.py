@@ -13,7 +13,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import zenoh
 
@@ -30,12 +29,34 @@ from bher.common.bus.messages import (
     encode_sample_request,
     encode_weights,
 )
-from bher.common.config.settings import TrainConfig, to_dict
+from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
-from bher.learner.ddpg import MultiHeadDDPG, load_checkpoint_file
+from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
+from bher.learner.ddpg import MultiHeadDDPG
+from bher.learner.loop import LearnerLoop, Sample
 from bher.learner.metrics import MetricsLog
 
 log = logging.getLogger("bher.learner")
+
+
+class BusReplay:
+    """The learner's replay client over the bus: sample requests to the replay service, resent
+    while it is busy or away (`stop` ends the wait)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, spec: EnvSpec, ident: str,
+                 timeout_s: float, stop: Any) -> None:
+        self.session, self.keys, self.spec, self.ident = session, keys, spec, ident
+        self.timeout_s, self.stop = timeout_s, stop
+
+    def sample(self, heads: int, batch_size: int) -> Sample:
+        req = encode_sample_request(self.ident, heads, batch_size)
+        try:
+            msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
+                                              self.timeout_s, self.stop, "replay", log)
+        except bus.RemoteError as exc:  # e.g. a replay configured with another K
+            raise ValueError(f"the replay refused the sample request: {exc}") from exc
+        batch, norm, info = decode_batch(msg, self.spec, heads, batch_size)
+        return Sample(batch, norm["o"], norm["g"], info)
 
 
 class LearnerServer:
@@ -49,9 +70,7 @@ class LearnerServer:
         self.tensorboard = tensorboard
         torch.manual_seed(cfg.seed)
         self.agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon), device)
-        self.version = 0  # completed cycles; the weights published after cycle c carry c
-        self.batches_done = 0  # updates done in the current cycle
-        self._env_steps = 0  # as the replay counted them at the end of the last epoch
+        self.loop = LearnerLoop(self.agent, cfg, spec.horizon)
         self.pending: dict[int, dict[str, Any]] = {}  # epoch rows waiting for their evaluation
         self.wall_offset = 0.0
         self.resumed = False
@@ -65,11 +84,12 @@ class LearnerServer:
         self.pub_critic = bus.publisher(session, keys.critic_weights)
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
+        small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; metrics and control little
         self.inbox = bus.Inbox(session)
-        self.inbox.queryable("policy", keys.policy_weights)
-        self.inbox.queryable("critic", keys.critic_weights)
-        self.inbox.subscriber("eval", keys.metrics("evaluator"))
-        self.inbox.subscriber("control", keys.control)
+        self.inbox.queryable("policy", keys.policy_weights, small)
+        self.inbox.queryable("critic", keys.critic_weights, small)
+        self.inbox.subscriber("eval", keys.metrics("evaluator"), max_item_bytes=small)
+        self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
         self._server = threading.Thread(target=self._serve_inbox, name="learner-inbox",
                                         daemon=True)
@@ -119,64 +139,30 @@ class LearnerServer:
 
     # -- training -----------------------------------------------------------------------------
 
-    def _sample(self, stop: threading.Event) -> tuple[Any, dict[str, Any]]:
-        req = encode_sample_request(self.ident, self.cfg.agent.heads, self.cfg.batch_size)
-        try:
-            msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
-                                              self.request_timeout_s, stop, "replay", log)
-        except bus.RemoteError as exc:  # e.g. a replay configured with another K
-            raise ValueError(f"the replay refused the sample request: {exc}") from exc
-        batch, norm, info = decode_batch(msg, self.spec, self.cfg.agent.heads,
-                                         self.cfg.batch_size)
-        self.agent.set_normalizer(norm["o"], norm["g"])
-        return batch, info
+    @property
+    def version(self) -> int:
+        """Completed cycles; the weights published after cycle c carry c."""
+        return self.loop.version
 
     @property
     def epoch(self) -> int:
         """Completed epochs."""
-        return self.version // self.cfg.n_cycles
+        return self.loop.epoch
 
-    def _cycle(self, stop: Any) -> None:
-        """The rest of the current cycle: n_batches updates, targets, publish version + 1."""
-        cfg = self.cfg
-        while self.batches_done < cfg.n_batches:
-            batch, self._info = self._sample(stop)
-            self._stats.append(self.agent.update(batch))
-            self.batches_done += 1
-        self.agent.update_targets()
-        self.version += 1
-        self.batches_done = 0
-        closes = self.version % cfg.n_cycles == 0
+    def _cycle(self, replay: BusReplay) -> None:
+        """The rest of the current cycle, then publish its weights and a cycle event."""
+        closes = self.loop.cycle(replay)
         self.publish_weights(self.epoch if closes else 0)
         self.pub_metrics.put(encode_metrics("learner", "cycle", {
             "epoch": self.epoch + (0 if closes else 1),
-            "cycle": (self.version - 1) % cfg.n_cycles + 1, "version": self.version,
+            "cycle": (self.version - 1) % self.cfg.n_cycles + 1, "version": self.version,
             "updates": self.agent.updates}))
 
     def _end_epoch(self, start: float) -> None:
-        info, stats = self._info, self._stats
-        dt = max(time.perf_counter() - self._epoch_t0, 1e-9)
-        env_steps = int(info.get("inserted", 0)) * self.spec.horizon
-        epoch_steps, self._env_steps = env_steps - self._env_steps, env_steps
-
-        def mean(name: str) -> float:
-            return float(np.mean([getattr(s, name) for s in stats])) if stats else math.nan
-
-        row = {
-            "epoch": self.epoch, "env_steps": env_steps, "updates": self.agent.updates,
-            "success_rate": math.nan, "wall_s": round(time.perf_counter() - start, 3),
-            "critic_loss": mean("critic_loss"), "actor_loss": mean("actor_loss"),
-            "q_mean": mean("q_mean"),
-            "her_variance_relabeled": info.get("her_variance_relabeled", math.nan),
-            "her_variance_original": info.get("her_variance_original", math.nan),
-            "env_steps_per_s": round(epoch_steps / dt, 1),
-            "updates_per_s": round((self.agent.updates - self._epoch_updates0) / dt, 2),
-        }
+        row = self.loop.end_epoch(time.perf_counter() - start)
         self.pending[self.epoch] = row
         self.pub_metrics.put(encode_metrics("learner", "epoch", {
             k: v for k, v in row.items() if k != "success_rate"}))
-        self._stats, self._epoch_t0 = [], time.perf_counter()
-        self._epoch_updates0 = self.agent.updates
 
     def run(self, stop: threading.Event) -> list[float]:
         """Train up to cfg.epochs epochs (continuing a resumed run); returns the success rate
@@ -187,8 +173,8 @@ class LearnerServer:
         metrics = MetricsLog(self.run_dir, self.tensorboard, append=self.resumed)
         written: list[float] = []
         start = time.perf_counter() - self.wall_offset
-        self._stats, self._info = [], {}
-        self._epoch_t0, self._epoch_updates0 = time.perf_counter(), self.agent.updates
+        replay = BusReplay(self.session, self.keys, self.spec, self.ident,
+                           self.request_timeout_s, stop_any)
         self.publish_weights()
         if self.resumed:  # evaluations published while this learner was down
             self._fetch_evaluations()
@@ -199,7 +185,7 @@ class LearnerServer:
         finished = False
         try:
             while self.version < total and not stop_any.is_set():
-                self._cycle(stop_any)
+                self._cycle(replay)
                 if self.version % cfg.n_cycles == 0:
                     self._end_epoch(start)
                 self._flush(metrics, written)  # rows whose evaluation is in
@@ -296,20 +282,13 @@ class LearnerServer:
                      row["updates"], row["env_steps_per_s"], row["updates_per_s"])
 
     def save_checkpoint(self, start: float | None = None) -> Path:
-        """Everything to continue exactly: networks, targets, optimizers, normalizer, counters,
-        weights version, pending metrics rows, RNG state. Written then renamed (atomic)."""
-        path = self.run_dir / "checkpoint.pt"
-        tmp = path.with_suffix(".tmp")
+        """The learner's checkpoint (learner/checkpoint.py) with the rows still waiting for an
+        evaluation and the evaluations already in."""
         wall = time.perf_counter() - start if start is not None else self.wall_offset
         with self._lock:
             evals = dict(self._evals)
-        torch.save({"agent": self.agent.state_dict(), "config": to_dict(self.cfg),
-                    "spec": self.spec._asdict(), "version": self.version,
-                    "batches_done": self.batches_done, "epoch": self.epoch,
-                    "env_steps": self._env_steps, "pending": self.pending, "evals": evals,
-                    "wall_s": wall, "torch_rng": torch.get_rng_state()}, tmp)
-        tmp.replace(path)
-        return path
+        return save_checkpoint(self.run_dir / "checkpoint.pt", self.loop, self.cfg, self.spec,
+                               wall_s=wall, pending=self.pending, evals=evals)
 
     def _reconcile_metrics(self) -> None:
         """metrics.csv may be ahead of the checkpoint (rows written after it was saved): keep
@@ -336,9 +315,7 @@ class LearnerServer:
         if state.get("spec") != self.spec._asdict():
             raise ValueError(f"checkpoint {path} is for env dims {state['spec']}, "
                              f"not {self.spec._asdict()}")
-        self.agent.load_state_dict(state["agent"])
-        self.version, self.batches_done = int(state["version"]), int(state["batches_done"])
-        self._env_steps = int(state["env_steps"])
+        self.loop.load_state_dict(state)
         self.pending = dict(state["pending"])
         self._evals.update(state["evals"])
         self.wall_offset = float(state["wall_s"])

@@ -1,7 +1,7 @@
 """The replay's algorithm, free of any bus: B_o, 'future' relabeling, the producer that scores
 Q variance across heads, and B_h with its priority sampler (paper Algorithm 1).
 
-The synchronous trainer calls it directly; the replay service wraps it.
+`bher train` calls it in-process; the replay service wraps it.
 """
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ from collections.abc import Callable
 import numpy as np
 
 from bher.common.config.settings import TrainConfig
+from bher.common.envs.registry import goal_layout
 from bher.common.nets.normalizer import Normalizer
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay import cher
-from bher.replay.energy import episode_probs, goal_layout, trajectory_energy
+from bher.replay.energy import episode_probs, trajectory_energy
 from bher.replay.episodes import EpisodeBuffer
 from bher.replay.her_buffer import HERBuffer
 from bher.replay.relabel import (
@@ -39,14 +40,22 @@ class ReplayCore:
         self.energy = np.zeros(self.original.capacity)  # HEREBP: per stored episode
         self.layout = goal_layout(cfg.env, spec.goal_dim)
         self.sampled = 0  # minibatch draws, for CHER's curriculum
+        self.inserted, self.succeeded = 0, 0.0  # episodes in, and the sum of their successes
+        self.refill_due = 0.0  # transitions owed to B_h by the episodes inserted so far
         # Input statistics come from the data, so the replay owns them and hands them out.
         self.o_stats = Normalizer(spec.obs_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
         self.g_stats = Normalizer(spec.goal_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
 
-    def insert(self, episodes: Episodes) -> None:
+    def insert(self, episodes: Episodes, *, refill_credit: bool = True) -> None:
         """Store whole episodes in B_o and update the normalizer with them (as baselines: the
-        observations and hindsight-relabeled goals of the new episodes)."""
+        observations and hindsight-relabeled goals of the new episodes). Each episode owes B_h
+        its share of one cycle's refill (`refill_if_due`); warm-up episodes
+        (`refill_credit=False`) owe nothing."""
         slots = self.original.store(episodes)
+        self.inserted += episodes.n_episodes
+        self.succeeded += float(episodes.success.sum())
+        if refill_credit:
+            self.refill_due += episodes.n_episodes * self.cfg.refill() / self.cfg.cycle_episodes()
         if self.cfg.replay.episode_priority == "energy":
             r = self.cfg.replay
             self.energy[slots] = trajectory_energy(episodes.ag, self.layout, r.energy_dt,
@@ -65,6 +74,23 @@ class ReplayCore:
         # Scored in every mode, uniform included, so the ablations record the same variances.
         self.her.push(tr, score(tr))
         return tr
+
+    def refill_if_due(self, score: ScoreFn) -> bool:
+        """Algorithm 2, line 13, once a cycle's worth of episodes is in, however they arrived
+        (one insert per cycle in `bher train`, one per actor and cycle on the bus)."""
+        n = self.cfg.refill()
+        if self.refill_due < n - 1e-6:
+            return False
+        self.refill(score, n)
+        self.refill_due -= n
+        return True
+
+    def info(self) -> dict[str, float]:
+        """The counters a learner reads with every minibatch."""
+        rel, orig = self.her.variance_by_origin()
+        return {"inserted": self.inserted, "succeeded": self.succeeded,
+                "her_size": self.her.size, "her_variance_relabeled": rel,
+                "her_variance_original": orig}
 
     def _episode_p(self) -> np.ndarray | None:
         if self.cfg.replay.episode_priority != "energy":
@@ -105,6 +131,8 @@ class ReplayCore:
             "energy": self.energy[: self.original.size],
             "o_stats": self.o_stats.state_dict(), "g_stats": self.g_stats.state_dict(),
             "rng": self.rng.bit_generator.state, "sampled": self.sampled,
+            "inserted": self.inserted, "succeeded": self.succeeded,
+            "refill_due": self.refill_due,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -121,3 +149,7 @@ class ReplayCore:
         self.g_stats.load_state_dict(state["g_stats"])
         self.rng.bit_generator.state = state["rng"]
         self.sampled = int(state["sampled"])
+        # snapshots written before the core kept these counters: the service passes its own
+        self.inserted = int(state.get("inserted", self.original.size))
+        self.succeeded = float(state.get("succeeded", 0.0))
+        self.refill_due = float(state.get("refill_due", 0.0))

@@ -11,8 +11,8 @@ Each step contributes its energy increase clipped to [0, clip]; a trajectory's e
 and episodes are drawn from B_o in proportion to it (a small floor keeps every episode
 reachable).
 
-Which terms exist depends on the goal's layout, stated here explicitly (the paper notes that
-SawyerDoor has neither height nor rotation, so only kinetic energy remains):
+Which terms exist depends on the goal's layout, stated in each env's registry entry (the paper
+notes that SawyerDoor has neither height nor rotation, so only kinetic energy remains):
 - `points3`: one or more 3-D points, z the last coordinate (Fetch*, SawyerReach, HandReach'
   five fingertips): potential + kinetic per point, summed.
 - `pose7`: position (3) + quaternion (4) (HandManipulate*): potential + kinetic of the position,
@@ -27,25 +27,6 @@ import numpy as np
 
 GRAVITY = 9.81
 FLOOR = 1e-6
-
-_LAYOUTS = {"Point2DLargeEnv": "planar", "Reacher": "planar", "FetchReach": "points3",
-            "SawyerReach": "points3", "SawyerDoor": "vector", "HandReach": "points3",
-            "HandManipulatePenRotate": "pose7"}
-
-
-def goal_layout(env_name: str, goal_dim: int) -> str:
-    from bher.common.envs.registry import canonical_name
-
-    name = canonical_name(env_name)
-    if name in _LAYOUTS:
-        return _LAYOUTS[name]
-    if name.startswith("HandManipulate") and goal_dim == 7:
-        return "pose7"
-    if goal_dim == 2:
-        return "planar"
-    if goal_dim % 3 == 0:
-        return "points3"
-    return "vector"
 
 
 def _quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:

@@ -8,16 +8,14 @@ from pathlib import Path
 from typing import Any
 
 from bher.common.bus.process import Context, add_config_arguments, base_parser, run_process
+from bher.common.config.flags import add_pacing
 
 
 def make_parser():
     p = base_parser("bher-replay", "The BHER replay server: the original buffer B_o, 'future' "
                     "relabeling, Q-variance scoring with the learner's critic, the prioritized "
                     "HER buffer B_h and the samples-per-insert rate limiter, served over Zenoh.")
-    p.add_argument("--sync", action="store_true",
-                   help="lock-step Algorithm 2 (rate tolerance 0)")
-    p.add_argument("--tolerance", type=float, default=1.0,
-                   help="how many cycles actors or learner may run ahead of each other")
+    add_pacing(p)
     p.add_argument("--id", default="0", help="this replay's id in liveliness tokens")
     p.add_argument("--data-dir", default=None,
                    help="episode log and checkpoints (default runs/<run>/replay); a restart "

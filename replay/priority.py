@@ -14,13 +14,6 @@ import numpy as np
 from bher.common.config.settings import PRIORITY_MODES
 
 
-def eq2_priority(variance: np.ndarray, temperature: float, eps: float = 1e-6) -> np.ndarray:
-    """Paper eq. 2 literally, in float64: unnormalized after the power."""
-    v = np.asarray(variance, np.float64)
-    d = v.max() - v + eps
-    return (d / d.sum()) ** temperature
-
-
 def sampling_probs(variance: np.ndarray, mode: str, temperature: float,
                    eps: float = 1e-6) -> np.ndarray:
     """Probabilities (summing to 1) of drawing each transition of B_h."""

@@ -7,6 +7,7 @@ import torch
 
 from bher.common.config.settings import AgentConfig
 from bher.common.nets.networks import Critic, InputNorm, q_variance
+from bher.common.nets.normalizer import Normalizer
 from bher.common.nets.policy import make_critic
 from bher.common.types import EnvSpec, Transitions
 
@@ -21,25 +22,24 @@ def score(critic: Critic, norm: InputNorm, tr: Transitions,
 
 
 class VarianceScorer:
-    def __init__(self, spec: EnvSpec, cfg: AgentConfig, device: torch.device | str = "cpu") -> None:
+    """The critic's heads as the learner last published them, under the input statistics of
+    this replay's own data (`stats`, read at every scoring: the replay holds them, so they
+    need not come back from the learner a cycle late)."""
+
+    def __init__(self, spec: EnvSpec, cfg: AgentConfig, stats: tuple[Normalizer, Normalizer],
+                 device: torch.device | str = "cpu") -> None:
         self.device = torch.device(device)
         self.critic = make_critic(spec, cfg).to(self.device)
         self.norm = InputNorm(spec.obs_dim, spec.goal_dim, cfg.clip_obs, cfg.norm_clip).to(
             self.device)
+        self.stats = stats
         self.version = -1  # no critic from the learner yet: scores come from a random critic
-        self.instance = ""
 
-    def params_like(self) -> dict[str, torch.Tensor]:
-        return self.critic.state_dict()
-
-    def norm_like(self) -> dict[str, torch.Tensor]:
-        return self.norm.state_dict()
-
-    def load(self, params: dict[str, torch.Tensor], norm: dict[str, torch.Tensor],
-             version: int) -> None:
+    def load(self, params: dict[str, torch.Tensor], version: int) -> None:
         self.critic.load_state_dict(params)
-        self.norm.load_state_dict(norm)
         self.version = version
 
     def __call__(self, tr: Transitions) -> np.ndarray:
+        o, g = self.stats
+        self.norm.set_stats(o.torch_stats(self.device), g.torch_stats(self.device))
         return score(self.critic, self.norm, tr, self.device)

@@ -36,13 +36,16 @@ from bher.common.bus.messages import (
     decode_control,
     decode_insert,
     decode_sample_request,
-    decode_weights,
     encode_batch,
     encode_metrics,
     encode_norm,
+    insert_bytes_bound,
+    weights_bytes_bound,
 )
+from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
 from bher.common.config.settings import TrainConfig
+from bher.common.rundir import derived_seed
 from bher.common.types import EnvSpec
 from bher.replay import snapshot
 from bher.replay.core import ReplayCore
@@ -70,8 +73,14 @@ class ReplayServer:
                  data_dir: Path | None = None, checkpoint_s: float = 60.0,
                  max_parked: int = 4096, min_free_bytes: int = 16 << 20) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
-        self.core = ReplayCore(cfg, spec, reward_fn, np.random.default_rng(cfg.seed + 1))
-        self.scorer = VarianceScorer(spec, cfg.agent, device)
+        rng = np.random.default_rng(derived_seed(cfg.seed, "replay"))
+        self.core = ReplayCore(cfg, spec, reward_fn, rng)
+        self.scorer = VarianceScorer(spec, cfg.agent, (self.core.o_stats, self.core.g_stats),
+                                     device)
+        self.critic = WeightsFollower(session, keys.critic_weights, "critic",
+                                      self.scorer.critic.state_dict(),
+                                      self.scorer.norm.state_dict(),
+                                      lambda w: self.scorer.load(w.params, w.version))
         self.limiter = RateLimiter(cfg.cycle_episodes(), cfg.n_batches, tolerance)
         self.park_s, self.stats_every_s = park_s, stats_every_s
         self.errors: Counter[str] = Counter()
@@ -79,7 +88,6 @@ class ReplayServer:
         self.wait_s: Counter[str] = Counter()
         self.last_seq: dict[tuple[str, str], int] = {}  # (actor, instance): last acknowledged
         self.inserts_by_actor: Counter[str] = Counter()
-        self._refill_due = 0.0
         self.parked: deque[tuple[str, zenoh.Query, Any, float]] = deque()
         self.max_parked = max_parked
         self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
@@ -92,12 +100,16 @@ class ReplayServer:
         if data_dir is not None:
             self.log = EpisodeLog(Path(data_dir) / "log")
             self._restore()
+        # every key refuses, before copying it, a message bigger than a valid one can be
+        small = bus.SMALL_MESSAGE_BYTES
         self.inbox = bus.Inbox(session)
-        self.inbox.queryable("insert", keys.insert)
-        self.inbox.queryable("sample", keys.sample)
-        self.inbox.queryable("stats", keys.stats)
-        self.inbox.subscriber("critic", keys.critic_weights)
-        self.inbox.subscriber("control", keys.control)
+        self.inbox.queryable("insert", keys.all_inserts,
+                             insert_bytes_bound(spec, cfg.cycle_episodes()))
+        self.inbox.queryable("sample", keys.sample, small)
+        self.inbox.queryable("stats", keys.stats, small)
+        self.inbox.subscriber("critic", keys.critic_weights, max_item_bytes=weights_bytes_bound(
+            self.scorer.critic.state_dict(), self.scorer.norm.state_dict()))
+        self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.metrics_pub = bus.publisher(session, keys.metrics("replay"))
         self.token = session.liveliness().declare_token(keys.alive("replay", ident))
 
@@ -120,10 +132,7 @@ class ReplayServer:
         self.last_seq[key] = req.seq
         while len(self.last_seq) > MAX_DEDUP_ENTRIES:
             self.last_seq.pop(next(iter(self.last_seq)))
-        self._refill_due += n * self.cfg.refill() / self.cfg.cycle_episodes()
-        if self._refill_due >= self.cfg.refill() - 1e-6:  # one cycle's worth of episodes is in
-            self.core.refill(self.scorer)
-            self._refill_due -= self.cfg.refill()
+        self.core.refill_if_due(self.scorer)
 
     def _try_insert(self, query: zenoh.Query, item: tuple[InsertRequest, bytes],
                     since: float) -> bool:
@@ -198,11 +207,8 @@ class ReplayServer:
             self.log.append(SAMPLED_RECORD)
         waited = time.monotonic() - since
         self.wait_s["sample"] += waited
-        rel, orig = self.core.her.variance_by_origin()
-        info = {"waited_s": waited, "inserted": self.limiter.inserted,
-                "sampled": self.limiter.sampled, "her_size": self.core.her.size,
-                "critic_version": self.scorer.version, "her_variance_relabeled": rel,
-                "her_variance_original": orig}
+        info = {**self.core.info(), "waited_s": waited, "sampled": self.limiter.sampled,
+                "critic_version": self.scorer.version}
         norm = encode_norm(self.core.o_stats.state_dict(), self.core.g_stats.state_dict())
         self._reply_after_sync(query, encode_batch(batch, norm, info))
         return True
@@ -219,7 +225,9 @@ class ReplayServer:
             "original_episodes": self.core.original.size,
             "original_transitions": self.core.original.n_transitions,
             "her_size": self.core.her.size, "critic_version": self.scorer.version,
-            "parked": len(self.parked), "errors": dict(self.errors),
+            "parked": len(self.parked), "busy_inserts": self.counts["busy_insert"],
+            "busy_samples": self.counts["busy_sample"], "inbox_dropped": self.inbox.dropped,
+            "errors": dict(self.errors),
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
             self.counts["duplicate_inserts"], "insert_wait_s": float(self.wait_s["insert"]),
             "sample_wait_s": float(self.wait_s["sample"]), "her_variance_relabeled": rel,
@@ -243,6 +251,10 @@ class ReplayServer:
             try:
                 req = decode_insert(raw, self.spec, self.cfg.agent.heads,
                                     self.cfg.cycle_episodes())
+                sender = str(bus.query_key(item)).rsplit("/", 1)[-1]
+                if req.actor != sender:  # the key names the sender, never the payload alone
+                    raise ProtocolError("bad_field", f"actor {req.actor!r} inserts on the key "
+                                        f"of actor {sender!r}")
             except ProtocolError as exc:
                 return self._fault(item, exc, "insert")
             if not self._try_insert(item, (req, raw), now):
@@ -256,13 +268,9 @@ class ReplayServer:
                 self._park("sample", item, sreq, now)
         elif name == "critic":
             try:
-                w = decode_weights(item, "critic", self.scorer.params_like(),
-                                   self.scorer.norm_like())
+                self.critic.offer(item)
             except ProtocolError as exc:
                 return self._fault(None, exc, "critic weights")
-            if w.version >= self.scorer.version or w.instance != self.scorer.instance:
-                self.scorer.load(w.params, w.norm, w.version)
-                self.scorer.instance = w.instance
         elif name == "control":
             try:
                 if decode_control(item) == "stop":
@@ -290,10 +298,7 @@ class ReplayServer:
 
     def fetch_critic(self) -> None:
         """Late start: ask the learner's queryable for the current critic (if it is up)."""
-        try:
-            payload = bus.request(self.session, self.keys.critic_weights, None, timeout=2.0)
-            self._handle("critic", payload)
-        except (bus.NoReply, bus.RemoteError):
+        if not self.critic.fetch():
             log.info("no learner yet; scoring with a random critic until its weights arrive")
 
     def serve(self, stop: threading.Event) -> None:
@@ -355,7 +360,7 @@ class ReplayServer:
         state = {"core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
                  "last_seq": [[a, i, s] for (a, i), s in self.last_seq.items()],
                  "inserts_by_actor": dict(self.inserts_by_actor),
-                 "refill_due": self._refill_due, "log_segment": pos.segment,
+                 "log_segment": pos.segment,
                  "log_offset": pos.offset}
         try:
             size = snapshot.save(Path(self.data_dir) / "replay.npz", state)  # type: ignore[arg-type]
@@ -385,7 +390,9 @@ class ReplayServer:
                                  "start afresh)") from None
             self.last_seq = {(a, i): int(s) for a, i, s in state["last_seq"]}
             self.inserts_by_actor = Counter(state["inserts_by_actor"])
-            self._refill_due = float(state["refill_due"])
+            if "inserted" not in state["core"]:  # a snapshot from before the core counted
+                self.core.inserted = self.limiter.inserted
+                self.core.refill_due = float(state.get("refill_due", 0.0))
             pos = LogPosition(int(state["log_segment"]), int(state["log_offset"]))
             self.restored["checkpoint_episodes"] = self.core.original.size
         segments = self.log.segments()

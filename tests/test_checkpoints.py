@@ -17,7 +17,8 @@ from bher.common.bus.keys import Keys
 from bher.common.config.settings import AgentConfig, build_config
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec
-from bher.learner.ddpg import MultiHeadDDPG, load_checkpoint_file
+from bher.learner.checkpoint import load_checkpoint_file
+from bher.learner.ddpg import MultiHeadDDPG
 from bher.replay.service import ReplayServer
 
 SPEC = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=1.0, horizon=50)

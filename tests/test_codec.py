@@ -228,8 +228,9 @@ def test_array_not_finite(bad: float, dtype: str) -> None:
 @pytest.mark.parametrize("name", ["a", "run1", "Z9", "my-run_2.b", "0", "x" * 64, "a.."])
 def test_valid_names(name: str) -> None:
     k = Keys(name)
-    keys = [k.insert, k.sample, k.stats, k.policy_weights, k.critic_weights, k.metrics("actor-0"),
-            k.all_metrics, k.control, k.alive("actor", "3"), k.all_alive(), k.all_alive("replay")]
+    keys = [k.insert("h0"), k.all_inserts, k.sample, k.stats, k.policy_weights,
+            k.critic_weights, k.metrics("actor-0"), k.all_metrics, k.control,
+            k.alive("actor", "3"), k.all_alive(), k.all_alive("replay")]
     assert all(key.startswith(f"bher/{name}/") for key in keys) and k.root == f"bher/{name}"
     assert len(set(keys)) == len(keys)
     assert check_name(name, "x") == name

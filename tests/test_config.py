@@ -5,7 +5,6 @@ import argparse
 import pytest
 
 from bher.common.config.settings import (
-    PRESETS,
     ConfigError,
     TrainConfig,
     add_arguments,
@@ -15,6 +14,7 @@ from bher.common.config.settings import (
     overrides_from_args,
     save_toml,
 )
+from bher.common.envs.registry import DEFAULT_PRESET, ENVS, PAPER_ENVS
 
 
 def test_presets_follow_the_paper_and_the_authors() -> None:
@@ -25,8 +25,9 @@ def test_presets_follow_the_paper_and_the_authors() -> None:
     assert door.replay.temperature == 1.0 and door.epochs == 100
     assert (hand.n_cycles, hand.batch_size, hand.n_batches, hand.epochs) == (50, 256, 40, 100)
     assert build_config("SawyerReach").replay.temperature == 7.0
-    assert set(PRESETS) == {"Point2DLargeEnv", "Reacher", "FetchReach", "SawyerReach",
-                            "SawyerDoor", "HandReach", "HandManipulatePenRotate"}
+    assert PAPER_ENVS == ("Point2DLargeEnv", "Reacher", "FetchReach", "SawyerReach",
+                          "SawyerDoor", "HandReach", "HandManipulatePenRotate")
+    assert all(ENVS[e].preset is not DEFAULT_PRESET for e in PAPER_ENVS)  # each its own
     assert p2d.her_buffer_size() == 64 * 5 * 8 and p2d.gamma(50) == pytest.approx(0.98)
 
 

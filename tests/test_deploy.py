@@ -457,3 +457,68 @@ def test_child_logs_are_capped_and_the_child_keeps_writing(tmp_path) -> None:
     latest = path.read_text()
     assert "line 399" in latest and len(latest) < 400 * 220
     assert not latest.startswith("\0")  # appends land at the new end, no hole
+
+
+def _acl_allows(role: str, message: str, key: str) -> bool:
+    """Whether deploy/router-secure.json5 lets `role` send `message` on `key` (ingress)."""
+    import json
+
+    cfg = zenoh.Config.from_file(str(DEPLOY / "router-secure.json5"))
+    rules = {r["id"]: r for r in json.loads(cfg.get_json("access_control/rules"))}
+    policy = next(p for p in json.loads(cfg.get_json("access_control/policies"))
+                  if role in p["subjects"])
+    ke = zenoh.KeyExpr(key)
+    return any(r["permission"] == "allow" and "ingress" in r["flows"]
+               and message in r["messages"]
+               and any(zenoh.KeyExpr(k).includes(ke) for k in r["key_exprs"])
+               for r in (rules[i] for i in policy["rules"]))
+
+
+def test_every_key_has_an_acl_rule_for_each_role_that_uses_it() -> None:
+    """Each key of bher.common.bus.keys, with every role that uses it and how (from the code),
+    is allowed by the secured router's ACL. A new key fails here until it is in this table,
+    and then until deploy/router-secure.json5 has a rule for it."""
+    import inspect
+
+    from bher.common.bus.keys import Keys
+
+    k = Keys("r")
+    roles = ("learner", "replay", "actor", "evaluator", "monitor")
+    uses: dict[str, list[tuple[str, str, str]]] = {
+        "insert": [("actor", "query", k.insert("h0-3"))],
+        "all_inserts": [("replay", "declare_queryable", k.all_inserts)],
+        "sample": [("replay", "declare_queryable", k.sample), ("learner", "query", k.sample)],
+        "stats": [("replay", "declare_queryable", k.stats),
+                  *((r, "query", k.stats) for r in roles)],
+        "policy_weights": [("learner", "put", k.policy_weights),
+                           ("learner", "declare_queryable", k.policy_weights),
+                           *((r, m, k.policy_weights) for r in ("actor", "evaluator")
+                             for m in ("declare_subscriber", "query"))],
+        "critic_weights": [("learner", "put", k.critic_weights),
+                           ("learner", "declare_queryable", k.critic_weights),
+                           ("replay", "declare_subscriber", k.critic_weights),
+                           ("replay", "query", k.critic_weights)],
+        "metrics": [("learner", "put", k.metrics("learner")),
+                    ("replay", "put", k.metrics("replay")),
+                    ("actor", "put", k.metrics("actor-0-3")),
+                    ("evaluator", "put", k.metrics("evaluator")),
+                    ("learner", "declare_subscriber", k.metrics("evaluator"))],
+        "all_metrics": [("monitor", "declare_subscriber", k.all_metrics)],
+        "evaluations": [("evaluator", "declare_queryable", k.evaluations),
+                        ("learner", "query", k.evaluations)],
+        "control": [("learner", "put", k.control), ("monitor", "put", k.control),
+                    *((r, "declare_subscriber", k.control) for r in roles)],
+        "alive": [(r, "liveliness_token", k.alive(r, "0"))
+                  for r in ("learner", "replay", "actor", "evaluator")],
+        "all_alive": [(r, m, k.all_alive("evaluator")) for r in roles if r != "monitor"
+                      for m in ("declare_liveliness_subscriber", "liveliness_query")],
+    }
+    members = {name for name, _ in inspect.getmembers(Keys)
+               if not name.startswith("_") and name not in ("run", "root")}
+    assert members == set(uses), f"keys without an ACL entry in this test: {members - set(uses)}"
+    denied = [u for us in uses.values() for u in us if not _acl_allows(*u)]
+    assert not denied, f"not allowed by deploy/router-secure.json5: {denied}"
+    # and the ACL is not simply open: a role may not act for another
+    assert not _acl_allows("actor", "query", k.sample)
+    assert not _acl_allows("actor", "put", k.metrics("evaluator"))
+    assert not _acl_allows("replay", "put", k.policy_weights)

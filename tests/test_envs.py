@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
 
-from bher.common.envs.registry import (
-    PAPER_ENVS,
-    GoalEnv,
-    GymGoalEnv,
-    Point2DLargeEnv,
-    UnknownEnvironmentError,
-    canonical_name,
-    make_env,
-)
+from bher.common.envs.base import GoalEnv, UnknownEnvironmentError
+from bher.common.envs.gym_goal import GymGoalEnv
+from bher.common.envs.point2d import Point2DLargeEnv
+from bher.common.envs.registry import PAPER_ENVS, canonical_name, make_env
 
 ENVS = [*PAPER_ENVS, "reach-v3", "door-open-v3", "FetchPush-v4", "PointMaze_UMaze-v3"]
 # Success threshold on ||ag - g|| (None: HandManipulatePenRotate, a rotation goal).
@@ -157,6 +153,34 @@ def test_unknown_name_lists_known_names() -> None:
     for name in PAPER_ENVS:
         assert name in str(info.value)
     assert "gymnasium" in str(info.value)
+
+
+PLUGIN = """
+import gymnasium as gym
+
+gym.register(id="PluginReach-v0", max_episode_steps=50, kwargs={"reward_type": "sparse"},
+             entry_point="gymnasium_robotics.envs.fetch.reach:MujocoFetchReachEnv")
+"""
+
+
+def test_third_party_goal_envs_load_as_gymnasium_users_expect(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A package that registers an env on import: named as module:EnvId (gym.make's form), or
+    imported first through env_packages (rl-zoo's --gym-packages); a wrong package is an
+    UnknownEnvironmentError naming it."""
+    (tmp_path / "bher_plugin_envs.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(UnknownEnvironmentError):
+        make_env("PluginReach-v0")  # nothing imported its package yet
+    env = make_env("bher_plugin_envs:PluginReach-v0", seed=0)
+    assert (env.observation_dim, env.goal_dim, env.action_dim) == (10, 3, 4)
+    assert env.name == "bher_plugin_envs:PluginReach-v0"
+    env.close()
+    make_env("PluginReach-v0", packages="bher_plugin_envs").close()
+    with pytest.raises(UnknownEnvironmentError, match="no_such_env_pkg"):
+        make_env("FetchReach", packages="no_such_env_pkg")
+    with pytest.raises(UnknownEnvironmentError, match="no_such_env_pkg"):
+        make_env("no_such_env_pkg:Reach-v0")
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "FetchReachDense-v4"])

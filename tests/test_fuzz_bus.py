@@ -14,7 +14,6 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bher.common.app.trainer import resolve
 from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
@@ -25,7 +24,7 @@ from bher.common.bus.messages import (
     encode_sample_request,
     encode_weights,
 )
-from bher.common.config.settings import build_config
+from bher.common.config.settings import build_config, resolve
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.service import LearnerServer
@@ -153,7 +152,7 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
         return
     errors_before = replay.stats()["errors_total"]
     if kind in ("insert", "sample"):
-        key = KEYS.insert if kind == "insert" else KEYS.sample
+        key = KEYS.insert("f") if kind == "insert" else KEYS.sample
         try:
             reply = decode(bus.request(s, key, payload, timeout=5.0))
             pytest.fail(f"a bad {kind} was answered {reply.get('type')}")

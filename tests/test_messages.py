@@ -111,7 +111,7 @@ def test_sample_batch_metrics_control_round_trips() -> None:
         np.testing.assert_array_equal(gnorm[side]["sum"], norm[f"{side}_sum"])
         np.testing.assert_array_equal(gnorm[side]["sumsq"], norm[f"{side}_sumsq"])
         assert gnorm[side]["count"] == n
-    assert info["waited_s"] == 0.5 and info["tag"] == "x"
+    assert info["waited_s"] == 0.5 and "tag" not in info  # the learner reads numbers only
     assert DECODERS["batch"](batch_msg({"o_count": 0, "g_count": 0.0}))[1]["o"]["count"] == 0
     values = {"loss": 0.25, "step": 3, "env": "Point2D", "big": -1e300}
     assert DECODERS["metrics"](m.encode_metrics("l", "epoch", values)) == ("l", "epoch", values)
@@ -199,6 +199,9 @@ CASES = [
          "decode_norm: `count < 0` is False for NaN, so a NaN count is accepted"),
     case("batch", batch_msg({"g_count": float("inf")}), "bad_field",
          "decode_norm: an infinite normalizer count is accepted"),
+    *[case("batch", batch_msg(**info), "bad_field", "the learner computes with these counters")
+      for info in ({"inserted": -1}, {"inserted": 2.5}, {"inserted": 3, "succeeded": 4},
+                   {"inserted": 3, "succeeded": float("nan")}, {"succeeded": -1.0})],
     *[case("weights", weights_msg(*args), code) for args, code in (
         (({"kind": "critic"},), "wrong_type"), (({"kind": 1},), "bad_field"),
         ((None, {"2.bias": DROP}), "bad_field"), ((None, {"3.w": np.zeros(2, F32)}), "bad_field"),

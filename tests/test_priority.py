@@ -6,7 +6,14 @@ from scipy import stats
 
 from bher.common.types import Transitions
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.priority import eq2_priority, loss_weights, sample_indices, sampling_probs
+from bher.replay.priority import loss_weights, sample_indices, sampling_probs
+
+
+def eq2_priority(variance: np.ndarray, temperature: float, eps: float = 1e-6) -> np.ndarray:
+    """Paper eq. 2 literally, in float64, unnormalized after the power (the test's oracle)."""
+    v = np.asarray(variance, np.float64)
+    d = v.max() - v + eps
+    return (d / d.sum()) ** temperature
 
 
 def test_eq2_against_a_hand_computation() -> None:

@@ -67,7 +67,7 @@ def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) 
         wait_for(lambda: stats(s, run), 60, "the replay")
         for i in range(24):
             ep = episodes(i)
-            reply = decode(bus.request(s, Keys(run).insert,
+            reply = decode(bus.request(s, Keys(run).insert("t"),
                                        encode_insert("t", "x", i, [0, 1], ep, 0), 10.0))
             assert reply["type"] == "insert_ok", reply
             acked.append(ep)
@@ -86,7 +86,7 @@ def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) 
         assert st["original_digest"] == digest_of(acked), "stored episodes differ from the acked"
         assert st["restored_checkpoint_episodes"] >= 24 and st["restored_log_episodes"] > 0
         # a resend of an acknowledged insert is recognised after the restart too
-        again = decode(bus.request(s, Keys(run).insert,
+        again = decode(bus.request(s, Keys(run).insert("t"),
                                    encode_insert("t", "x", 23, [0, 1], acked[-1], 0), 10.0))
         assert again["duplicate"] is True
     finally:

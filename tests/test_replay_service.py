@@ -21,6 +21,7 @@ from bher.common.bus.messages import (
     decode_batch,
     encode_insert,
     encode_sample_request,
+    insert_bytes_bound,
 )
 from bher.common.config.settings import build_config
 from bher.common.envs.registry import make_env
@@ -72,25 +73,25 @@ def test_insert_sample_and_lock_step_backpressure(replay) -> None:
     keys = Keys("t")
     sample_req = encode_sample_request("L", K, 16)
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # no data yet: held, then busy
-    ack = _ask(s, keys.insert, encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
+    ack = _ask(s, keys.insert("a"), encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
     assert ack["type"] == "insert_ok" and ack["stored"] == 2
     # sync: the next cycle's episodes wait until the learner drew this cycle's 2 minibatches
-    assert _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+    assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
         "type"] == "busy"
     for _ in range(2):
         batch, norm, info = decode_batch(_ask(s, keys.sample, sample_req), spec, K, 16)
         assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
         assert norm["o"]["count"] > 0 and info["her_size"] > 0
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # learner may not run ahead
-    assert _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+    assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
         "stored"] == 2
     # a resend of an acknowledged insert is acknowledged again but not stored twice
-    dup = _ask(s, keys.insert, encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))
+    dup = _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))
     assert dup["duplicate"] is True and dup["stored"] == 0
     # a restarted actor (new instance) starts again at seq 0, and is stored
     assert _ask(s, keys.sample, sample_req)["type"] == "batch"
     assert _ask(s, keys.sample, sample_req)["type"] == "batch"
-    fresh = _ask(s, keys.insert, encode_insert("a", "i2", 0, [0, 1], _episodes(spec, 2, 2), 0))
+    fresh = _ask(s, keys.insert("a"), encode_insert("a", "i2", 0, [0, 1], _episodes(spec, 2, 2), 0))
     assert fresh["stored"] == 2
     st = _stats(s)
     assert st["inserted_episodes"] == 6 and st["original_episodes"] == 6
@@ -125,8 +126,19 @@ def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -
     keys = Keys("t")
     for code, payload in _bad_inserts(spec):
         with pytest.raises(bus.RemoteError) as info:
-            bus.request(s, keys.insert, payload, timeout=5.0)
+            bus.request(s, keys.insert("a"), payload, timeout=5.0)
         assert info.value.code == code, (code, str(info.value))
+    # a message bigger than any valid insert is refused before it is copied
+    bound = insert_bytes_bound(spec, server.cfg.cycle_episodes())
+    oversized = server.inbox.oversized
+    with pytest.raises(bus.RemoteError) as info:
+        bus.request(s, keys.insert("a"), b"\0" * (bound + 1), timeout=5.0)
+    assert info.value.code == "too_large" and server.inbox.oversized == oversized + 1
+    # the key names the actor: a payload claiming another actor is refused
+    with pytest.raises(bus.RemoteError) as info:
+        bus.request(s, keys.insert("b"), encode_insert("a", "i9", 0, [0], _episodes(spec, 1), 0),
+                    timeout=5.0)
+    assert info.value.code == "bad_field" and "key of actor 'b'" in str(info.value)
     for payload in (encode_sample_request("L", K + 1, 16), encode_sample_request("L", K, 0),
                     b"garbage"):
         with pytest.raises(bus.RemoteError):
@@ -136,9 +148,9 @@ def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -
     st = _stats(s)
     assert st["inserted_episodes"] == 0 and st["original_episodes"] == 0
     assert st["her_size"] == 0 and st["critic_version"] == -1
-    assert st["errors_total"] == len(_bad_inserts(spec)) + 3 + 1
+    assert st["errors_total"] == len(_bad_inserts(spec)) + 2 + 3 + 1
     # and the replay still serves good requests
-    ack = _ask(s, keys.insert, encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
+    ack = _ask(s, keys.insert("a"), encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
     assert ack["stored"] == 2
 
 
@@ -170,7 +182,7 @@ def test_full_disk_refuses_inserts_keeps_sampling_and_recovers(small_disk, clien
     s = client()
     try:
         def insert(seq: int) -> dict:
-            return _ask(s, Keys("t").insert, encode_insert("a", "i", seq, [0, 1],
+            return _ask(s, Keys("t").insert("a"), encode_insert("a", "i", seq, [0, 1],
                                                            _episodes(spec, 2, seq), 0))
 
         assert insert(0)["type"] == "insert_ok"
@@ -206,11 +218,11 @@ def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypat
     s = client()
     try:
         for i in range(5):  # five actor restarts: five instances
-            ack = _ask(s, Keys("t").insert, encode_insert("a", f"inst{i}", 0, [0, 1],
+            ack = _ask(s, Keys("t").insert("a"), encode_insert("a", f"inst{i}", 0, [0, 1],
                                                           _episodes(spec, 2, i), 0))
             assert ack["type"] == "insert_ok" and not ack["duplicate"]
         assert list(server.last_seq) == [("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
-        again = _ask(s, Keys("t").insert, encode_insert("a", "inst4", 0, [0, 1],
+        again = _ask(s, Keys("t").insert("a"), encode_insert("a", "inst4", 0, [0, 1],
                                                         _episodes(spec, 2, 4), 0))
         assert again["duplicate"]  # the latest instances are still deduplicated
     finally:

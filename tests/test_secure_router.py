@@ -255,7 +255,7 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     entities.append(rogue.declare_queryable(f"{root}/weights/policy", lambda q: (
         q.reply(q.key_expr, zenoh.ZBytes(forged)), q.drop())))
     swallowed: list[str] = []
-    for key in ("replay/insert", "replay/sample"):
+    for key in ("replay/insert/*", "replay/sample"):
         entities.append(rogue.declare_queryable(f"{root}/{key}", lambda q: (
             swallowed.append(str(q.key_expr)), q.drop())))
     time.sleep(0.5)
@@ -273,14 +273,14 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     pending = {
         # only actors may insert: the learner's, the evaluator's, the replay's and the
         # monitor's inserts never reach the replay
-        **{f"{r} inserts": _get(sessions[r], f"{root}/replay/insert", forged_insert)
+        **{f"{r} inserts": _get(sessions[r], f"{root}/replay/insert/intruder", forged_insert)
            for r in ("learner", "evaluator", "replay", "monitor")},
         # only the learner may sample
         **{f"{r} samples": _get(sessions[r], f"{root}/replay/sample",
                                 encode_sample_request("intruder", k, 64))
            for r in ("actor", "evaluator")},
         # the same bad insert from an actor reaches the replay, which refuses it (bad heads)
-        "actor inserts bad heads": _get(sessions["actor"], f"{root}/replay/insert",
+        "actor inserts bad heads": _get(sessions["actor"], f"{root}/replay/insert/intruder",
                                         bad_heads, timeout=10.0),
         # a late joiner asks for the weights: the learner answers, the rogue cannot
         "late joiner": _get(watcher, f"{root}/weights/policy", timeout=5.0),
@@ -322,3 +322,42 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
         assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
     stop_actors(processes, [f"actor-{h}" for h in range(k)])
     bus.undeclare_all([watch, mon, *entities])
+
+
+def test_an_actor_with_its_own_login_inserts_only_on_its_own_key(tmp_path, certs,
+                                                                  processes) -> None:
+    """deploy/README.md's recipe: one user per actor and a rule for its own insert key. The
+    router then drops that login's inserts on any other actor's key."""
+    creds = tmp_path / "credentials.txt"
+    creds.write_text((certs / "credentials.txt").read_text().rstrip() + "\nactor-h0:pw-h0\n")
+    sec = Secure(tmp_path, certs)
+    text = sec.router_config.read_text().replace(str(certs / "credentials.txt"), str(creds))
+    text = text.replace("    rules: [\n", """    rules: [
+      { id: "insert-h0", permission: "allow", flows: ["ingress"], messages: ["query"],
+        key_exprs: ["bher/*/replay/insert/h0"] },
+""", 1).replace("    subjects: [\n", """    subjects: [
+      { id: "actor-h0", usernames: ["actor-h0"] },
+""", 1).replace("    policies: [\n", """    policies: [
+      { id: "actor-h0", subjects: ["actor-h0"],
+        rules: ["egress", "observe", "stats", "policy", "insert-h0", "actor-metrics",
+                "actor-alive"] },
+""", 1)
+    sec.router_config.write_text(text)
+    try:
+        start_router(processes, sec)
+        replay = sec.session("replay")
+        got: list[str] = []
+        queryable = replay.declare_queryable("bher/r/replay/insert/*", lambda q: (
+            got.append(str(q.key_expr)), q.reply(q.key_expr, zenoh.ZBytes(b"ok")), q.drop()))
+        h0 = bus.open_session(sec.options("actor-h0", "pw-h0"))
+        sec.sessions.append(h0)
+        time.sleep(0.5)
+        own = _replies(_get(h0, "bher/r/replay/insert/h0", b"x", timeout=3.0))
+        other = _replies(_get(h0, "bher/r/replay/insert/h1", b"x", timeout=1.5))
+        shared = _replies(_get(sec.session("actor"), "bher/r/replay/insert/h1", b"x",
+                               timeout=3.0))
+        queryable.undeclare()
+    finally:
+        sec.close()
+    assert own == [(True, b"ok")] and shared == [(True, b"ok")]
+    assert other == [] and got == ["bher/r/replay/insert/h0", "bher/r/replay/insert/h1"]

@@ -6,10 +6,11 @@ import pytest
 from bher.common.app.trainer import resolve
 from bher.common.config.settings import ConfigError, build_config
 from bher.common.config.variants import VARIANTS
+from bher.common.envs.registry import goal_layout
 from bher.common.types import EnvSpec, Episodes
 from bher.replay import cher
 from bher.replay.core import ReplayCore
-from bher.replay.energy import GRAVITY, episode_probs, goal_layout, trajectory_energy
+from bher.replay.energy import GRAVITY, episode_probs, trajectory_energy
 
 
 def test_variant_settings() -> None:

@@ -6,13 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from bher.common.config.flags import add_config_file, add_no_progress, add_no_shm, add_pacing
 from bher.common.config.settings import (
     ConfigError,
     add_arguments,
     build_config,
     overrides_from_args,
 )
-from bher.common.envs.registry import UnknownEnvironmentError
+from bher.common.envs.base import UnknownEnvironmentError
 
 
 def _train_parser(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +28,8 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         "overrides the preset and options given here override the file.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", metavar="FILE", default=None, help="TOML configuration file")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_file(p)
+    add_no_progress(p)
     add_arguments(p)
     p.set_defaults(func=_train)
 
@@ -57,16 +58,12 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
         "success_rate.png, logs/) and stops every process at the end or on Ctrl-C.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", metavar="FILE", default=None, help="TOML configuration file")
+    add_config_file(p)
     p.add_argument("--actors", type=int, default=2,
                    help="actor processes; the K heads are split among them")
-    p.add_argument("--sync", action="store_true",
-                   help="lock-step Algorithm 2 (rate tolerance 0, actors wait for each cycle's "
-                   "weights)")
-    p.add_argument("--tolerance", type=float, default=1.0,
-                   help="without --sync: cycles either side may run ahead of the other")
-    p.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_pacing(p)
+    add_no_shm(p)
+    add_no_progress(p)
     add_arguments(p)
     p.set_defaults(func=_run)
 
@@ -167,10 +164,10 @@ def _experiment(args: argparse.Namespace, extra: list[str]) -> int:
     if args.seeds < 1 or args.jobs < 1:
         raise ConfigError("--seeds and --jobs must be >= 1")
     for env in args.envs:  # fail before starting anything
-        build_config(env, overrides={"variant": variants[0]})
+        cfg = build_config(env, overrides={"variant": variants[0]})
         from bher.common.envs.registry import make_env
 
-        make_env(env).close()
+        make_env(env, packages=cfg.env_packages).close()
     jobs = min(args.jobs, os.cpu_count() or 1)
     runs = grid(args.envs, variants, args.seeds, Path(args.out), args.temperatures,
                 args.first_seed)

@@ -90,7 +90,7 @@ class Launcher:
         from bher.common.envs.registry import make_env
         from bher.common.rundir import library_versions
 
-        env = make_env(cfg.env)  # fails early, with the list of names, if unknown
+        env = make_env(cfg.env, packages=cfg.env_packages)  # unknown: fails early, with the names
         horizon = env.max_episode_steps
         env.close()
         self.cfg = resolve(cfg, horizon)
@@ -113,7 +113,7 @@ class Launcher:
 
     def _children(self, endpoint: str) -> list[Child]:
         common = ["--connect", endpoint, "--no-multicast", "--run", self.keys.run,
-                  "--config", str(self.config_path), "--threads", "1", *self.child_args]
+                  "--config", str(self.config_path), *self.child_args]
         if not self.shm:
             common.append("--no-shm")
         sync = ["--sync"] if self.sync else []
@@ -159,7 +159,8 @@ class Launcher:
         monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                                   multicast=False))
         inbox = bus.Inbox(monitor)
-        inbox.subscriber("metrics", self.keys.all_metrics, with_key=True)
+        inbox.subscriber("metrics", self.keys.all_metrics, with_key=True,
+                         max_item_bytes=bus.SMALL_MESSAGE_BYTES)
         control = bus.publisher(monitor, self.keys.control)
         children = self._children(endpoint)
         previous = signal.signal(signal.SIGINT, lambda *_: self.stop.set())

@@ -17,13 +17,16 @@ import torch
 from tqdm import tqdm
 
 from bher.actor.rollout import RolloutWorker
-from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml, to_dict
-from bher.common.envs.registry import env_spec, make_env
+from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml
+from bher.common.envs.base import env_spec
+from bher.common.envs.registry import make_env
 from bher.common.nets.device import resolve_device
 from bher.common.nets.policy import Policy
-from bher.common.rundir import library_versions, seed_everything
+from bher.common.rundir import derived_seed, library_versions, seed_everything
 from bher.common.types import Transitions
+from bher.learner.checkpoint import save_checkpoint
 from bher.learner.ddpg import MultiHeadDDPG
+from bher.learner.loop import LearnerLoop, Sample
 from bher.learner.metrics import MetricsLog
 from bher.replay.core import ReplayCore
 from bher.replay.scorer import score
@@ -36,8 +39,20 @@ class RunResult:
     agent: MultiHeadDDPG
 
 
+class LocalReplay:
+    """The learner's replay client in one process: the `ReplayCore` itself, no copies."""
+
+    def __init__(self, core: ReplayCore) -> None:
+        self.core = core
+
+    def sample(self, heads: int, batch_size: int) -> Sample:
+        return Sample(self.core.sample(heads, batch_size), self.core.o_stats.state_dict(),
+                      self.core.g_stats.state_dict(), self.core.info())
+
+
 class SyncTrainer:
-    """Holds the pieces of one synchronous run; `run()` executes Algorithm 2."""
+    """The parts of one synchronous run, assembled; `run()` executes Algorithm 2: the rollouts
+    and the replay here, the learner's cycle and epoch row in `LearnerLoop`."""
 
     def __init__(self, cfg: TrainConfig, progress: bool = True, verbose: bool = True,
                  tensorboard: bool = True) -> None:
@@ -48,22 +63,25 @@ class SyncTrainer:
         seed_everything(cfg.seed)
         # one row per episode of a cycle: every head plays cycle_episodes / K of them
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
-        envs = [make_env(cfg.env) for _ in heads]
-        eval_envs = [make_env(cfg.env) for _ in heads]
+        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in heads]
+        eval_envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in heads]
         self.spec = env_spec(envs[0])
         self.cfg = cfg = resolve(cfg, self.spec.horizon)
         device = resolve_device(cfg.agent.device)
         self.agent = MultiHeadDDPG(self.spec, cfg.agent, cfg.gamma(self.spec.horizon), device)
+        self.learner = LearnerLoop(self.agent, cfg, self.spec.horizon)
         self.policy = Policy(self.spec, cfg.agent)
-        self.explorer = RolloutWorker(envs, self.policy, heads, seed=cfg.seed)
-        self.evaluator = RolloutWorker(eval_envs, self.policy, heads, seed=cfg.seed + 10_000)
-        self.rng = np.random.default_rng(cfg.seed)
+        self.explorer = RolloutWorker(envs, self.policy, heads,
+                                      seed=derived_seed(cfg.seed, "explore"))
+        self.evaluator = RolloutWorker(eval_envs, self.policy, heads,
+                                       seed=derived_seed(cfg.seed, "evaluate"))
+        self.rng = np.random.default_rng(derived_seed(cfg.seed, "explore"))
         self.replay = ReplayCore(cfg, self.spec, envs[0].compute_reward, self.rng)
         self.run_dir = cfg.run_dir()
 
     def _sync_policy(self) -> None:
         self.policy.load_weights(self.agent.actor_state(), self.agent.norm_state(),
-                                 self.agent.updates)
+                                 self.learner.version)
 
     def _score(self, tr: Transitions) -> np.ndarray:
         return score(self.agent.critic, self.agent.norm, tr, self.agent.device)
@@ -87,7 +105,7 @@ class SyncTrainer:
                     break
         finally:
             metrics.close()
-        self.save_checkpoint(self.run_dir / "checkpoint.pt")
+        self.save_checkpoint(self.run_dir / "checkpoint.pt", time.perf_counter() - start)
         self.explorer.close()
         self.evaluator.close()
         return RunResult(self.run_dir, rates, self.agent)
@@ -99,59 +117,43 @@ class SyncTrainer:
             return
         rounds = max(1, self.cfg.random_init // len(self.explorer.envs))
         for _ in range(rounds):
-            self.replay.insert(self.explorer.generate(explore=True, random_actions=True))
+            episodes = self.explorer.generate(explore=True, random_actions=True)
+            self.replay.insert(episodes, refill_credit=False)
         self.agent.set_normalizer(self.replay.o_stats.state_dict(),
                                   self.replay.g_stats.state_dict())
 
     def _epoch(self, epoch: int, start: float) -> dict[str, float]:
-        cfg, agent = self.cfg, self.agent
-        steps0, updates0, t0 = self.explorer.steps, agent.updates, time.perf_counter()
-        stats, train_success = [], []
+        cfg, agent, replay = self.cfg, self.agent, LocalReplay(self.replay)
         bar = tqdm(range(cfg.n_cycles), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="cycle",
                    disable=not self.progress, leave=True, dynamic_ncols=True)
+        steps0, updates0, t0 = self.explorer.steps, agent.updates, time.perf_counter()
+        self.learner.start_epoch(self.replay.info())  # the previous epoch's evaluation is not
         for _ in bar:
             # Lines 4-12: every head plays one exploratory episode into B_o.
             self._sync_policy()
-            episodes = self.explorer.generate(explore=True)
-            train_success.append(float(episodes.success.mean()))
-            self.replay.insert(episodes)
+            self.replay.insert(self.explorer.generate(explore=True))
+            # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h,
+            # scored under the statistics that now include the new episodes.
             agent.set_normalizer(self.replay.o_stats.state_dict(), self.replay.g_stats.state_dict())
-            # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h.
-            self.replay.refill(self._score)
-            # Lines 14-17: each head its own prioritized minibatch, all heads in one step.
-            for _ in range(cfg.n_batches):
-                stats.append(agent.update(self.replay.sample(cfg.agent.heads, cfg.batch_size)))
-            agent.update_targets()
+            self.replay.refill_if_due(self._score)
+            # Lines 14-18: each head its own prioritized minibatch, updates, targets.
+            self.learner.cycle(replay)
             dt = time.perf_counter() - t0
             bar.set_postfix(steps_s=f"{(self.explorer.steps - steps0) / dt:.0f}",
                             upd_s=f"{(agent.updates - updates0) / dt:.1f}")
-        train_dt = time.perf_counter() - t0
+        row = self.learner.end_epoch(time.perf_counter() - start)
         # Line 19: every head, noise-free; success at the last step.
         self._sync_policy()
-        success = self.evaluator.evaluate(cfg.n_test_rollouts)
-        rel, orig = self.replay.her.variance_by_origin()
-        row = {
-            "epoch": epoch + 1, "env_steps": self.explorer.steps, "updates": agent.updates,
-            "success_rate": float(success), "wall_s": round(time.perf_counter() - start, 3),
-            "train_success_rate": float(np.mean(train_success)),
-            "critic_loss": float(np.mean([s.critic_loss for s in stats])) if stats else 0.0,
-            "actor_loss": float(np.mean([s.actor_loss for s in stats])) if stats else 0.0,
-            "q_mean": float(np.mean([s.q_mean for s in stats])) if stats else 0.0,
-            "her_variance_relabeled": rel, "her_variance_original": orig,
-            "env_steps_per_s": round((self.explorer.steps - steps0) / train_dt, 1),
-            "updates_per_s": round((agent.updates - updates0) / train_dt, 2),
-        }
+        row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
         if self.verbose:
-            tqdm.write(f"epoch {epoch + 1}: success {success:.3f}  env steps {row['env_steps']}  "
-                       f"updates {row['updates']}  {row['env_steps_per_s']:.0f} steps/s  "
+            tqdm.write(f"epoch {epoch + 1}: success {row['success_rate']:.3f}  env steps "
+                       f"{row['env_steps']}  updates {row['updates']}  "
+                       f"{row['env_steps_per_s']:.0f} steps/s  "
                        f"{row['updates_per_s']:.1f} updates/s")
         return row
 
-    def save_checkpoint(self, path: Path) -> None:
-        tmp = path.with_suffix(".tmp")
-        torch.save({"agent": self.agent.state_dict(), "config": to_dict(self.cfg),
-                    "spec": self.spec._asdict()}, tmp)
-        tmp.replace(path)  # atomic: a reader never sees half a checkpoint
+    def save_checkpoint(self, path: Path, wall_s: float = 0.0) -> None:
+        save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
 
 
 def train(cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> RunResult:

@@ -2,7 +2,7 @@
 
 | key                              | kind                 | who serves / publishes            |
 |----------------------------------|----------------------|-----------------------------------|
-| replay/insert                    | queryable            | replay (actors query)             |
+| replay/insert/<actor>            | queryable            | replay (actor <actor> queries)    |
 | replay/sample                    | queryable            | replay (the learner queries)      |
 | replay/stats                     | queryable            | replay (anyone)                   |
 | weights/policy                   | publisher, queryable | learner: actor network + normalizer |
@@ -40,9 +40,14 @@ class Keys:
     def root(self) -> str:
         return f"bher/{self.run}"
 
+    def insert(self, actor: str) -> str:
+        """Where actor `actor` inserts: the replay takes the actor's id from this key, so a
+        router that authenticates each actor can tie the id to its login (deploy/README.md)."""
+        return f"{self.root}/replay/insert/{check_name(actor, 'actor id')}"
+
     @property
-    def insert(self) -> str:
-        return f"{self.root}/replay/insert"
+    def all_inserts(self) -> str:
+        return f"{self.root}/replay/insert/*"
 
     @property
     def sample(self) -> str:

@@ -65,6 +65,17 @@ def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
     return InsertRequest(actor, instance, seq, heads, ep, version)
 
 
+def insert_bytes_bound(spec: EnvSpec, max_episodes: int) -> int:
+    """Twice the size of the largest valid insert (longest ids, `max_episodes` episodes): the
+    replay refuses a bigger one before it is copied."""
+    e, t = max_episodes, spec.horizon
+    ep = Episodes(np.zeros((e, t + 1, spec.obs_dim), np.float32),
+                  np.zeros((e, t + 1, spec.goal_dim), np.float32),
+                  np.zeros((e, t, spec.goal_dim), np.float32),
+                  np.zeros((e, t, spec.act_dim), np.float32), np.zeros(e, np.float32))
+    return 2 * len(encode_insert("a" * 64, "i" * 64, 2**62, [0] * e, ep, 2**62)) + 4096
+
+
 class SampleRequest(NamedTuple):
     learner: str
     heads: int
@@ -86,7 +97,7 @@ def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
     return req
 
 
-NORM_KEYS = ("o_sum", "o_sumsq", "g_sum", "g_sumsq")
+BATCH_ARRAYS = ("o", "g", "u", "r", "o2", "relabeled", "weights", "norm")
 
 
 def encode_batch(batch: Batch, norm: dict[str, Any], info: dict[str, Any]) -> bytes:
@@ -107,7 +118,14 @@ def decode_batch(payload: bytes | dict[str, Any], spec: EnvSpec, heads: int,
                      relabeled=array(msg, "relabeled", (k, b), dtype="|b1"))
     weights = array(msg, "weights", (k, b))
     norm = decode_norm(field(msg, "norm", dict), spec)
-    info = {key: v for key, v in msg.items() if isinstance(v, int | float | str)}
+    # the replay's counters: numbers only, and those the learner computes with are checked
+    info = {key: v for key, v in msg.items() if key not in BATCH_ARRAYS
+            and isinstance(v, int | float) and not isinstance(v, bool)}
+    inserted, succeeded = info.get("inserted", 0), info.get("succeeded", 0.0)
+    if not isinstance(inserted, int) or inserted < 0:
+        raise ProtocolError("bad_field", f"inserted must be an integer >= 0, got {inserted!r}")
+    if not (math.isfinite(succeeded) and 0 <= succeeded <= inserted):
+        raise ProtocolError("bad_field", f"succeeded must be in [0, inserted], got {succeeded!r}")
     return Batch(tr, weights), norm, info
 
 
@@ -145,6 +163,13 @@ def encode_weights(kind: str, version: int, epoch: int, params: dict[str, torch.
     return encode("weights", {"kind": kind, "version": version, "epoch": epoch,
                               "instance": instance, "params": arrays(params),
                               "norm": arrays(norm)})
+
+
+def weights_bytes_bound(params_like: dict[str, torch.Tensor],
+                        norm_like: dict[str, torch.Tensor]) -> int:
+    """Twice the size of a valid weights message for these networks."""
+    return 2 * len(encode_weights("critic", 2**62, 2**62, params_like, norm_like,
+                                  "i" * 64)) + 4096
 
 
 def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tensor],

@@ -20,6 +20,7 @@ import torch
 
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
+from bher.common.config.flags import add_config_file, add_no_shm
 from bher.common.config.settings import (
     ConfigError,
     TrainConfig,
@@ -27,7 +28,8 @@ from bher.common.config.settings import (
     build_config,
     overrides_from_args,
 )
-from bher.common.envs.registry import GoalEnv, UnknownEnvironmentError, make_env
+from bher.common.envs.base import GoalEnv, UnknownEnvironmentError, env_spec
+from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec
 
 
@@ -56,16 +58,13 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
                    help="a Zenoh configuration file (TLS, auth, ...); options here override it")
     g.add_argument("--no-multicast", action="store_true",
                    help="disable multicast scouting (peers then need --connect/--listen)")
-    g.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory")
+    add_no_shm(g)
     g.add_argument("--user", default=os.environ.get("BHER_ZENOH_USER"),
                    help="Zenoh user name for user/password authentication ($BHER_ZENOH_USER)")
     g.add_argument("--password", default=os.environ.get("BHER_ZENOH_PASSWORD"),
                    help="Zenoh password ($BHER_ZENOH_PASSWORD)")
     r = p.add_argument_group("run")
-    r.add_argument("--config", metavar="FILE.toml", default=None,
-                   help="TOML configuration (as written to a run directory's config.toml)")
-    r.add_argument("--threads", type=int, default=1,
-                   help="torch threads of this process (many processes share few cores)")
+    add_config_file(r)
     r.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -85,9 +84,8 @@ def bus_options(args: argparse.Namespace) -> bus.BusOptions:
 
 def resolve(args: argparse.Namespace) -> Context:
     cfg = build_config(file=args.config, overrides=overrides_from_args(args))
-    env = make_env(cfg.env)
-    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u,
-                   env.max_episode_steps)
+    env = make_env(cfg.env, packages=cfg.env_packages)
+    spec = env_spec(env)
     from bher.common.config.settings import resolve as resolve_derived
 
     return Context(args, resolve_derived(cfg, spec.horizon), spec, env, Keys(args.run))
@@ -133,7 +131,8 @@ def run_process(name: str, parser: argparse.ArgumentParser, argv: list[str] | No
     except (ConfigError, UnknownEnvironmentError, ValueError) as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
-    torch.set_num_threads(max(1, args.threads))
+    # a bus process defaults to one torch thread: many processes share few cores
+    torch.set_num_threads(ctx.cfg.torch_threads or 1)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -180,10 +180,13 @@ class Inbox:
             if isinstance(held, zenoh.Query):
                 held.drop()
 
-    def queryable(self, name: str, key: str) -> None:
+    def queryable(self, name: str, key: str, max_item_bytes: int | None = None) -> None:
+        """`max_item_bytes` (default the inbox's): the most a request on this key can need."""
+        limit = self.max_item_bytes if max_item_bytes is None else max_item_bytes
+
         def on_query(q: zenoh.Query, name: str = name) -> None:
             n = len(q.payload) if q.payload is not None else 0
-            if n > self.max_item_bytes:  # its handler answers too_large without reading it
+            if n > limit:  # its handler answers too_large without reading it
                 self.oversized += 1
                 self._put((name, OversizedQuery(q, n)))
             else:
@@ -191,12 +194,15 @@ class Inbox:
 
         self._entities.append(self.session.declare_queryable(key, on_query))
 
-    def subscriber(self, name: str, key: str, with_key: bool = False) -> None:
+    def subscriber(self, name: str, key: str, with_key: bool = False,
+                   max_item_bytes: int | None = None) -> None:
         """Enqueue (name, payload), or (name, (key, payload)) with `with_key`: the key names
-        the sender where a wildcard subscription cannot."""
+        the sender where a wildcard subscription cannot. `max_item_bytes` as for queryables."""
+        limit = self.max_item_bytes if max_item_bytes is None else max_item_bytes
+
         def on_sample(sample: zenoh.Sample, name: str = name) -> None:
             n = len(sample.payload)
-            if n > self.max_item_bytes:  # dropped before it is copied
+            if n > limit:  # dropped before it is copied
                 self.oversized += 1
                 self.dropped += 1
                 return
@@ -204,14 +210,6 @@ class Inbox:
             self._put((name, (str(sample.key_expr), payload) if with_key else payload), n)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
-
-    def liveliness(self, name: str, key: str) -> None:
-        def on_change(sample: zenoh.Sample, name: str = name) -> None:
-            alive = sample.kind == zenoh.SampleKind.PUT
-            self._put((name, (str(sample.key_expr), alive)))
-
-        self._entities.append(self.session.liveliness().declare_subscriber(
-            key, on_change, history=True))
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
         try:
@@ -229,6 +227,10 @@ class Inbox:
             except Exception:  # already gone with the session
                 pass
         self._entities.clear()
+
+
+SMALL_MESSAGE_BYTES = 64 << 10
+"""The most a control, metrics, stats or sample-request message needs (they are far smaller)."""
 
 
 def reply(query: zenoh.Query | OversizedQuery, payload: bytes) -> None:
@@ -261,6 +263,13 @@ def query_payload(query: zenoh.Query | OversizedQuery) -> bytes:
     if isinstance(query, OversizedQuery):
         raise ProtocolError("too_large", f"message of {query.nbytes} bytes exceeds the limit")
     return bytes(query.payload.to_bytes()) if query.payload is not None else b""
+
+
+def query_key(query: zenoh.Query | OversizedQuery) -> str:
+    """The key a query was sent on (with a wildcard queryable, it names the sender)."""
+    if isinstance(query, OversizedQuery):
+        query = query.query
+    return str(query.key_expr)
 
 
 def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -7,6 +7,7 @@ TOML file < command line.
 
 from __future__ import annotations
 
+import argparse
 import ast
 import dataclasses
 import inspect
@@ -20,7 +21,8 @@ from typing import Any, get_type_hints
 import tomli_w
 
 from bher.common.config.errors import ConfigError
-from bher.common.config.variants import variant_settings
+from bher.common.config.variants import VARIANTS, variant_settings
+from bher.common.envs.registry import ENVS, preset_for
 
 PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
 UPDATE_MODES = ("batched", "sequential", "summed")
@@ -124,7 +126,11 @@ class TrainConfig:
     (see bher.common.config.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
-    HandReach, HandManipulatePenRotate) or any gymnasium goal-env id."""
+    HandReach, HandManipulatePenRotate), Meta-World's reach-v3 / door-open-v3, or any
+    gymnasium goal-env id, also as module:EnvId."""
+    env_packages: str = ""
+    """Comma-separated Python packages to import before making the environment: those that
+    register goal envs with gymnasium when imported (like rl-zoo's --gym-packages)."""
     epochs: int = 30
     """Training epochs M (paper: 30 for goal reaching, 100 for robotics)."""
     n_cycles: int = 1
@@ -144,9 +150,11 @@ class TrainConfig:
     seed: int = 0
     """Seed of numpy, torch and the environments; same seed, same numbers."""
     out: str = ""
-    """Run directory; empty means runs/<env>-<priority>-s<seed>."""
+    """Run directory; empty means runs/<env>-<variant>-s<seed> (bher train; bher run and the
+    learner default to runs/<run name>)."""
     torch_threads: int = 0
-    """torch intra-op threads; 0 leaves torch's default."""
+    """torch intra-op threads; 0 means torch's default in bher train and 1 in each process of
+    a distributed run (many processes share few cores)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -168,22 +176,6 @@ class TrainConfig:
         return Path(self.out or f"runs/{self.env}-{self.variant}-s{self.seed}")
 
 
-# The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches.
-# 30 epochs for goal reaching (batch 64), 100 for robotics control (batch 256).
-_GOAL_REACHING = {"epochs": 30, "batch_size": 64, "n_batches": 5}
-_ROBOTICS = {"epochs": 100, "batch_size": 256, "n_batches": 40, "n_cycles": 50}
-PRESETS: dict[str, dict[str, Any]] = {
-    "Point2DLargeEnv": {**_GOAL_REACHING, "n_cycles": 1, "replay": {"temperature": 9.0}},
-    "Reacher": {**_GOAL_REACHING, "n_cycles": 15, "replay": {"temperature": 9.0}},
-    "FetchReach": {**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 9.0}},
-    "SawyerReach": {**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 7.0}},
-    # Authors: 10-20 cycles of 64 x 5 for SawyerDoor; 100 epochs as a robotics task.
-    "SawyerDoor": {"epochs": 100, "batch_size": 64, "n_batches": 5, "n_cycles": 20,
-                   "replay": {"temperature": 1.0}},
-    "HandReach": {**_ROBOTICS, "replay": {"temperature": 7.0}},
-    "HandManipulatePenRotate": {**_ROBOTICS, "replay": {"temperature": 7.0}},
-}
-DEFAULT_PRESET: dict[str, Any] = {**_ROBOTICS, "replay": {"temperature": 7.0}}
 """Any other gymnasium goal env gets the authors' robotics settings."""
 
 
@@ -292,12 +284,6 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-def preset_for(env: str) -> dict[str, Any]:
-    from bher.common.envs.registry import canonical_name
-
-    return PRESETS.get(canonical_name(env), DEFAULT_PRESET)
-
-
 def build_config(
     env: str | None = None,
     file: str | Path | None = None,
@@ -355,6 +341,7 @@ ALIASES = {
     "replay.temperature": "--temperature",
     "agent.device": "--device",
     "variant": "--variant",
+    "torch_threads": "--threads",
 }
 """Short flags for the options users change most."""
 
@@ -373,14 +360,27 @@ def add_arguments(parser: Any, cls: type = TrainConfig, prefix: str = "",
         default = f.default
         name = f"{prefix}{f.name}"
         alias = [ALIASES[name]] if name in ALIASES and name not in no_alias else []
-        flags = [f"--{name}".replace("_", "-"), *alias]
+        long = f"--{name}".replace("_", "-")
+        flags = [long, *(a for a in alias if a != long)]
+        where = [w for w, tables in (("the env's preset", [e.preset for e in ENVS.values()]),
+                                     ("the variant", list(VARIANTS.values())))
+                 if any(_has(t, name) for t in tables)]
         parser.add_argument(
             *flags,
             dest=f"cfg:{prefix}{f.name}",
-            default=None,
+            default=argparse.SUPPRESS,  # absent unless given; the help states the default once
             metavar=kind.__name__.upper(),
-            help=f"{docs.get(f.name, '')} (default: {default!r}, or the env preset)",
+            help=f"{docs.get(f.name, '')} (default: {default!r}"
+            + "".join(f", or {w}'s" if w == "the variant" else f", or {w}" for w in where) + ")",
         )
+
+
+def _has(table: dict[str, Any], dotted: str) -> bool:
+    """Whether a nested settings table sets the dotted option."""
+    *parents, leaf = dotted.split(".")
+    for parent in parents:
+        table = table.get(parent, {})
+    return leaf in table
 
 
 def overrides_from_args(args: Any) -> dict[str, Any]:
