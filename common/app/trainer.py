@@ -127,7 +127,7 @@ class SyncTrainer:
         bar = tqdm(range(cfg.n_cycles), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="cycle",
                    disable=not self.progress, leave=True, dynamic_ncols=True)
         steps0, updates0, t0 = self.explorer.steps, agent.updates, time.perf_counter()
-        self.learner.start_epoch(self.replay.info())  # the previous epoch's evaluation is not
+        self.learner.start_epoch(self.replay.info())  # the last evaluation's time not counted
         for _ in bar:
             # Lines 4-12: every head plays one exploratory episode into B_o.
             self._sync_policy()
