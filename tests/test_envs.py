@@ -412,6 +412,18 @@ def test_pen_rotation_goal(rollout: Rollout) -> None:
     np.testing.assert_array_equal(grid, np.zeros((5, 10), np.float32))
 
 
+def test_pen_rotation_is_made_whatever_its_first_goal() -> None:
+    """gymnasium-robotics' sparse reward says about 8% of pen goals are not reached by
+    themselves (its Euler round trip flips the quaternion's sign). The reward-convention probe
+    must not take such a goal for a dense reward: seed 19's first goal is one (a her run died
+    on it at start)."""
+    env = make_env("HandManipulatePenRotate", seed=19)
+    g = env.reset()["desired_goal"]
+    assert float(env.compute_reward(g, g)) == -1.0  # the library's own verdict, kept
+    assert float(env.compute_reward(-g, -g)) == 0.0  # the same rotation, the other sign
+    env.close()
+
+
 def test_terminated_env_keeps_T_steps(monkeypatch: pytest.MonkeyPatch) -> None:
     env = make_env("PointMaze_UMaze-v3", seed=0)
     assert isinstance(env, GymGoalEnv)

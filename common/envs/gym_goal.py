@@ -97,7 +97,12 @@ class GymGoalEnv:
 
     def _probe_offset(self, obs: Obs) -> float:
         g = np.asarray(obs["desired_goal"], dtype=np.float64)
-        r_success = float(np.asarray(self._compute(g, g.copy(), {})))
+        ag0 = np.asarray(obs["achieved_goal"], dtype=np.float64)
+        # compute_reward(x, x) over x = g, -g, ag, -ag: the best is the reward of a success.
+        # One x is not enough: HandManipulate's own reward fails about 8% of goals against
+        # themselves (its Euler round trip flips the quaternion's sign), never both of g, -g.
+        same = np.stack([g, -g, ag0, -ag0])
+        r_success = float(np.max(np.asarray(self._compute(same, same.copy(), {}))))
         if r_success not in (0.0, 1.0):
             raise ValueError(f"{self.name}: compute_reward(g, g) = {r_success}, expected a sparse "
                              "0/-1 or 1/0 reward (dense rewards are not supported)")
