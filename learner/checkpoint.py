@@ -22,9 +22,7 @@ from bher.learner.loop import LearnerLoop
 def save_checkpoint(path: Path, loop: LearnerLoop, cfg: TrainConfig, spec: EnvSpec, *,
                     wall_s: float, pending: dict[int, dict[str, Any]] | None = None,
                     evals: dict[int, float] | None = None) -> Path:
-    learner = loop.state_dict()
-    state = {**learner, "config": to_dict(cfg), "spec": spec._asdict(),
-             "env_steps": learner["inserted"] * spec.horizon,
+    state = {**loop.state_dict(), "config": to_dict(cfg), "spec": spec._asdict(),
              "pending": pending or {}, "evals": evals or {}, "wall_s": wall_s,
              "torch_rng": torch.get_rng_state()}
     tmp = path.with_suffix(".tmp")

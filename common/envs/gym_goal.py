@@ -107,8 +107,7 @@ class GymGoalEnv:
             raise ValueError(f"{self.name}: compute_reward(g, g) = {r_success}, expected a sparse "
                              "0/-1 or 1/0 reward (dense rewards are not supported)")
         offset = -r_success
-        ag = np.asarray(obs["achieved_goal"], dtype=np.float64)
-        others = np.stack([g + 1e3, -g, ag, g + 10.0, g + 1.0, g + 0.1, g + 0.01])
+        others = np.stack([g + 1e3, -g, ag0, g + 10.0, g + 1.0, g + 0.1, g + 0.01])
         r = np.asarray(self._compute(others, np.broadcast_to(g, others.shape).copy(), {}))
         if not np.all((r + offset == 0.0) | (r + offset == -1.0)):
             raise ValueError(f"{self.name}: compute_reward is not a sparse 0/-1 or 1/0 reward "
