@@ -1,11 +1,12 @@
 """Batched heads against K separate networks; the normalizer against numpy; the policy."""
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
 from bher.common.config.settings import AgentConfig
-from bher.common.nets.networks import MultiHeadMLP
+from bher.common.nets.networks import MultiHeadMLP, q_variance
 from bher.common.nets.normalizer import Normalizer
 from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec
@@ -56,14 +57,35 @@ def test_batched_heads_match_separate_networks_outputs_and_gradients() -> None:
         torch.testing.assert_close(p.grad, q.grad)  # trunk: sum of every head's gradient
 
 
-def test_forward_all_equals_forward_with_repeated_input() -> None:
+@pytest.mark.parametrize(("n_out", "last"), [(1, "none"), (4, "tanh"), (1, "relu")])
+def test_forward_all_equals_forward_with_repeated_input(n_out: int, last: str) -> None:
     torch.manual_seed(1)
-    net = MultiHeadMLP(5, 1, heads=3, hidden=8, shared_layers=2)
+    net = MultiHeadMLP(5, n_out, heads=3, hidden=8, shared_layers=2, last_activation=last)
     x = torch.randn(10, 5)
     torch.testing.assert_close(net.forward_all(x), net(x.expand(3, -1, -1)))
     # rows go in chunks: a chunk that does not divide the rows, and no rows at all
     torch.testing.assert_close(net.forward_all(x, chunk=3), net(x.expand(3, -1, -1)))
-    assert net.forward_all(x[:0]).shape == (3, 0, 1)
+    assert net.forward_all(x[:0]).shape == (3, 0, n_out)
+    # under bfloat16 autocast as autocast computes it (bfloat16 matmuls, float32 output)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low, ref = net.forward_all(x, chunk=4), net(x.expand(3, -1, -1))
+    assert low.dtype == ref.dtype == torch.float32
+    torch.testing.assert_close(low, ref, atol=2e-2, rtol=2e-2)
+    assert not torch.equal(low, net.forward_all(x))  # it did run in bfloat16
+
+
+def test_q_variance_is_the_variance_of_every_heads_q() -> None:
+    from bher.common.nets.policy import make_critic, make_norm
+
+    spec = EnvSpec(obs_dim=6, goal_dim=2, act_dim=3, max_u=2.0, horizon=10)
+    torch.manual_seed(0)
+    cfg = AgentConfig(heads=5, hidden=16)
+    critic, norm = make_critic(spec, cfg), make_norm(spec, cfg)
+    o, g, u = torch.randn(23, 6), torch.randn(23, 2), torch.rand(23, 3) * 4 - 2
+    q = critic(norm(o, g).expand(5, -1, -1), u.expand(5, -1, -1))  # [K, B]
+    want = q.var(dim=0, unbiased=False).detach()
+    for chunk in (23, 7, 1024):
+        torch.testing.assert_close(q_variance(critic, norm, o, g, u, chunk=chunk), want)
 
 
 def test_normalizer_against_numpy() -> None:

@@ -13,7 +13,7 @@ after every trunk layer. Weights start Xavier-uniform with zero biases (the auth
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -162,26 +162,99 @@ class MultiHeadMLP(nn.Module):
         z = torch.relu(torch.addmm(hid.bias[head], z, hid.weight[head]))
         return _float32_output(lambda h: torch.addmm(out.bias[head], h, out.weight[head]), z)
 
+    def all_heads_weights(self, dtype: torch.dtype) -> AllHeadsWeights:
+        """The weights `forward_all` multiplies by, cast once to the compute `dtype` (the output
+        layer stays float32, as in `_float32_output`): cast per call, not per chunk."""
+        hid, out = self.head_hidden, self.head_out
+        k, width, hidden = hid.weight.shape
+        trunk = []
+        for m in self.trunk:
+            if isinstance(m, nn.Linear):
+                trunk.append((m.weight.detach().to(dtype).t(), m.bias.detach().to(dtype), ""))
+            else:
+                trunk.append((None, None, "relu" if isinstance(m, nn.ReLU) else "tanh"))
+        w_all = hid.weight.detach().permute(1, 0, 2).reshape(width, k * hidden).to(dtype)
+        out_w = out.weight.detach().float()
+        return AllHeadsWeights(trunk, w_all, hid.bias.detach().reshape(k * hidden).to(dtype),
+                               out_w, out.bias.detach().float(), list(out_w[:, :, 0]))
+
+    @torch.no_grad()
     def forward_all(self, x: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
         """x [B, in]: every head sees the same batch (trunk computed once). Returns [K, B, out].
 
         For scoring many transitions (Algorithm 1 scores batch x updates x K per cycle: 81 920
-        for the robotics preset): the K hidden layers are one [width, K * hidden] matmul, and
-        rows go `chunk` at a time so that each step's activations stay in cache (this
-        machine's memory moves ~2 GB/s: a ReLU over all rows at once costs more than the
-        matmul before it)."""
-        hid, out = self.head_hidden, self.head_out
-        k, width, hidden = hid.weight.shape
-        w_all = hid.weight.permute(1, 0, 2).reshape(width, k * hidden)
-        b_all = hid.bias.reshape(1, k * hidden)
-        parts = []
+        for the robotics preset), without autograd, `chunk` rows at a time
+        (`forward_all_chunk`). Under autocast (agent.precision bfloat16) the matmuls run in
+        its dtype, as autocast would run them, and the output layer in float32."""
+        w = self.all_heads_weights(compute_dtype(x.device))
+        k, hidden, n_out = w.out_w.shape
+        q = x.new_empty(k, x.shape[0], n_out, dtype=torch.float32)
+        scratch = w.scratch(min(chunk, x.shape[0]))
         for start in range(0, x.shape[0], chunk):
-            z = self.trunk(x[start:start + chunk])
-            h = torch.relu(torch.addmm(b_all, z, w_all)).reshape(-1, k, hidden).transpose(0, 1)
-            parts.append(_float32_output(out, h))
-        if not parts:
-            return x.new_zeros(k, 0, out.weight.shape[-1])
-        return torch.cat(parts, dim=1)
+            rows = x[start:start + chunk]
+            self.forward_all_chunk(rows, w, q[:, start:start + rows.shape[0]], scratch)
+        return q
+
+    @torch.no_grad()
+    def forward_all_chunk(self, x: torch.Tensor, w: AllHeadsWeights, out: torch.Tensor,
+                          scratch: torch.Tensor | None) -> None:
+        """`forward_all` of some rows x [rows, in] into out [K, rows, out]. The K hidden
+        layers are one [width, K * hidden] matmul and activations are computed in place. The
+        caller reuses `scratch` (`AllHeadsWeights.scratch`) and `out` from chunk to chunk:
+        on this machine a pass over freshly allocated memory costs several times one over
+        memory already in use, and a pass over all 81 920 rows more than the matmul before
+        it. 1 024 rows a chunk measured fastest (bench/bench_score.py)."""
+        k, hidden, n_out = w.out_w.shape
+        with torch.autocast(x.device.type, enabled=False):
+            z = x.to(w.hidden_w.dtype)
+            for weight, bias, act in w.trunk:
+                if weight is not None:
+                    z = torch.addmm(bias, z, weight)
+                elif act == "relu":
+                    _relu_(z)
+                else:
+                    z.tanh_()
+            h = _relu_(torch.addmm(w.hidden_b, z, w.hidden_w))
+            if scratch is not None:  # the output layer runs in float32 (`_float32_output`)
+                h = scratch[:h.shape[0]].copy_(h)
+            if n_out == 1:  # K matrix-vector products: the fastest form of it here
+                for j, col in enumerate(w.out_cols):
+                    torch.mv(h[:, j * hidden:(j + 1) * hidden], col, out=out[j, :, 0])
+            else:
+                out.copy_(torch.bmm(h.view(-1, k, hidden).transpose(0, 1), w.out_w))
+            out.add_(w.out_b)
+
+
+class AllHeadsWeights(NamedTuple):
+    """`MultiHeadMLP.forward_all`'s weights: per trunk module (weight^T, bias, "") for a
+    Linear or (None, None, activation); the K hidden layers side by side; the output layer."""
+
+    trunk: list[tuple[torch.Tensor | None, torch.Tensor | None, str]]
+    hidden_w: torch.Tensor  # [width, K * hidden]
+    hidden_b: torch.Tensor  # [K * hidden]
+    out_w: torch.Tensor  # [K, hidden, n_out], float32
+    out_b: torch.Tensor  # [K, 1, n_out], float32
+    out_cols: list[torch.Tensor]  # out_w[k, :, 0] per head (read where n_out is 1)
+
+    def scratch(self, rows: int) -> torch.Tensor | None:
+        """The float32 buffer for the hidden activations of `rows` rows (None in float32)."""
+        if self.hidden_w.dtype == torch.float32:
+            return None
+        return self.hidden_w.new_empty(rows, self.hidden_w.shape[1], dtype=torch.float32)
+
+
+def compute_dtype(device: torch.device) -> torch.dtype:
+    """The matmuls' dtype here: autocast's where it is on, else float32."""
+    on = torch.is_autocast_enabled(device.type)
+    return torch.get_autocast_dtype(device.type) if on else torch.float32
+
+
+def _relu_(x: torch.Tensor) -> torch.Tensor:
+    """ReLU in place. A bfloat16 goes through its int16 bits: it is negative exactly when they
+    are, and torch's int16 clamp runs ~6x faster here than its bfloat16 one (a NaN with
+    the sign bit set becomes 0)."""
+    (x.view(torch.int16) if x.dtype == torch.bfloat16 else x).clamp_min_(0)
+    return x
 
 
 class InputNorm(nn.Module):
@@ -252,14 +325,24 @@ class Critic(nn.Module):
         """Head `head` alone: x [B, o+g], u [B, act] -> Q [B]."""
         return self.net.forward_head(torch.cat([x, u / self.max_u], dim=-1), head).squeeze(-1)
 
-    def forward_all(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Every head on the same batch: x [B, o+g], u [B, act] -> Q [K, B]."""
-        return self.net.forward_all(torch.cat([x, u / self.max_u], dim=-1)).squeeze(-1)
-
 
 def q_variance(critic: Critic, norm: InputNorm, o: torch.Tensor, g: torch.Tensor,
-               u: torch.Tensor) -> torch.Tensor:
-    """Population variance of Q(o, g, u) across the K critic heads, per transition [B]."""
+               u: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+    """Population variance of Q(o, g, u) across the K critic heads, per transition [B]. The
+    inputs' normalization too goes `chunk` rows at a time (`forward_all_chunk`), and only
+    the variances are kept."""
     with torch.no_grad():
-        q = critic.forward_all(norm(o, g), u)
-        return q.var(dim=0, unbiased=False)
+        w = critic.net.all_heads_weights(compute_dtype(o.device))
+        n, k = o.shape[0], w.out_w.shape[0]
+        out = o.new_empty(n, dtype=torch.float32)
+        q, scratch = o.new_empty(k, min(chunk, n), 1), w.scratch(min(chunk, n))
+        for s in range(0, n, chunk):
+            e = min(s + chunk, n)
+            x = torch.cat([norm(o[s:e], g[s:e]), u[s:e] / critic.max_u], dim=-1)
+            qs = q[:, :e - s, 0]
+            critic.net.forward_all_chunk(x, w, q[:, :e - s], scratch)
+            # the variance across heads by hand: torch.var over the short, strided axis is
+            # slower here than these four passes
+            qs = qs - qs.mean(dim=0)
+            torch.mean(qs.square_(), dim=0, out=out[s:e])
+        return out
