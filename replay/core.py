@@ -144,6 +144,7 @@ class ReplayCore:
         for name in ("o", "g", "u", "r", "o2", "relabeled", "variance"):
             getattr(h, name)[:n] = s[name]
         h.size, h.next = n, int(s["next"])
+        h.changed()
         self.energy[: self.original.size] = state["energy"]
         self.o_stats.load_state_dict(state["o_stats"])
         self.g_stats.load_state_dict(state["g_stats"])

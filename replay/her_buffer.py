@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bher.common.types import Batch, Transitions
-from bher.replay.priority import loss_weights, sample_indices, sampling_probs
+from bher.replay.priority import cumulative, loss_weights, sample_indices, sampling_probs
 
 
 class HERBuffer:
@@ -20,6 +20,11 @@ class HERBuffer:
         self.variance = np.zeros(capacity, np.float64)
         self.size = 0
         self.next = 0
+        # B_h changes once per cycle and is sampled n_batches times in between: the
+        # probabilities and their CDF are computed once per change (2/3 of a draw's time).
+        self._dist_key: tuple | None = None
+        self._dist: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self.changes = 0  # pushes and loads; `changed()` counts one
 
     def push(self, tr: Transitions, variance: np.ndarray) -> None:
         """Append transitions with their variances, dropping the oldest when full."""
@@ -36,17 +41,31 @@ class HERBuffer:
         self.variance[slots] = variance
         self.next = int((self.next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
+        self.changed()
+
+    def changed(self) -> None:
+        """Call after writing the arrays directly (a checkpoint's load)."""
+        self.changes += 1
 
     def probs(self, mode: str, temperature: float, eps: float) -> np.ndarray:
-        return sampling_probs(self.variance[: self.size], mode, temperature, eps)
+        return self._distribution(mode, temperature, eps)[0]
+
+    def _distribution(self, mode: str, temperature: float,
+                      eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """(probabilities, CDF) over B_h's transitions, recomputed only after a change."""
+        key = (mode, temperature, eps, self.changes)
+        if key != self._dist_key:
+            p = sampling_probs(self.variance[: self.size], mode, temperature, eps)
+            self._dist, self._dist_key = (p, cumulative(p)), key
+        return self._dist
 
     def sample(self, heads: int, batch_size: int, mode: str, temperature: float, eps: float,
                rng: np.random.Generator, weighted: bool = True) -> Batch:
         """One minibatch per head, each drawn independently by priority: [K, B, ...]."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty HER buffer")
-        p = self.probs(mode, temperature, eps)
-        idx = sample_indices(p, (heads, batch_size), rng)
+        p, cdf = self._distribution(mode, temperature, eps)
+        idx = sample_indices(p, (heads, batch_size), rng, cdf)
         tr = Transitions(o=self.o[idx], g=self.g[idx], u=self.u[idx], r=self.r[idx],
                          o2=self.o2[idx], relabeled=self.relabeled[idx])
         weights = loss_weights(p[idx]) if weighted else np.ones(idx.shape, np.float32)

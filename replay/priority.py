@@ -32,11 +32,18 @@ def sampling_probs(variance: np.ndarray, mode: str, temperature: float,
     return w / w.sum()
 
 
-def sample_indices(probs: np.ndarray, shape: tuple[int, ...],
-                   rng: np.random.Generator) -> np.ndarray:
-    """Draw indices with replacement by `probs` (inverse CDF, vectorized)."""
+def cumulative(probs: np.ndarray) -> np.ndarray:
+    """The CDF `sample_indices` draws by, its last entry exactly 1."""
     cdf = np.cumsum(probs)
     cdf /= cdf[-1]
+    return cdf
+
+
+def sample_indices(probs: np.ndarray, shape: tuple[int, ...], rng: np.random.Generator,
+                   cdf: np.ndarray | None = None) -> np.ndarray:
+    """Draw indices with replacement by `probs` (inverse CDF, vectorized); `cdf`, where
+    given, is `cumulative(probs)` computed before."""
+    cdf = cumulative(probs) if cdf is None else cdf
     idx = np.searchsorted(cdf, rng.random(shape), side="right")
     return np.minimum(idx, probs.size - 1)
 

@@ -101,6 +101,28 @@ def test_her_buffer_is_fifo_and_rejects_bad_variances() -> None:
     assert np.isfinite(rel) and np.isfinite(orig)
 
 
+def test_her_buffer_draws_by_its_current_variances() -> None:
+    """The probabilities are computed once per change of B_h, not per draw: each draw must
+    still follow the variances B_h holds now (after a push, and after a direct write)."""
+    buf = HERBuffer(6, 1, 1, 1)
+
+    def check() -> None:
+        p = sampling_probs(buf.variance[: buf.size], "low-variance", 3.0, 1e-6)
+        np.testing.assert_array_equal(buf.probs("low-variance", 3.0, 1e-6), p)
+        got = buf.sample(2, 50, "low-variance", 3.0, 1e-6, np.random.default_rng(1))
+        idx = sample_indices(p, (2, 50), np.random.default_rng(1))
+        np.testing.assert_array_equal(got.transitions.o, buf.o[idx])
+        np.testing.assert_allclose(got.weights, loss_weights(p[idx]))
+
+    buf.push(_transitions(4), np.array([0.0, 1.0, 2.0, 3.0]))
+    check()
+    buf.push(_transitions(4), np.array([3.0, 0.0, 0.0, 1.0]))  # wraps over the oldest two
+    check()
+    buf.variance[: buf.size] = buf.variance[: buf.size][::-1].copy()
+    buf.changed()  # as a checkpoint's load does
+    check()
+
+
 def test_loss_weights_are_normalized_priorities() -> None:
     w = loss_weights(np.array([[1.0, 3.0], [2.0, 2.0]]))
     np.testing.assert_allclose(w, [[0.5, 1.5], [1.0, 1.0]])
