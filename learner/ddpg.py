@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch import nn
 
 from bher.common.config.settings import AgentConfig
 from bher.common.nets.device import precision_context
@@ -64,6 +65,10 @@ class MultiHeadDDPG:
             self.actor_opt = _head_adam(self.actor.net, cfg.actor_lr)
             self.critic_opt = _head_adam(self.critic.net, cfg.critic_lr)
         self.updates = 0  # update steps (each steps all K heads)
+        # Under bfloat16 the target networks' matmul weights as autocast would cast them, cast
+        # once per target update instead of on every use (they move once per cycle).
+        self._targets_cast: tuple[nn.Module, nn.Module] | None = None
+        self._cast_targets()
 
     def set_normalizer(self, o_state: dict, g_state: dict) -> None:
         """Take the statistics the replay computed over the data it holds (unchanged ones are
@@ -95,7 +100,8 @@ class MultiHeadDDPG:
             # y = clip(r + gamma * Q'_k(o2, g, pi'_k(o2, g)), -1/(1-gamma), 0), per head;
             # the targets do not move within an update.
             with torch.no_grad():
-                q2 = self.critic_target(x2, self.actor_target(x2))
+                actor_t, critic_t = self._targets_cast or (self.actor_target, self.critic_target)
+                q2 = critic_t(x2, actor_t(x2))
                 y = torch.clamp(r + self.gamma * q2, -1.0 / (1.0 - self.gamma), 0.0)
             step = {"batched": self._update_batched, "sequential": self._update_sequential,
                     "summed": self._update_summed}[self.cfg.update]
@@ -167,6 +173,24 @@ class MultiHeadDDPG:
         return critic_loss.detach().mean(), actor_loss.detach().mean(), q.detach().mean()
 
     @torch.no_grad()
+    def _cast_targets(self) -> None:
+        """Refresh the bfloat16 copies of the target networks (bfloat16 precision only): every
+        weight autocast would cast, i.e. all but the float32 output layers'."""
+        if self.cfg.precision != "bfloat16":
+            return
+        if self._targets_cast is None:
+            pair = (copy.deepcopy(self.actor_target), copy.deepcopy(self.critic_target))
+            for net in pair:
+                for name, p in net.named_parameters():
+                    if ".head_out." not in name:
+                        p.data = p.data.to(torch.bfloat16)
+            self._targets_cast = pair
+        for net, target in zip(self._targets_cast, (self.actor_target, self.critic_target),
+                               strict=True):
+            for p, tp in zip(net.parameters(), target.parameters(), strict=True):
+                p.copy_(tp)
+
+    @torch.no_grad()
     def update_targets(self) -> None:
         tau = self.cfg.polyak
         # The authors' K per-head target updates each include the shared trunk.
@@ -175,6 +199,7 @@ class MultiHeadDDPG:
             for (name, p), tp in zip(net.named_parameters(), target.parameters(), strict=True):
                 t = tau_trunk if ".trunk." in name else tau
                 tp.mul_(t).add_(p, alpha=1.0 - t)
+        self._cast_targets()
 
     def actor_state(self) -> dict[str, torch.Tensor]:
         return {k: v.detach().cpu() for k, v in self.actor.state_dict().items()}
@@ -202,6 +227,7 @@ class MultiHeadDDPG:
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critic_target.load_state_dict(state["critic_target"])
+        self._cast_targets()
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.o_stats.load_state_dict(_arrays(state["o_stats"]))

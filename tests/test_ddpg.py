@@ -213,6 +213,37 @@ def test_bfloat16_update_follows_the_float32_one(update: str) -> None:
     torch.testing.assert_close(head[1], start[len(list(ref.actor.parameters())) + 4][1])
 
 
+def test_bfloat16_target_copies_follow_the_targets() -> None:
+    """Under bfloat16 the targets' weights are cast once per target update, not per use: the
+    cast copies must equal the targets as autocast would cast them (all but the float32
+    output layers), after the start, every target update and a checkpoint's load, and the
+    update must compute with them exactly what autocast computes with the targets."""
+    agent = _agent("batched", heads=2, precision="bfloat16")
+
+    def check() -> None:
+        assert agent._targets_cast is not None
+        for cast, target in zip(agent._targets_cast, (agent.actor_target, agent.critic_target),
+                                strict=True):
+            for (name, c), t in zip(cast.named_parameters(), target.parameters(), strict=True):
+                want = t if ".head_out." in name else t.to(torch.bfloat16)
+                assert c.dtype == want.dtype and torch.equal(c, want), name
+
+    check()
+    agent.update(_batch(2, 8))
+    agent.update_targets()
+    check()
+    other = _agent("batched", heads=2, seed=1, precision="bfloat16")
+    other.load_state_dict(agent.state_dict())
+    agent = other
+    check()
+    x2 = torch.randn(2, 8, SPEC.obs_dim + SPEC.goal_dim)
+    with agent._precision(), torch.no_grad():
+        a, c = agent._targets_cast
+        torch.testing.assert_close(c(x2, a(x2)), agent.critic_target(x2, agent.actor_target(x2)),
+                                   rtol=0, atol=0)
+    assert _agent("batched", heads=2)._targets_cast is None  # float32 needs no copies
+
+
 def test_bfloat16_does_reach_the_matmuls() -> None:
     """Under agent.precision bfloat16 the critic's forward really runs in bfloat16 (a
     silently float32 'bfloat16' mode would pass the closeness test above)."""

@@ -74,6 +74,23 @@ def test_forward_all_equals_forward_with_repeated_input(n_out: int, last: str) -
     assert not torch.equal(low, net.forward_all(x))  # it did run in bfloat16
 
 
+def test_bfloat16_tanh_is_torchs() -> None:
+    """The trunk's tanh computes a bfloat16 input in float32: the same values and gradients
+    as torch's bfloat16 tanh."""
+    from bher.common.nets.networks import _Tanh
+
+    x = (torch.randn(64, 32) * 3).to(torch.bfloat16).requires_grad_()
+    y = _Tanh()(x)
+    assert y.dtype == torch.bfloat16
+    torch.testing.assert_close(y, torch.tanh(x), rtol=0, atol=0)
+    g = torch.randn(64, 32).to(torch.bfloat16)
+    (got,) = torch.autograd.grad(y, x, g)
+    (want,) = torch.autograd.grad(torch.tanh(x), x, g)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    z = torch.randn(5)
+    torch.testing.assert_close(_Tanh()(z), torch.tanh(z), rtol=0, atol=0)
+
+
 def test_q_variance_is_the_variance_of_every_heads_q() -> None:
     from bher.common.nets.policy import make_critic, make_norm
 

@@ -48,9 +48,33 @@ class _PerHeadLinear(torch.autograd.Function):
             gx = (gy.reshape(k * b, -1) @ weight.to(gy.dtype)).reshape(k, b, n).to(x.dtype)
         if ctx.needs_input_grad[3]:
             gw = torch.bmm(gy.transpose(1, 2), x.to(gy.dtype)).to(weight.dtype)
-        if ctx.needs_input_grad[4]:
-            gb = gy.sum(dim=1, dtype=weight.dtype)
+        if ctx.needs_input_grad[4]:  # summed in gy's dtype (float accumulation), then cast:
+            gb = gy.sum(dim=1).to(weight.dtype)  # half the time of sum(dtype=) here
         return gx, None, None, gw, gb
+
+
+class _BFloat16Tanh(torch.autograd.Function):
+    """tanh of a bfloat16 tensor computed in float32 (torch's bfloat16 tanh runs ~2x slower
+    here than the casts and a float32 tanh together); the same bfloat16 result. The backward
+    stays in bfloat16, where torch's tanh_backward is fast."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        y = x.float().tanh_().to(x.dtype)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, gy: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(gy.to(y.dtype), y)
+
+
+class _Tanh(nn.Tanh):
+    """nn.Tanh (the policy's fast path reads it as one), bfloat16 through `_BFloat16Tanh`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _BFloat16Tanh.apply(x) if x.dtype == torch.bfloat16 else torch.tanh(x)
 
 
 def _float32_output(layer: Any, h: torch.Tensor) -> torch.Tensor:
@@ -105,7 +129,7 @@ class MultiHeadMLP(nn.Module):
             if act == "relu":
                 layers.append(nn.ReLU())
             elif act == "tanh":
-                layers.append(nn.Tanh())
+                layers.append(_Tanh())
             width = hidden
         self.trunk = nn.Sequential(*layers)
         self.head_hidden = StackedLinear(heads, width, hidden, init)
