@@ -1,7 +1,8 @@
 """Rollouts: n environments stepped in lock-step, row i played by head heads[i].
 
 The policy is evaluated once per step for all rows (one batched forward over the heads), so a
-process hosting several heads pays one inference per step, not one per head.
+process hosting several heads pays one inference per step, not one per head. The
+environments step here or in worker processes (`bher.common.envs.batch`).
 """
 
 from __future__ import annotations
@@ -11,55 +12,47 @@ from collections.abc import Sequence
 import numpy as np
 
 from bher.common.envs.base import GoalEnv
+from bher.common.envs.batch import EnvBatch, LocalEnvs
 from bher.common.nets.policy import Policy
 from bher.common.rundir import derived_seed
 from bher.common.types import Episodes
 
 
 class RolloutWorker:
-    def __init__(self, envs: Sequence[GoalEnv], policy: Policy, heads: Sequence[int],
+    def __init__(self, envs: Sequence[GoalEnv] | EnvBatch, policy: Policy, heads: Sequence[int],
                  seed: int) -> None:
-        if len(envs) != len(heads):
-            raise ValueError(f"{len(envs)} environments for {len(heads)} heads")
-        self.envs = list(envs)
+        self.envs: EnvBatch = LocalEnvs(envs) if isinstance(envs, Sequence) else envs
+        if self.envs.size != len(heads):
+            raise ValueError(f"{self.envs.size} environments for {len(heads)} heads")
         self.policy = policy
         self.heads = np.asarray(heads, np.int64)
-        self.horizon = envs[0].max_episode_steps
+        self.horizon = self.envs.max_episode_steps
         self.rng = np.random.default_rng(seed)
-        self._seeds: list[int | None] = [derived_seed(seed, "env", i) for i in range(len(envs))]
+        self._seeds: list[int | None] = [derived_seed(seed, "env", i) for i in range(len(heads))]
         self.steps = 0  # environment steps taken
 
-    def _reset(self) -> list[dict[str, np.ndarray]]:
-        obs = [env.reset(seed=s) for env, s in zip(self.envs, self._seeds, strict=True)]
-        self._seeds = [None] * len(self.envs)  # seed once; later resets continue the env's RNG
-        return obs
+    @property
+    def rows(self) -> int:
+        return self.envs.size
 
     def generate(self, explore: bool, random_actions: bool = False) -> Episodes:
         """One episode per environment: [n, T(+1), ...]; with `random_actions`, uniformly
         random actions instead of the policy's (the authors' random_init episodes)."""
-        n, t_max = len(self.envs), self.horizon
-        first = self._reset()
-        od, gd = first[0]["observation"].shape[0], first[0]["desired_goal"].shape[0]
-        ad = self.policy.spec.act_dim
-        o = np.empty((n, t_max + 1, od), np.float32)
-        ag = np.empty((n, t_max + 1, gd), np.float32)
-        g = np.empty((n, t_max, gd), np.float32)
-        u = np.empty((n, t_max, ad), np.float32)
+        n, t_max, spec = self.rows, self.horizon, self.policy.spec
+        o = np.empty((n, t_max + 1, spec.obs_dim), np.float32)
+        ag = np.empty((n, t_max + 1, spec.goal_dim), np.float32)
+        g = np.empty((n, t_max, spec.goal_dim), np.float32)
+        u = np.empty((n, t_max, spec.act_dim), np.float32)
         success = np.zeros(n, np.float32)
-        for i, ob in enumerate(first):
-            o[i, 0], ag[i, 0] = ob["observation"], ob["achieved_goal"]
-            g[i, :] = ob["desired_goal"]
+        self.envs.reset_all(self._seeds, o[:, 0], ag[:, 0], g[:, 0])
+        self._seeds = [None] * n  # seed once; later resets continue the env's RNG
+        g[:, 1:] = g[:, :1]
         for t in range(t_max):
             if random_actions:
-                u[:, t] = self.rng.uniform(-self.policy.spec.max_u, self.policy.spec.max_u,
-                                           (n, ad))
+                u[:, t] = self.rng.uniform(-spec.max_u, spec.max_u, (n, spec.act_dim))
             else:
                 u[:, t] = self.policy.act(o[:, t], g[:, t], self.heads, explore, self.rng)
-            for i, env in enumerate(self.envs):
-                ob, _, _, _, info = env.step(u[i, t])
-                o[i, t + 1], ag[i, t + 1] = ob["observation"], ob["achieved_goal"]
-                if t == t_max - 1:
-                    success[i] = float(info["is_success"])
+            self.envs.step_all(u[:, t], o[:, t + 1], ag[:, t + 1], success)
         self.steps += n * t_max
         return Episodes(o=o, ag=ag, g=g, u=u, success=success)
 
@@ -68,5 +61,4 @@ class RolloutWorker:
         return float(np.mean([self.generate(explore=False).success for _ in range(rollouts)]))
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
+        self.envs.close()

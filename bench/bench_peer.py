@@ -257,7 +257,7 @@ def run_bher(spec: RunSpec) -> RunResult:
     if cfg.agent.heads != HEADS:
         raise RuntimeError(f"FetchReach preset has {cfg.agent.heads} heads, the bench {HEADS}")
     trainer = SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False)
-    horizon, rows = trainer.spec.horizon, len(trainer.explorer.envs)
+    horizon, rows = trainer.spec.horizon, trainer.explorer.rows
     cycle = trainer.cfg.cycle_episodes() * horizon
     # the warm-up of SyncTrainer._random_init: max(1, random_init // rows) rounds of every row
     warm = max(1, cfg.random_init // rows) * rows * horizon if cfg.random_init else 0

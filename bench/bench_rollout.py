@@ -165,7 +165,7 @@ def main() -> None:
         def rollout(worker: RolloutWorker = worker) -> int:
             for _ in range(args.episodes):
                 worker.generate(explore=True)
-            return args.episodes * len(worker.envs) * worker.horizon
+            return args.episodes * worker.rows * worker.horizon
 
         loops["rollout"] = rollout
         best = dict.fromkeys(loops, 0.0)

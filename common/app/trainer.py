@@ -7,10 +7,13 @@ versions), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -18,7 +21,8 @@ from tqdm import tqdm
 
 from bher.actor.rollout import RolloutWorker
 from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml
-from bher.common.envs.base import env_spec
+from bher.common.envs.base import GoalEnv, env_spec
+from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs
 from bher.common.envs.registry import make_env
 from bher.common.nets.device import resolve_device
 from bher.common.nets.policy import Policy
@@ -63,21 +67,41 @@ class SyncTrainer:
         seed_everything(cfg.seed)
         # one row per episode of a cycle: every head plays cycle_episodes / K of them
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
-        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in heads]
-        eval_envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in heads]
-        self.spec = env_spec(envs[0])
-        self.cfg = cfg = resolve(cfg, self.spec.horizon)
-        device = resolve_device(cfg.agent.device)
-        self.agent = MultiHeadDDPG(self.spec, cfg.agent, cfg.gamma(self.spec.horizon), device)
-        self.learner = LearnerLoop(self.agent, cfg, self.spec.horizon)
-        self.policy = Policy(self.spec, cfg.agent)
-        self.explorer = RolloutWorker(envs, self.policy, heads,
-                                      seed=derived_seed(cfg.seed, "explore"))
-        self.evaluator = RolloutWorker(eval_envs, self.policy, heads,
-                                       seed=derived_seed(cfg.seed, "evaluate"))
-        self.rng = np.random.default_rng(derived_seed(cfg.seed, "explore"))
-        self.replay = ReplayCore(cfg, self.spec, envs[0].compute_reward, self.rng)
+        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads))
+        # the environment whose compute_reward the replay calls: here, beside any workers
+        reward_env = self._reward_env or cast(Sequence[GoalEnv], envs)[0]
+        try:
+            self.spec = env_spec(reward_env)
+            self.cfg = cfg = resolve(cfg, self.spec.horizon)
+            device = resolve_device(cfg.agent.device)
+            self.agent = MultiHeadDDPG(self.spec, cfg.agent, cfg.gamma(self.spec.horizon), device)
+            self.learner = LearnerLoop(self.agent, cfg, self.spec.horizon)
+            self.policy = Policy(self.spec, cfg.agent)
+            self.explorer = RolloutWorker(envs, self.policy, heads,
+                                          seed=derived_seed(cfg.seed, "explore"))
+            self.evaluator = RolloutWorker(eval_envs, self.policy, heads,
+                                           seed=derived_seed(cfg.seed, "evaluate"))
+            self.rng = np.random.default_rng(derived_seed(cfg.seed, "explore"))
+            self.replay = ReplayCore(cfg, self.spec, reward_env.compute_reward, self.rng)
+        except BaseException:  # stop any env worker processes
+            for batch in (envs, eval_envs):
+                (LocalEnvs(batch) if isinstance(batch, Sequence) else batch).close()
+            if self._reward_env is not None:
+                self._reward_env.close()
+            raise
         self.run_dir = cfg.run_dir()
+
+    @contextlib.contextmanager
+    def _acting(self) -> Iterator[None]:
+        """Rollouts with env worker processes run the policy on one torch thread: a second
+        one spins between the policy's small matmuls, on a core a worker needs."""
+        threads = torch.get_num_threads()
+        if self.cfg.env_workers > 1:
+            torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(threads)
 
     def _sync_policy(self) -> None:
         self.policy.load_weights(self.agent.actor_state(), self.agent.norm_state(),
@@ -96,8 +120,8 @@ class SyncTrainer:
         metrics = MetricsLog(self.run_dir, tensorboard=self.tensorboard)
         start = time.perf_counter()
         rates: list[float] = []
-        self._random_init()
         try:
+            self._random_init()
             for epoch in range(cfg.epochs):
                 row = self._epoch(epoch, start)
                 metrics.write(row)
@@ -106,19 +130,26 @@ class SyncTrainer:
                     break
         finally:
             metrics.close()
+            self.close()
         self.save_checkpoint(self.run_dir / "checkpoint.pt", time.perf_counter() - start)
+        return RunResult(self.run_dir, rates, self.agent)
+
+    def close(self) -> None:
+        """Close the environments (and stop their worker processes, if any)."""
         self.explorer.close()
         self.evaluator.close()
-        return RunResult(self.run_dir, rates, self.agent)
+        if self._reward_env is not None:
+            self._reward_env.close()
 
     def _random_init(self) -> None:
         """The authors' random_init: episodes of random actions into B_o before training (as
         many rounds of one episode per row as fit in cfg.random_init, at least one)."""
         if not self.cfg.random_init:
             return
-        rounds = max(1, self.cfg.random_init // len(self.explorer.envs))
+        rounds = max(1, self.cfg.random_init // self.explorer.rows)
         for _ in range(rounds):
-            episodes = self.explorer.generate(explore=True, random_actions=True)
+            with self._acting():
+                episodes = self.explorer.generate(explore=True, random_actions=True)
             self.replay.insert(episodes, refill_credit=False)
         self.agent.set_normalizer(self.replay.o_stats.state_dict(),
                                   self.replay.g_stats.state_dict())
@@ -132,7 +163,9 @@ class SyncTrainer:
         for _ in bar:
             # Lines 4-12: every head plays one exploratory episode into B_o.
             self._sync_policy()
-            self.replay.insert(self.explorer.generate(explore=True))
+            with self._acting():
+                episodes = self.explorer.generate(explore=True)
+            self.replay.insert(episodes)
             # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h,
             # scored under the statistics that now include the new episodes.
             agent.set_normalizer(self.replay.o_stats.state_dict(), self.replay.g_stats.state_dict())
@@ -145,7 +178,8 @@ class SyncTrainer:
         row = self.learner.end_epoch(time.perf_counter() - start)
         # Line 19: every head, noise-free; success at the last step.
         self._sync_policy()
-        row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
+        with self._acting():
+            row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
         if self.verbose:
             tqdm.write(f"epoch {epoch + 1}: success {row['success_rate']:.3f}  env steps "
                        f"{row['env_steps']}  updates {row['updates']}  "
@@ -155,6 +189,28 @@ class SyncTrainer:
 
     def save_checkpoint(self, path: Path, wall_s: float = 0.0) -> None:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
+
+
+def _make_envs(cfg: TrainConfig, rows: int) -> tuple[
+        Sequence[GoalEnv] | EnvBatch, Sequence[GoalEnv] | EnvBatch, GoalEnv | None]:
+    """The exploring and the evaluating rows' environments, here or in worker processes;
+    with workers, also one environment here for its compute_reward."""
+    workers = min(cfg.env_workers, rows)
+    kw = {"packages": cfg.env_packages}
+    if workers == 1:
+        envs = [make_env(cfg.env, **kw) for _ in range(rows)]
+        return envs, [make_env(cfg.env, **kw) for _ in range(rows)], None
+    local = make_env(cfg.env, **kw)  # fails here, with the registry's message, if unknown
+    pools: list[WorkerEnvs] = []
+    try:
+        for _ in range(2):
+            pools.append(WorkerEnvs(cfg.env, rows, workers, cfg.env_packages))
+    except BaseException:
+        for pool in pools:
+            pool.close()
+        local.close()
+        raise
+    return pools[0], pools[1], local
 
 
 def train(cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> RunResult:

@@ -157,6 +157,12 @@ class TrainConfig:
     torch_threads: Annotated[int, tyro.conf.arg(aliases=("--threads",))] = 0
     """torch intra-op threads; 0 means torch's default in bher train and 1 in each process of
     a distributed run (many processes share few cores)."""
+    env_workers: int = 1
+    """Processes that step bher train's rollout environments (the exploring ones and the
+    evaluating ones each): 1 steps them in this process; n > 1 spreads a rollout's rows over n
+    worker processes (at most one per row), so that the simulators run on n cores while the
+    policy runs here: the same episodes. Worth it where cores are free during rollouts (on a
+    2-core machine it gained 1.0-1.25x on HandReach and FetchReach)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -250,6 +256,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.replay.her_buffer_size >= 0, "replay.her_buffer_size must be >= 0"),
         (cfg.replay.refill >= 0, "replay.refill must be >= 0"),
         (cfg.torch_threads >= 0, "torch_threads must be >= 0"),
+        (cfg.env_workers >= 0, "env_workers must be >= 0"),
         (cfg.rollouts_per_cycle >= 0, "rollouts_per_cycle must be >= 0"),
         (cfg.agent.heads < 1 or cfg.cycle_episodes() % cfg.agent.heads == 0,
          "rollouts_per_cycle must be a multiple of agent.heads (every head plays alike)"),

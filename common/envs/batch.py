@@ -1,0 +1,221 @@
+"""A rollout's environments stepped in lock-step: in this process, or spread over worker
+processes so that the simulators run on several cores at once.
+
+`LocalEnvs` steps a list of environments here. `WorkerEnvs` makes the same environments in
+`workers` child processes (each a contiguous share of the rows) and steps them all at once:
+a step sends every worker its rows' actions, then collects their observations. Both give the
+same numbers for the same seeds and actions. Messages between this process and its workers
+are raw float32 / JSON bytes over a pipe, never pickles.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from typing import Protocol
+
+import numpy as np
+
+from bher.common.envs.base import DEFAULT_T, GoalEnv
+
+_READY, _ERROR, _RESET, _STEP, _CLOSE = b"K", b"E", b"R", b"S", b"C"
+
+
+class EnvBatch(Protocol):
+    """n environments of one kind, stepped together (what `RolloutWorker` steps)."""
+
+    size: int
+    max_episode_steps: int
+
+    def reset_all(self, seeds: Sequence[int | None], o: np.ndarray, ag: np.ndarray,
+                  g: np.ndarray) -> None:
+        """Reset every environment (row i with seeds[i]); write observation, achieved and
+        desired goal of row i into o[i], ag[i], g[i]."""
+        ...
+
+    def step_all(self, actions: np.ndarray, o: np.ndarray, ag: np.ndarray,
+                 success: np.ndarray) -> None:
+        """Step row i with actions[i]; write its observation, achieved goal and is_success
+        into o[i], ag[i], success[i]."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class LocalEnvs:
+    """The environments in this process."""
+
+    def __init__(self, envs: Sequence[GoalEnv]) -> None:
+        if not envs:
+            raise ValueError("no environments")
+        self.envs = list(envs)
+        self.size = len(self.envs)
+        self.max_episode_steps = self.envs[0].max_episode_steps
+
+    def reset_all(self, seeds: Sequence[int | None], o: np.ndarray, ag: np.ndarray,
+                  g: np.ndarray) -> None:
+        for i, (env, seed) in enumerate(zip(self.envs, seeds, strict=True)):
+            ob = env.reset(seed=seed)
+            o[i], ag[i], g[i] = ob["observation"], ob["achieved_goal"], ob["desired_goal"]
+
+    def step_all(self, actions: np.ndarray, o: np.ndarray, ag: np.ndarray,
+                 success: np.ndarray) -> None:
+        for i, env in enumerate(self.envs):
+            ob, _, _, _, info = env.step(actions[i])
+            o[i], ag[i] = ob["observation"], ob["achieved_goal"]
+            success[i] = info["is_success"]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class EnvWorkerError(RuntimeError):
+    """A worker process failed to make or step its environments, or exited."""
+
+
+class WorkerEnvs:
+    """`size` environments `name` (made as `make_env` makes them) in `workers` processes.
+
+    Each worker is `python -m bher.common.envs.batch`, started with the interpreter of this
+    process and talking over a socket pair, so that nothing of the caller's main module is
+    imported again (as multiprocessing's spawn would) and no process holding torch's
+    threads is forked."""
+
+    def __init__(self, name: str, size: int, workers: int, packages: str = "",
+                 max_episode_steps: int = DEFAULT_T) -> None:
+        if not 1 <= workers <= size:
+            raise ValueError(f"env workers must be in 1..{size} (the rows), got {workers}")
+        self.size, self.max_episode_steps = size, max_episode_steps
+        shares = np.array_split(np.arange(size), workers)
+        self._rows = [(int(s[0]), int(s[-1]) + 1) for s in shares]
+        self._conns: list[Connection] = []
+        self._procs: list[subprocess.Popen] = []
+        try:
+            for lo, hi in self._rows:
+                ours, theirs = socket.socketpair()
+                with theirs:
+                    self._procs.append(subprocess.Popen(
+                        [sys.executable, "-m", "bher.common.envs.batch", str(theirs.fileno()),
+                         name, str(hi - lo), packages, str(max_episode_steps)],
+                        pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL))
+                self._conns.append(Connection(ours.detach()))
+            dims = {tuple(np.frombuffer(self._reply(i), np.int64)) for i in range(workers)}
+        except BaseException:
+            self.close()
+            raise
+        (self._od, self._gd, self._ad), = dims
+
+    def _send(self, i: int, msg: bytes) -> None:
+        try:
+            self._conns[i].send_bytes(msg)
+        except OSError as exc:
+            raise EnvWorkerError(f"env worker {i} exited (code {self._procs[i].poll()})") from exc
+
+    def _reply(self, i: int) -> bytes:
+        try:
+            msg = self._conns[i].recv_bytes()
+        except (EOFError, OSError) as exc:
+            code = self._procs[i].poll()
+            raise EnvWorkerError(f"env worker {i} exited (code {code})") from exc
+        if msg[:1] == _ERROR:
+            raise EnvWorkerError(f"env worker {i}: {msg[1:].decode()}")
+        return msg[1:]
+
+    def _rows_of(self, reply: bytes, i: int, width: int) -> np.ndarray:
+        lo, hi = self._rows[i]
+        return np.frombuffer(reply, np.float32).reshape(hi - lo, width)
+
+    def reset_all(self, seeds: Sequence[int | None], o: np.ndarray, ag: np.ndarray,
+                  g: np.ndarray) -> None:
+        for i, (lo, hi) in enumerate(self._rows):
+            self._send(i, _RESET + json.dumps(list(seeds[lo:hi])).encode())
+        od, gd = self._od, self._gd
+        for i, (lo, hi) in enumerate(self._rows):
+            rows = self._rows_of(self._reply(i), i, od + 2 * gd)
+            o[lo:hi], ag[lo:hi], g[lo:hi] = rows[:, :od], rows[:, od:od + gd], rows[:, od + gd:]
+
+    def step_all(self, actions: np.ndarray, o: np.ndarray, ag: np.ndarray,
+                 success: np.ndarray) -> None:
+        actions = np.ascontiguousarray(actions, np.float32)
+        if actions.shape != (self.size, self._ad):
+            raise ValueError(f"actions of shape {actions.shape}, expected {(self.size, self._ad)}")
+        for i, (lo, hi) in enumerate(self._rows):
+            self._send(i, _STEP + actions[lo:hi].tobytes())
+        od, gd = self._od, self._gd
+        for i, (lo, hi) in enumerate(self._rows):
+            rows = self._rows_of(self._reply(i), i, od + gd + 1)
+            o[lo:hi], ag[lo:hi], success[lo:hi] = rows[:, :od], rows[:, od:od + gd], rows[:, -1]
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send_bytes(_CLOSE)
+            except OSError:
+                pass
+        for proc in self._procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        for conn in self._conns:
+            conn.close()
+        self._conns, self._procs = [], []
+
+
+def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps: int) -> None:
+    """A worker's loop: make n environments, then answer reset/step messages until close."""
+    from bher.common.envs.registry import make_env  # the child imports the simulator
+
+    def error(exc: Exception) -> None:
+        conn.send_bytes(_ERROR + f"{type(exc).__name__}: {exc}".encode())
+
+    try:
+        envs = [make_env(name, packages=packages, max_episode_steps=max_episode_steps)
+                for _ in range(n)]
+    except Exception as exc:
+        error(exc)
+        return
+    e = envs[0]
+    od, gd, ad = e.observation_dim, e.goal_dim, e.action_dim
+    conn.send_bytes(_READY + np.array([od, gd, ad], np.int64).tobytes())
+    out = np.empty((n, od + gd + gd), np.float32)
+    while True:
+        try:
+            msg = conn.recv_bytes()
+        except (EOFError, OSError):
+            break  # the parent is gone
+        kind, body = msg[:1], msg[1:]
+        if kind == _CLOSE:
+            break
+        try:
+            if kind == _RESET:
+                seeds = json.loads(body)
+                for i, env in enumerate(envs):
+                    ob = env.reset(seed=seeds[i])
+                    out[i, :od], out[i, od:od + gd] = ob["observation"], ob["achieved_goal"]
+                    out[i, od + gd:] = ob["desired_goal"]
+                conn.send_bytes(_READY + out.tobytes())
+            elif kind == _STEP:
+                actions = np.frombuffer(body, np.float32).reshape(n, ad).copy()
+                for i, env in enumerate(envs):
+                    ob, _, _, _, info = env.step(actions[i])
+                    out[i, :od], out[i, od:od + gd] = ob["observation"], ob["achieved_goal"]
+                    out[i, od + gd] = info["is_success"]
+                conn.send_bytes(_READY + out[:, :od + gd + 1].tobytes())
+            else:
+                raise ValueError(f"unknown message {kind!r}")
+        except Exception as exc:
+            error(exc)
+    for env in envs:
+        env.close()
+
+
+if __name__ == "__main__":  # a worker: fd name rows packages max_episode_steps
+    fd, env_name, rows, env_packages, steps = sys.argv[1:6]
+    _serve(Connection(int(fd)), env_name, int(rows), env_packages, int(steps))

@@ -1,0 +1,89 @@
+"""Environments stepped in worker processes (bher.common.envs.batch): the same episodes as in
+this process, clear errors, and no process left behind."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bher.actor.rollout import RolloutWorker
+from bher.common.app.trainer import SyncTrainer
+from bher.common.config.settings import AgentConfig, build_config
+from bher.common.envs.base import env_spec
+from bher.common.envs.batch import EnvWorkerError, LocalEnvs, WorkerEnvs
+from bher.common.envs.registry import make_env
+from bher.common.nets.policy import Policy
+
+
+@pytest.fixture(scope="module")
+def fetch_workers():
+    pool = WorkerEnvs("FetchReach", 3, 2)
+    yield pool
+    pool.close()
+
+
+def test_worker_envs_play_the_episodes_local_envs_play(fetch_workers) -> None:
+    """Same seeds and policy: exploring (noisy) and greedy episodes equal to the bit, and the
+    rows split unevenly over the workers (2 + 1)."""
+    torch.manual_seed(0)
+    spec = env_spec(make_env("FetchReach"))
+    policy = Policy(spec, AgentConfig(heads=3))
+    local = RolloutWorker([make_env("FetchReach") for _ in range(3)], policy, [0, 1, 2], seed=5)
+    remote = RolloutWorker(fetch_workers, policy, [0, 1, 2], seed=5)
+    for explore, random_actions in ((True, True), (True, False), (False, False)):
+        a = local.generate(explore, random_actions)
+        b = remote.generate(explore, random_actions)
+        for name, x, y in zip(a._fields, a, b, strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=name)
+    assert remote.steps == local.steps == 3 * 3 * spec.horizon
+    local.close()
+
+
+def test_worker_envs_reject_bad_actions_and_bad_sizes(fetch_workers) -> None:
+    o, ag, s = np.empty((3, 10), np.float32), np.empty((3, 3), np.float32), np.empty(3)
+    with pytest.raises(ValueError, match="actions of shape"):
+        fetch_workers.step_all(np.zeros((3, 5), np.float32), o, ag, s)
+    fetch_workers.reset_all([1, 2, 3], o, ag, np.empty((3, 3), np.float32))
+    fetch_workers.step_all(np.zeros((3, 4), np.float32), o, ag, s)  # still usable
+    with pytest.raises(ValueError, match="env workers must be in 1..3"):
+        WorkerEnvs("FetchReach", 3, 4)
+    with pytest.raises(ValueError, match="no environments"):
+        LocalEnvs([])
+
+
+def test_a_worker_that_fails_or_dies_is_a_clear_error() -> None:
+    with pytest.raises(EnvWorkerError, match="env worker 0: .*NoSuchEnv"):
+        WorkerEnvs("NoSuchEnv-v0", 2, 1)
+    pool = WorkerEnvs("Point2DLargeEnv", 2, 2)
+    procs = list(pool._procs)
+    procs[1].kill()
+    procs[1].wait()
+    o, ag = np.empty((2, 2), np.float32), np.empty((2, 2), np.float32)
+    with pytest.raises(EnvWorkerError, match="env worker 1 exited"):
+        pool.reset_all([0, 1], o, ag, np.empty((2, 2), np.float32))
+    pool.close()
+    assert all(p.poll() is not None for p in procs)  # none left running
+
+
+def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
+    """env_workers only moves where the simulators step: the run's numbers are the same."""
+    cfg = build_config("FetchReach", overrides={
+        "epochs": 1, "n_cycles": 2, "n_batches": 2, "n_test_rollouts": 1, "random_init": 2,
+        "batch_size": 16, "torch_threads": 1, "agent": {"heads": 2}})
+    rows = []
+    for workers in (1, 2):
+        c = dataclasses.replace(cfg, env_workers=workers, out=str(tmp_path / f"w{workers}"))
+        trainer = SyncTrainer(c, progress=False, verbose=False, tensorboard=False)
+        result = trainer.run()
+        rows.append((result.success_rates, trainer.replay.original.o[:trainer.replay.original.size],
+                     [p.detach().clone() for p in trainer.agent.critic.parameters()]))
+        if workers == 2:
+            assert all(p.poll() is not None for p in trainer.explorer.envs._procs)
+    (r1, o1, p1), (r2, o2, p2) = rows
+    assert r1 == r2
+    np.testing.assert_array_equal(o1, o2)
+    for a, b in zip(p1, p2, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
