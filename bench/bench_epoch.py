@@ -1,7 +1,7 @@
 """Seconds per epoch of `bher train`, phase by phase, from a short run of the real trainer.
 
 Run by hand:  python bench/bench_epoch.py [--env HandReach] [--cycles 10] [--threads 0 1]
-                                          [--precision float32 bfloat16]
+                                          [--precision float32 bfloat16] [--env-workers 1 2]
 
 For each (precision, torch threads) it runs `--cycles` cycles of the environment's preset in
 `SyncTrainer` and times each phase where the trainer calls it: rollouts (every head's
@@ -9,7 +9,8 @@ exploratory episodes), the refill of B_h (relabel and score with the critic, Alg
 the minibatch sampling, the updates, the target networks and the evaluation. Per-cycle
 phases are scaled to the preset's cycles per epoch and the evaluation to its
 n_test_rollouts, so the last column is a whole epoch's estimate. Threads 0 is torch's
-default (both cores here, as `bher train` uses when it is the only busy process).
+default (both cores here, as `bher train` uses when it is the only busy process). Env workers
+is bher train's env_workers (1: the simulators step in the trainer's process).
 """
 
 from __future__ import annotations
@@ -45,12 +46,14 @@ def _timed(obj: Any, name: str, key: str, totals: collections.Counter) -> None:
     setattr(obj, name, wrapper)
 
 
-def measure(env: str, cycles: int, threads: int, precision: str) -> dict[str, float]:
+def measure(env: str, cycles: int, threads: int, precision: str,
+            env_workers: int = 1) -> dict[str, float]:
     torch.set_num_threads(threads or DEFAULT_THREADS)  # undo an earlier setting's
     with tempfile.TemporaryDirectory(prefix="bench_epoch-") as tmp:
         cfg = build_config(env, overrides={
             "epochs": 1, "n_cycles": cycles, "n_test_rollouts": 2, "random_init": 0,
-            "out": tmp, "torch_threads": threads, "agent": {"precision": precision}})
+            "out": tmp, "torch_threads": threads, "env_workers": env_workers,
+            "agent": {"precision": precision}})
         preset = build_config(env)
         trainer = SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False)
         totals: collections.Counter = collections.Counter()
@@ -74,20 +77,23 @@ def main() -> None:
     p.add_argument("--cycles", type=int, default=10, help="cycles measured per setting")
     p.add_argument("--threads", type=int, nargs="+", default=[0, 1])
     p.add_argument("--precision", nargs="+", default=["float32", "bfloat16"])
+    p.add_argument("--env-workers", type=int, nargs="+", default=[1])
     args = p.parse_args()
     preset = build_config(args.env)
     print(f"# {args.env} preset: seconds per epoch ({preset.n_cycles} cycles x "
           f"{preset.n_batches} updates of {preset.agent.heads} x {preset.batch_size}, "
           f"{preset.n_test_rollouts} evaluation rollouts), from {args.cycles} cycles\n")
     cols = (*PHASES, "evaluation")
-    print("| precision | torch threads | " + " | ".join(cols) + " | epoch |")
-    print("|---|---|" + "---|" * (len(cols) + 1))
+    print("| precision | torch threads | env workers | " + " | ".join(cols) + " | epoch |")
+    print("|---|---|---|" + "---|" * (len(cols) + 1))
     for precision in args.precision:
         for threads in args.threads:
-            r = measure(args.env, args.cycles, threads, precision)
-            total = sum(r[c] for c in cols)
-            print(f"| {precision} | {int(r['threads'])} | "
-                  + " | ".join(f"{r[c]:.1f}" for c in cols) + f" | {total:.1f} |", flush=True)
+            for workers in args.env_workers:
+                r = measure(args.env, args.cycles, threads, precision, workers)
+                total = sum(r[c] for c in cols)
+                print(f"| {precision} | {int(r['threads'])} | {workers} | "
+                      + " | ".join(f"{r[c]:.1f}" for c in cols) + f" | {total:.1f} |",
+                      flush=True)
 
 
 if __name__ == "__main__":

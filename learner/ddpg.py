@@ -127,6 +127,7 @@ class MultiHeadDDPG:
         q = self.critic(x, u, trunk)
         critic_loss = (w * (q - y).pow(2)).mean(dim=1)  # [K]
         critic_opt.step_all(*_grads(critic_loss.sum(), trunk, critic_opt.heads))
+        _stepped()
         # Actor: through the updated critic (critic step before actor step, as the reference).
         trunk = self.actor.net.trunk_probes()
         pi = self.actor(x, trunk)
@@ -147,11 +148,13 @@ class MultiHeadDDPG:
             grads = torch.autograd.grad(loss, critic_opt.trunk + critic_opt.heads)
             critic_opt.step_head(k, list(grads[:len(critic_opt.trunk)]),
                                  list(grads[len(critic_opt.trunk):]))
+            _stepped()
             pi = self.actor.forward_head(x[k], k)
             a_loss = self._actor_loss(pi, self.critic.forward_head(x[k], pi, k), w[k])
             grads = torch.autograd.grad(a_loss, actor_opt.trunk + actor_opt.heads)
             actor_opt.step_head(k, list(grads[:len(actor_opt.trunk)]),
                                 list(grads[len(actor_opt.trunk):]))
+            _stepped()
             c_losses.append(loss.detach())
             a_losses.append(a_loss.detach())
             q_means.append(q.detach().mean())
@@ -165,6 +168,7 @@ class MultiHeadDDPG:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
         self.critic_opt.step()
+        _stepped()
         pi = self.actor(x)
         actor_loss = self._actor_loss(pi, self.critic(x, pi), w)
         self.actor_opt.zero_grad(set_to_none=True)
@@ -234,6 +238,13 @@ class MultiHeadDDPG:
         self.g_stats.load_state_dict(_arrays(state["g_stats"]))
         self._push_norm()
         self.updates = int(state["updates"])
+
+
+def _stepped() -> None:
+    """After an optimizer step inside the update's autocast: autocast keeps its bfloat16 cast
+    of each parameter until the context ends, and would go on computing with the weights from
+    before the step (the actor would learn through the critic before its step)."""
+    torch.clear_autocast_cache()  # nothing to clear in float32
 
 
 def _tensors(state: dict) -> dict:

@@ -213,6 +213,24 @@ def test_bfloat16_update_follows_the_float32_one(update: str) -> None:
     torch.testing.assert_close(head[1], start[len(list(ref.actor.parameters())) + 4][1])
 
 
+@pytest.mark.parametrize("update", ["batched", "sequential", "summed"])
+def test_bfloat16_actor_learns_through_the_stepped_critic(update: str) -> None:
+    """The critic steps before the actor, and the actor's step goes through the stepped
+    critic: autocast's cached bfloat16 weights from before the critic's step must not be
+    used. With a critic that moves far in its step, the bfloat16 actor must move as the
+    float32 one does, not as one whose critic did not move (critic_lr 0)."""
+    def actor_delta(precision: str, critic_lr: float) -> torch.Tensor:
+        agent = _agent(update, heads=2, precision=precision, critic_lr=critic_lr)
+        before = torch.cat([p.detach().flatten().clone() for p in agent.actor.parameters()])
+        agent.update(_batch(2, 32, seed=3))
+        return torch.cat([p.detach().flatten() for p in agent.actor.parameters()]) - before
+
+    ref, low, frozen = actor_delta("float32", 0.5), actor_delta("bfloat16", 0.5), \
+        actor_delta("float32", 0.0)
+    assert (ref - frozen).norm() > 0.5 * ref.norm()  # the critic's step matters here
+    assert (low - ref).norm() < 0.25 * (frozen - ref).norm()
+
+
 def test_bfloat16_target_copies_follow_the_targets() -> None:
     """Under bfloat16 the targets' weights are cast once per target update, not per use: the
     cast copies must equal the targets as autocast would cast them (all but the float32
