@@ -27,6 +27,8 @@ from bher.common.bus.messages import (
 )
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config.settings import TrainConfig, rows_for
+from bher.common.envs.base import GoalEnv
+from bher.common.envs.batch import WorkerEnvs
 from bher.common.envs.registry import make_env
 from bher.common.nets.policy import Policy
 from bher.common.rundir import derived_seed
@@ -192,7 +194,12 @@ class EvaluatorServer:
         self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
                                       keep_epoch_weights=True)
         rows = rows_for(list(range(cfg.agent.heads)), cfg)
-        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in rows]
+        # env_workers spreads the evaluation's simulators over worker processes: its 80
+        # episodes an epoch (robotics preset) are more env steps than training's
+        workers = min(cfg.env_workers, len(rows))
+        envs: list[GoalEnv] | WorkerEnvs = (
+            WorkerEnvs(cfg.env, len(rows), workers, cfg.env_packages) if workers > 1
+            else [make_env(cfg.env, packages=cfg.env_packages) for _ in rows])
         self.worker = RolloutWorker(envs, self.policy, rows,
                                     seed=derived_seed(cfg.seed, "evaluate"))
         self.pub = bus.publisher(session, keys.metrics("evaluator"))

@@ -158,11 +158,11 @@ class TrainConfig:
     """torch intra-op threads; 0 means torch's default in bher train and 1 in each process of
     a distributed run (many processes share few cores)."""
     env_workers: int = 1
-    """Processes that step bher train's rollout environments (the exploring ones and the
-    evaluating ones each): 1 steps them in this process; n > 1 spreads a rollout's rows over n
-    worker processes (at most one per row), so that the simulators run on n cores while the
-    policy runs here: the same episodes. Worth it where cores are free during rollouts (on a
-    2-core machine it gained 1.0-1.25x on HandReach and FetchReach)."""
+    """Processes that step the rollout environments of bher train (its exploring ones and its
+    evaluating ones each) and of bher run's evaluator: 1 steps them in that process; n > 1
+    spreads a rollout's rows over n worker processes (at most one per row), so that the
+    simulators run on n cores while the policy runs in the process: the same episodes. Worth
+    it where cores are free during rollouts."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
