@@ -25,9 +25,13 @@ class HERBuffer:
         self._dist_key: tuple | None = None
         self._dist: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.changes = 0  # pushes and loads; `changed()` counts one
+        self._by_origin_key = -1
+        self._by_origin = (float("nan"), float("nan"))
 
     def push(self, tr: Transitions, variance: np.ndarray) -> None:
-        """Append transitions with their variances, dropping the oldest when full."""
+        """Append transitions with their variances, dropping the oldest when full. A push that
+        fills all of B_h from slot 0 keeps `tr`'s arrays themselves (the caller hands them
+        over: the refill's are fresh)."""
         n = tr.r.shape[0]
         variance = np.asarray(variance, np.float64).reshape(-1)
         if variance.shape != (n,) or not np.all(np.isfinite(variance)) or np.any(variance < 0):
@@ -35,13 +39,27 @@ class HERBuffer:
         if n > self.capacity:  # only the newest fit
             tr = Transitions(*(a[-self.capacity:] for a in tr))
             variance, n = variance[-self.capacity:], self.capacity
-        slots = (self.next + np.arange(n)) % self.capacity
-        self.o[slots], self.g[slots], self.u[slots] = tr.o, tr.g, tr.u
-        self.r[slots], self.o2[slots], self.relabeled[slots] = tr.r, tr.o2, tr.relabeled
-        self.variance[slots] = variance
+        if n == self.capacity and self.next == 0 and self._adoptable(tr):
+            # The authors' setting refills all of B_h every cycle: take the arrays as they
+            # are, in the slots a copy would put them in (~50 MB a cycle not copied).
+            self.o, self.g, self.u, self.r, self.o2, self.relabeled = (
+                tr.o, tr.g, tr.u, tr.r, tr.o2, tr.relabeled)
+            self.variance = variance.copy()
+        else:
+            slots = (self.next + np.arange(n)) % self.capacity
+            self.o[slots], self.g[slots], self.u[slots] = tr.o, tr.g, tr.u
+            self.r[slots], self.o2[slots], self.relabeled[slots] = tr.r, tr.o2, tr.relabeled
+            self.variance[slots] = variance
         self.next = int((self.next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
         self.changed()
+
+    def _adoptable(self, tr: Transitions) -> bool:
+        """Arrays B_h can hold as they are: its own dtypes and shapes, C-contiguous."""
+        return all(isinstance(a, np.ndarray) and a.dtype == mine.dtype and a.shape == mine.shape
+                   and a.flags.c_contiguous and a.flags.writeable
+                   for a, mine in zip(tr, (self.o, self.g, self.u, self.r, self.o2,
+                                           self.relabeled), strict=True))
 
     def changed(self) -> None:
         """Call after writing the arrays directly (a checkpoint's load)."""
@@ -72,8 +90,11 @@ class HERBuffer:
         return Batch(tr, weights)
 
     def variance_by_origin(self) -> tuple[float, float]:
-        """Mean Q variance of relabeled and of original transitions now in B_h (nan if none)."""
-        v, m = self.variance[: self.size], self.relabeled[: self.size]
-        rel = float(v[m].mean()) if m.any() else float("nan")
-        orig = float(v[~m].mean()) if (~m).any() else float("nan")
-        return rel, orig
+        """Mean Q variance of relabeled and of original transitions now in B_h (nan if none);
+        computed once per change (the learner reads it with every minibatch)."""
+        if self._by_origin_key != self.changes:
+            v, m = self.variance[: self.size], self.relabeled[: self.size]
+            rel = float(v[m].mean()) if m.any() else float("nan")
+            orig = float(v[~m].mean()) if (~m).any() else float("nan")
+            self._by_origin, self._by_origin_key = (rel, orig), self.changes
+        return self._by_origin

@@ -74,21 +74,25 @@ def test_forward_all_equals_forward_with_repeated_input(n_out: int, last: str) -
     assert not torch.equal(low, net.forward_all(x))  # it did run in bfloat16
 
 
-def test_bfloat16_tanh_is_torchs() -> None:
-    """The trunk's tanh computes a bfloat16 input in float32: the same values and gradients
-    as torch's bfloat16 tanh."""
-    from bher.common.nets.networks import _Tanh
+@pytest.mark.parametrize("name", ["tanh", "relu"])
+def test_bfloat16_activations_are_torchs(name: str) -> None:
+    """The trunk's tanh (in float32) and ReLU (through int16 bits) of a bfloat16 input: the
+    same values and gradients as torch's bfloat16 ones, and torch's own in float32."""
+    from bher.common.nets.networks import _ReLU, _Tanh
 
-    x = (torch.randn(64, 32) * 3).to(torch.bfloat16).requires_grad_()
-    y = _Tanh()(x)
+    ours, theirs = {"tanh": (_Tanh(), torch.tanh), "relu": (_ReLU(), torch.relu)}[name]
+    x = (torch.randn(64, 32) * 3).to(torch.bfloat16)
+    x[0, :3] = torch.tensor([0.0, -0.0, 1e-30])  # zeros of both signs, a tiny value
+    x.requires_grad_()
+    y = ours(x)
     assert y.dtype == torch.bfloat16
-    torch.testing.assert_close(y, torch.tanh(x), rtol=0, atol=0)
+    torch.testing.assert_close(y, theirs(x), rtol=0, atol=0)
     g = torch.randn(64, 32).to(torch.bfloat16)
     (got,) = torch.autograd.grad(y, x, g)
-    (want,) = torch.autograd.grad(torch.tanh(x), x, g)
+    (want,) = torch.autograd.grad(theirs(x), x, g)
     torch.testing.assert_close(got, want, rtol=0, atol=0)
     z = torch.randn(5)
-    torch.testing.assert_close(_Tanh()(z), torch.tanh(z), rtol=0, atol=0)
+    torch.testing.assert_close(ours(z), theirs(z), rtol=0, atol=0)
 
 
 def test_q_variance_is_the_variance_of_every_heads_q() -> None:

@@ -123,6 +123,25 @@ def test_her_buffer_draws_by_its_current_variances() -> None:
     check()
 
 
+def test_a_full_refill_of_her_buffer_takes_the_arrays_and_stays_correct() -> None:
+    """A push of exactly B_h's capacity from slot 0 (the authors' every-cycle refill) keeps
+    the pushed arrays instead of copying them; what B_h holds and draws is as a copy's."""
+    buf, ref = HERBuffer(8, 1, 1, 1), HERBuffer(8, 1, 1, 1)
+    tr, var = _transitions(8), np.arange(8.0)
+    buf.push(tr, var)
+    ref.push(Transitions(*(a.copy() for a in tr)), var)
+    assert buf.o is tr.o and buf.variance is not var  # taken, and the variances copied
+    for name in ("o", "g", "u", "r", "o2", "relabeled", "variance"):
+        np.testing.assert_array_equal(getattr(buf, name), getattr(ref, name), err_msg=name)
+    a = buf.sample(2, 16, "low-variance", 2.0, 1e-6, np.random.default_rng(0))
+    b = ref.sample(2, 16, "low-variance", 2.0, 1e-6, np.random.default_rng(0))
+    np.testing.assert_array_equal(a.transitions.o, b.transitions.o)
+    assert buf.variance_by_origin() == ref.variance_by_origin()
+    buf.push(_transitions(3), np.ones(3))  # a partial push copies into the slots
+    assert buf.next == 3 and buf.size == 8 and (buf.variance == 1).sum() == 3
+    assert buf.variance_by_origin() != ref.variance_by_origin()  # recomputed after a change
+
+
 def test_loss_weights_are_normalized_priorities() -> None:
     w = loss_weights(np.array([[1.0, 3.0], [2.0, 2.0]]))
     np.testing.assert_allclose(w, [[0.5, 1.5], [1.0, 1.0]])

@@ -70,6 +70,33 @@ class _BFloat16Tanh(torch.autograd.Function):
         return torch.ops.aten.tanh_backward(gy.to(y.dtype), y)
 
 
+class _BFloat16ReLU(torch.autograd.Function):
+    """ReLU of a bfloat16 tensor through its int16 bits (`_relu_`); torch's backward."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        y = x.view(torch.int16).clamp_min(0).view(torch.bfloat16)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, gy: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.threshold_backward(gy.to(y.dtype), y, 0)
+
+
+def relu(x: torch.Tensor) -> torch.Tensor:
+    """torch.relu, bfloat16 through `_BFloat16ReLU` (torch's bfloat16 one is ~3x slower)."""
+    return _BFloat16ReLU.apply(x) if x.dtype == torch.bfloat16 else torch.relu(x)
+
+
+class _ReLU(nn.ReLU):
+    """nn.ReLU (the policy's fast path reads it as one), computed by `relu`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return relu(x)
+
+
 class _Tanh(nn.Tanh):
     """nn.Tanh (the policy's fast path reads it as one), bfloat16 through `_BFloat16Tanh`."""
 
@@ -127,7 +154,7 @@ class MultiHeadMLP(nn.Module):
             layers.append(_linear(width, hidden, init))
             act = "relu" if i < shared_layers - 1 else last_activation
             if act == "relu":
-                layers.append(nn.ReLU())
+                layers.append(_ReLU())
             elif act == "tanh":
                 layers.append(_Tanh())
             width = hidden
@@ -161,7 +188,7 @@ class MultiHeadMLP(nn.Module):
         return out
 
     def _heads(self, z: torch.Tensor) -> torch.Tensor:
-        return _float32_output(self.head_out, torch.relu(self.head_hidden(z)))
+        return _float32_output(self.head_out, relu(self.head_hidden(z)))
 
     def forward(self, x: torch.Tensor, trunk: TrunkProbes | None = None) -> torch.Tensor:
         """x [K, B, in]: head k sees x[k]. Returns [K, B, out]. With `trunk` (from
@@ -183,7 +210,7 @@ class MultiHeadMLP(nn.Module):
         """Head `head` alone on x [B, in] (the authors' per-head graph). Returns [B, out]."""
         z = self.trunk(x)
         hid, out = self.head_hidden, self.head_out
-        z = torch.relu(torch.addmm(hid.bias[head], z, hid.weight[head]))
+        z = relu(torch.addmm(hid.bias[head], z, hid.weight[head]))
         return _float32_output(lambda h: torch.addmm(out.bias[head], h, out.weight[head]), z)
 
     def all_heads_weights(self, dtype: torch.dtype) -> AllHeadsWeights:
