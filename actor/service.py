@@ -196,7 +196,7 @@ class EvaluatorServer:
         rows = rows_for(list(range(cfg.agent.heads)), cfg)
         # env_workers spreads the evaluation's simulators over worker processes: its 80
         # episodes an epoch (robotics preset) are more env steps than training's
-        workers = min(cfg.env_workers, len(rows))
+        workers = cfg.env_workers_for(len(rows), evaluator=True)
         envs: list[GoalEnv] | WorkerEnvs = (
             WorkerEnvs(cfg.env, len(rows), workers, cfg.env_packages) if workers > 1
             else [make_env(cfg.env, packages=cfg.env_packages) for _ in rows])

@@ -107,6 +107,25 @@ def test_cpu_share_counts_a_busy_child_and_not_an_idle_one() -> None:
     assert cpu_seconds(busy.pid) is None  # gone: unknown, not an error
 
 
+def test_cpu_seconds_count_a_process_s_descendants() -> None:
+    """An evaluator's env workers are its children: their seconds are the evaluator's."""
+    import os
+    import signal
+    import time
+
+    from bher.common.app.launch import cpu_seconds
+
+    code = "import subprocess, sys; subprocess.run([sys.executable, '-c', 'while True: pass'])"
+    parent = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    try:
+        time.sleep(2.0)
+        # the waiting parent itself uses a few hundredths of a second; its busy child ~2 s
+        assert cpu_seconds(parent.pid) > 0.8
+    finally:
+        os.killpg(parent.pid, signal.SIGKILL)
+        parent.wait()
+
+
 def _spawn(module: str, endpoint: str, log: Path, *args: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", module, "--connect", endpoint, "--no-multicast", "--run", "lj",
            "--env", "Point2DLargeEnv", "--epochs", "40", "--threads", "1", *args]

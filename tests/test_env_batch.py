@@ -87,3 +87,20 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
     np.testing.assert_array_equal(o1, o2)
     for a, b in zip(p1, p2, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_env_workers_resolve_per_role() -> None:
+    """0 (the default) gives bher run's evaluator worker processes, and nothing else; an
+    explicit count is kept, at most one per row."""
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    cfg = build_config("FetchReach")
+    assert cfg.env_workers == 0
+    assert cfg.env_workers_for(8) == 1
+    assert cfg.env_workers_for(8, evaluator=True) == min(2, cores)
+    assert build_config("Point2DLargeEnv").env_workers_for(8, evaluator=True) == 1
+    three = dataclasses.replace(cfg, env_workers=3)
+    assert three.env_workers_for(8) == 3 and three.env_workers_for(2, evaluator=True) == 2
+    with pytest.raises(Exception, match="env_workers must be >= 0"):
+        build_config("FetchReach", overrides={"env_workers": -1})

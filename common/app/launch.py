@@ -72,13 +72,27 @@ class RunOutcome:
 
 
 def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a running process (Linux /proc); None where unknown."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()  # after the command's "(name)"
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
+    """User + system CPU seconds of a running process and its live descendants (an
+    evaluator's env workers, say), from Linux /proc; None where unknown."""
+    procs: dict[int, tuple[int, float]] = {}  # pid: (parent pid, CPU s)
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()  # after the command's "(name)"
+            procs[int(entry)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+    if pid not in procs:
         return None
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += procs[p][1]
+        todo.extend(c for c, (parent, _) in procs.items() if parent == p)
+    return total
 
 
 class CpuShare:
@@ -100,6 +114,7 @@ class CpuShare:
                 continue
             pid, before, when = self._seen.get(c.name, (c.proc.pid, 0.0, now))
             used = cpu - before if pid == c.proc.pid else cpu  # a restart begins at 0
+            used = max(0.0, used)  # a descendant that ended takes its seconds along
             self.total[c.name] = self.total.get(c.name, 0.0) + used
             if now > when:
                 share[c.name] = max(0.0, used / (now - when))

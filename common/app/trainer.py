@@ -96,7 +96,7 @@ class SyncTrainer:
         """Rollouts with env worker processes run the policy on one torch thread: a second
         one spins between the policy's small matmuls, on a core a worker needs."""
         threads = torch.get_num_threads()
-        if self.cfg.env_workers > 1:
+        if self.cfg.env_workers_for(self.explorer.rows) > 1:
             torch.set_num_threads(1)
         try:
             yield
@@ -195,7 +195,7 @@ def _make_envs(cfg: TrainConfig, rows: int) -> tuple[
         Sequence[GoalEnv] | EnvBatch, Sequence[GoalEnv] | EnvBatch, GoalEnv | None]:
     """The exploring and the evaluating rows' environments, here or in worker processes;
     with workers, also one environment here for its compute_reward."""
-    workers = min(cfg.env_workers, rows)
+    workers = cfg.env_workers_for(rows)
     kw = {"packages": cfg.env_packages}
     if workers == 1:
         envs = [make_env(cfg.env, **kw) for _ in range(rows)]

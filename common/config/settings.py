@@ -8,6 +8,7 @@ environment preset < variant < TOML file < command line.
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +19,7 @@ import tyro
 
 from bher.common.config.errors import ConfigError
 from bher.common.config.variants import variant_settings
-from bher.common.envs.registry import preset_for
+from bher.common.envs.registry import canonical_name, preset_for
 
 PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
 UPDATE_MODES = ("batched", "sequential", "summed")
@@ -157,12 +158,13 @@ class TrainConfig:
     torch_threads: Annotated[int, tyro.conf.arg(aliases=("--threads",))] = 0
     """torch intra-op threads; 0 means torch's default in bher train and 1 in each process of
     a distributed run (many processes share few cores)."""
-    env_workers: int = 1
+    env_workers: int = 0
     """Processes that step the rollout environments of bher train (its exploring ones and its
     evaluating ones each) and of bher run's evaluator: 1 steps them in that process; n > 1
     spreads a rollout's rows over n worker processes (at most one per row), so that the
-    simulators run on n cores while the policy runs in the process: the same episodes. Worth
-    it where cores are free during rollouts."""
+    simulators run on n cores while the policy runs in the process: the same episodes. 0
+    picks: 2 (or the cores, if fewer) for bher run's evaluator, which would otherwise pace
+    the run, and 1 elsewhere and for Point2DLargeEnv, whose step costs less than a message."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -176,6 +178,14 @@ class TrainConfig:
 
     def refill(self) -> int:
         return self.replay.refill or self.her_buffer_size()
+
+    def env_workers_for(self, rows: int, evaluator: bool = False) -> int:
+        """The env worker processes of a rollout of `rows` rows (env_workers, 0 resolved)."""
+        if self.env_workers:
+            return min(self.env_workers, rows)
+        if not evaluator or canonical_name(self.env) == "Point2DLargeEnv":
+            return 1
+        return max(1, min(2, len(os.sched_getaffinity(0)), rows))
 
     def gamma(self, episode_steps: int) -> float:
         return self.agent.gamma or 1.0 - 1.0 / episode_steps
