@@ -202,13 +202,17 @@ class EvaluatorServer:
             else [make_env(cfg.env, packages=cfg.env_packages) for _ in rows])
         self.worker = RolloutWorker(envs, self.policy, rows,
                                     seed=derived_seed(cfg.seed, "evaluate"))
-        self.pub = bus.publisher(session, keys.metrics("evaluator"))
+        try:
+            self.pub = bus.publisher(session, keys.metrics("evaluator"))
+            self._queries = bus.Inbox(session, maxsize=64)
+            self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
+        except BaseException:
+            self.worker.close()  # stops any env workers
+            raise
         # Every result so far, for a learner that missed publications (it was restarting).
         self.results: dict[int, tuple[float, str]] = {}  # epoch: (success, learner instance)
         self.current: int | None = None
         self._lock = threading.Lock()
-        self._queries = bus.Inbox(session, maxsize=64)
-        self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
         self._serving = threading.Event()
         self._server = threading.Thread(target=self._serve, name="evaluations", daemon=True)
         self._server.start()

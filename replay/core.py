@@ -67,7 +67,8 @@ class ReplayCore:
         self.g_stats.update(np.clip(g, -clip, clip))
 
     def refill(self, score: ScoreFn, n: int | None = None) -> Transitions:
-        """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h."""
+        """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h. The returned
+        transitions may be B_h's own storage now (`HERBuffer.push`): read them only."""
         n = self.cfg.refill() if n is None else n
         tr = sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn, self.rng,
                            relabel_all=self.relabel_all, episode_p=self._episode_p())

@@ -29,17 +29,18 @@ class HERBuffer:
         self._by_origin = (float("nan"), float("nan"))
 
     def push(self, tr: Transitions, variance: np.ndarray) -> None:
-        """Append transitions with their variances, dropping the oldest when full. A push that
-        fills all of B_h from slot 0 keeps `tr`'s arrays themselves (the caller hands them
-        over: the refill's are fresh)."""
+        """Append transitions with their variances, dropping the oldest when full. A push of
+        exactly B_h's capacity at slot 0 keeps `tr`'s arrays themselves as B_h's storage: the
+        caller hands them over and must not change them (the refill's are fresh)."""
         n = tr.r.shape[0]
         variance = np.asarray(variance, np.float64).reshape(-1)
         if variance.shape != (n,) or not np.all(np.isfinite(variance)) or np.any(variance < 0):
             raise ValueError("variances must be finite, non-negative, one per transition")
+        whole = n == self.capacity  # not a slice of a bigger push: B_h would keep all of it
         if n > self.capacity:  # only the newest fit
             tr = Transitions(*(a[-self.capacity:] for a in tr))
             variance, n = variance[-self.capacity:], self.capacity
-        if n == self.capacity and self.next == 0 and self._adoptable(tr):
+        if whole and self.next == 0 and self._adoptable(tr):
             # The authors' setting refills all of B_h every cycle: take the arrays as they
             # are, in the slots a copy would put them in (~50 MB a cycle not copied).
             self.o, self.g, self.u, self.r, self.o2, self.relabeled = (

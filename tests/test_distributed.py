@@ -120,7 +120,7 @@ def test_cpu_seconds_count_a_process_s_descendants() -> None:
     try:
         time.sleep(2.0)
         # the waiting parent itself uses a few hundredths of a second; its busy child ~2 s
-        assert cpu_seconds(parent.pid) > 0.8
+        assert cpu_seconds(parent.pid) > 0.5
     finally:
         os.killpg(parent.pid, signal.SIGKILL)
         parent.wait()

@@ -64,6 +64,9 @@ def test_a_worker_that_fails_or_dies_is_a_clear_error() -> None:
     o, ag = np.empty((2, 2), np.float32), np.empty((2, 2), np.float32)
     with pytest.raises(EnvWorkerError, match="env worker 1 exited"):
         pool.reset_all([0, 1], o, ag, np.empty((2, 2), np.float32))
+    # worker 0's reply stays unread: a later call must not take it for its own
+    with pytest.raises(EnvWorkerError, match="unusable after an earlier error"):
+        pool.reset_all([0, 1], o, ag, np.empty((2, 2), np.float32))
     pool.close()
     assert all(p.poll() is not None for p in procs)  # none left running
 
@@ -77,11 +80,13 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
     for workers in (1, 2):
         c = dataclasses.replace(cfg, env_workers=workers, out=str(tmp_path / f"w{workers}"))
         trainer = SyncTrainer(c, progress=False, verbose=False, tensorboard=False)
+        procs = [p for w in (trainer.explorer, trainer.evaluator)
+                 for p in getattr(w.envs, "_procs", [])]
+        assert len(procs) == (4 if workers == 2 else 0)
         result = trainer.run()
         rows.append((result.success_rates, trainer.replay.original.o[:trainer.replay.original.size],
                      [p.detach().clone() for p in trainer.agent.critic.parameters()]))
-        if workers == 2:
-            assert all(p.poll() is not None for p in trainer.explorer.envs._procs)
+        assert all(p.poll() is not None for p in procs)  # the run stopped its workers
     (r1, o1, p1), (r2, o2, p2) = rows
     assert r1 == r2
     np.testing.assert_array_equal(o1, o2)

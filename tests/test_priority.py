@@ -137,6 +137,10 @@ def test_a_full_refill_of_her_buffer_takes_the_arrays_and_stays_correct() -> Non
     b = ref.sample(2, 16, "low-variance", 2.0, 1e-6, np.random.default_rng(0))
     np.testing.assert_array_equal(a.transitions.o, b.transitions.o)
     assert buf.variance_by_origin() == ref.variance_by_origin()
+    big, other = _transitions(12), HERBuffer(8, 1, 1, 1)
+    other.push(big, np.arange(12.0))  # the newest 8 of a bigger push: copied, not kept
+    assert not np.shares_memory(other.o, big.o)
+    np.testing.assert_array_equal(other.o, big.o[-8:])
     buf.push(_transitions(3), np.ones(3))  # a partial push copies into the slots
     assert buf.next == 3 and buf.size == 8 and (buf.variance == 1).sum() == 3
     assert buf.variance_by_origin() != ref.variance_by_origin()  # recomputed after a change

@@ -71,27 +71,46 @@ class RunOutcome:
     learner_epoch_at_eval: dict[int, int] = field(default_factory=dict)  # the lag, per eval
 
 
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a running process and its live descendants (an
-    evaluator's env workers, say), from Linux /proc; None where unknown."""
-    procs: dict[int, tuple[int, float]] = {}  # pid: (parent pid, CPU s)
+ProcTable = dict[int, tuple[int, float]]
+"""pid: (parent pid, CPU seconds of the process and of its children it has waited for)."""
+
+
+def proc_table() -> ProcTable:
+    """Every process's parent and CPU seconds, from Linux /proc (empty elsewhere)."""
+    table: ProcTable = {}
     tick = os.sysconf("SC_CLK_TCK")
-    for entry in os.listdir("/proc"):
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return table
+    for entry in entries:
         if not entry.isdigit():
             continue
         try:
             with open(f"/proc/{entry}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()  # after the command's "(name)"
-            procs[int(entry)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+                f = fh.read().rsplit(")", 1)[1].split()  # after the command's "(name)"
+            # utime, stime, then cutime, cstime: the children it has reaped
+            table[int(entry)] = (int(f[1]), sum(int(x) for x in f[11:15]) / tick)
         except (OSError, ValueError, IndexError):
             continue  # gone meanwhile
-    if pid not in procs:
+    return table
+
+
+def cpu_seconds(pid: int, table: ProcTable | None = None) -> float | None:
+    """User + system CPU seconds of a running process and of its descendants, live (an
+    evaluator's env workers, say) or reaped; None where unknown. `table`: a `proc_table()`
+    read once for several calls."""
+    table = proc_table() if table is None else table
+    if pid not in table:
         return None
+    children: dict[int, list[int]] = {}
+    for p, (parent, _) in table.items():
+        children.setdefault(parent, []).append(p)
     total, todo = 0.0, [pid]
     while todo:
         p = todo.pop()
-        total += procs[p][1]
-        todo.extend(c for c, (parent, _) in procs.items() if parent == p)
+        total += table[p][1]
+        todo.extend(children.get(p, ()))
     return total
 
 
@@ -106,15 +125,16 @@ class CpuShare:
     def sample(self, children: list[Child]) -> None:
         now = time.monotonic()
         share: dict[str, float] = {}
+        table = proc_table()
         for c in children:
             if c.proc is None or c.proc.poll() is not None:
                 continue
-            cpu = cpu_seconds(c.proc.pid)
+            cpu = cpu_seconds(c.proc.pid, table)
             if cpu is None:
                 continue
             pid, before, when = self._seen.get(c.name, (c.proc.pid, 0.0, now))
             used = cpu - before if pid == c.proc.pid else cpu  # a restart begins at 0
-            used = max(0.0, used)  # a descendant that ended takes its seconds along
+            used = max(0.0, used)  # a descendant ended and was never waited for
             self.total[c.name] = self.total.get(c.name, 0.0) + used
             if now > when:
                 share[c.name] = max(0.0, used / (now - when))

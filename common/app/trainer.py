@@ -69,7 +69,8 @@ class SyncTrainer:
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
         envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads))
         # the environment whose compute_reward the replay calls: here, beside any workers
-        reward_env = self._reward_env or cast(Sequence[GoalEnv], envs)[0]
+        reward_env = (self._reward_env if self._reward_env is not None
+                      else cast(Sequence[GoalEnv], envs)[0])
         try:
             self.spec = env_spec(reward_env)
             self.cfg = cfg = resolve(cfg, self.spec.horizon)
@@ -129,8 +130,10 @@ class SyncTrainer:
                 if until_success is not None and row["success_rate"] >= until_success:
                     break
         finally:
-            metrics.close()
-            self.close()
+            try:
+                self.close()
+            finally:
+                metrics.close()
         self.save_checkpoint(self.run_dir / "checkpoint.pt", time.perf_counter() - start)
         return RunResult(self.run_dir, rates, self.agent)
 

@@ -5,12 +5,13 @@ processes so that the simulators run on several cores at once.
 `workers` child processes (each a contiguous share of the rows) and steps them all at once:
 a step sends every worker its rows' actions, then collects their observations. Both give the
 same numbers for the same seeds and actions. Messages between this process and its workers
-are raw float32 / JSON bytes over a pipe, never pickles.
+are raw float32 / JSON bytes over a socket pair, never pickles.
 """
 
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -95,6 +96,7 @@ class WorkerEnvs:
         self._rows = [(int(s[0]), int(s[-1]) + 1) for s in shares]
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen] = []
+        self._broken = False  # an exchange failed part-way: replies would be out of step
         try:
             for lo, hi in self._rows:
                 ours, theirs = socket.socketpair()
@@ -105,23 +107,44 @@ class WorkerEnvs:
                         pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL))
                 self._conns.append(Connection(ours.detach()))
             dims = {tuple(np.frombuffer(self._reply(i), np.int64)) for i in range(workers)}
+            if len(dims) != 1:
+                raise EnvWorkerError(f"env workers report different dimensions: {dims}")
         except BaseException:
             self.close()
             raise
         (self._od, self._gd, self._ad), = dims
 
+    def _exited(self, i: int) -> EnvWorkerError:
+        try:
+            code = self._procs[i].wait(timeout=1)
+        except subprocess.TimeoutExpired:
+            code = None
+        return EnvWorkerError(f"env worker {i} exited (code {code})")
+
+    def _exchange(self, msgs: list[bytes]) -> list[bytes]:
+        """Send every worker its message, then collect every reply. After a failure part-way
+        some replies stay unread and would answer the next call: the pool refuses further
+        use instead."""
+        if self._broken:
+            raise EnvWorkerError("env workers unusable after an earlier error")
+        self._broken = True
+        for i, msg in enumerate(msgs):
+            self._send(i, msg)
+        replies = [self._reply(i) for i in range(len(msgs))]
+        self._broken = False
+        return replies
+
     def _send(self, i: int, msg: bytes) -> None:
         try:
             self._conns[i].send_bytes(msg)
         except OSError as exc:
-            raise EnvWorkerError(f"env worker {i} exited (code {self._procs[i].poll()})") from exc
+            raise self._exited(i) from exc
 
     def _reply(self, i: int) -> bytes:
         try:
             msg = self._conns[i].recv_bytes()
         except (EOFError, OSError) as exc:
-            code = self._procs[i].poll()
-            raise EnvWorkerError(f"env worker {i} exited (code {code})") from exc
+            raise self._exited(i) from exc
         if msg[:1] == _ERROR:
             raise EnvWorkerError(f"env worker {i}: {msg[1:].decode()}")
         return msg[1:]
@@ -132,11 +155,11 @@ class WorkerEnvs:
 
     def reset_all(self, seeds: Sequence[int | None], o: np.ndarray, ag: np.ndarray,
                   g: np.ndarray) -> None:
-        for i, (lo, hi) in enumerate(self._rows):
-            self._send(i, _RESET + json.dumps(list(seeds[lo:hi])).encode())
+        replies = self._exchange([_RESET + json.dumps(list(seeds[lo:hi])).encode()
+                                  for lo, hi in self._rows])
         od, gd = self._od, self._gd
         for i, (lo, hi) in enumerate(self._rows):
-            rows = self._rows_of(self._reply(i), i, od + 2 * gd)
+            rows = self._rows_of(replies[i], i, od + 2 * gd)
             o[lo:hi], ag[lo:hi], g[lo:hi] = rows[:, :od], rows[:, od:od + gd], rows[:, od + gd:]
 
     def step_all(self, actions: np.ndarray, o: np.ndarray, ag: np.ndarray,
@@ -144,11 +167,10 @@ class WorkerEnvs:
         actions = np.ascontiguousarray(actions, np.float32)
         if actions.shape != (self.size, self._ad):
             raise ValueError(f"actions of shape {actions.shape}, expected {(self.size, self._ad)}")
-        for i, (lo, hi) in enumerate(self._rows):
-            self._send(i, _STEP + actions[lo:hi].tobytes())
+        replies = self._exchange([_STEP + actions[lo:hi].tobytes() for lo, hi in self._rows])
         od, gd = self._od, self._gd
         for i, (lo, hi) in enumerate(self._rows):
-            rows = self._rows_of(self._reply(i), i, od + gd + 1)
+            rows = self._rows_of(replies[i], i, od + gd + 1)
             o[lo:hi], ag[lo:hi], success[lo:hi] = rows[:, :od], rows[:, od:od + gd], rows[:, -1]
 
     def close(self) -> None:
@@ -172,8 +194,15 @@ def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps
     """A worker's loop: make n environments, then answer reset/step messages until close."""
     from bher.common.envs.registry import make_env  # the child imports the simulator
 
+    # Ctrl-C reaches the terminal's whole process group: the parent ends this worker (close
+    # message or end of file), so the worker does not print a traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     def error(exc: Exception) -> None:
-        conn.send_bytes(_ERROR + f"{type(exc).__name__}: {exc}".encode())
+        try:
+            conn.send_bytes(_ERROR + f"{type(exc).__name__}: {exc}".encode())
+        except OSError:
+            pass  # the parent is gone; the next receive ends the loop
 
     try:
         envs = [make_env(name, packages=packages, max_episode_steps=max_episode_steps)

@@ -48,8 +48,9 @@ class _PerHeadLinear(torch.autograd.Function):
             gx = (gy.reshape(k * b, -1) @ weight.to(gy.dtype)).reshape(k, b, n).to(x.dtype)
         if ctx.needs_input_grad[3]:
             gw = torch.bmm(gy.transpose(1, 2), x.to(gy.dtype)).to(weight.dtype)
-        if ctx.needs_input_grad[4]:  # summed in gy's dtype (float accumulation), then cast:
-            gb = gy.sum(dim=1).to(weight.dtype)  # half the time of sum(dtype=) here
+        if ctx.needs_input_grad[4]:  # summed in gy's dtype (accumulated in float, rounded to
+            # bfloat16 under autocast, as gw is), then cast: half the time of sum(dtype=) here
+            gb = gy.sum(dim=1).to(weight.dtype)
         return gx, None, None, gw, gb
 
 
@@ -71,7 +72,8 @@ class _BFloat16Tanh(torch.autograd.Function):
 
 
 class _BFloat16ReLU(torch.autograd.Function):
-    """ReLU of a bfloat16 tensor through its int16 bits (`_relu_`); torch's backward."""
+    """ReLU of a bfloat16 tensor through its int16 bits (`_relu_`; unlike torch.relu, a NaN
+    with the sign bit set becomes 0); torch's backward."""
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
@@ -86,7 +88,7 @@ class _BFloat16ReLU(torch.autograd.Function):
 
 
 def relu(x: torch.Tensor) -> torch.Tensor:
-    """torch.relu, bfloat16 through `_BFloat16ReLU` (torch's bfloat16 one is ~3x slower)."""
+    """torch.relu; bfloat16 through `_BFloat16ReLU` (torch's bfloat16 one is ~3x slower)."""
     return _BFloat16ReLU.apply(x) if x.dtype == torch.bfloat16 else torch.relu(x)
 
 
@@ -218,12 +220,14 @@ class MultiHeadMLP(nn.Module):
         layer stays float32, as in `_float32_output`): cast per call, not per chunk."""
         hid, out = self.head_hidden, self.head_out
         k, width, hidden = hid.weight.shape
-        trunk = []
+        trunk: list[tuple[torch.Tensor | None, torch.Tensor | None, str]] = []
         for m in self.trunk:
             if isinstance(m, nn.Linear):
                 trunk.append((m.weight.detach().to(dtype).t(), m.bias.detach().to(dtype), ""))
-            else:
+            elif isinstance(m, nn.ReLU | nn.Tanh):
                 trunk.append((None, None, "relu" if isinstance(m, nn.ReLU) else "tanh"))
+            else:
+                raise TypeError(f"forward_all knows no trunk module {type(m).__name__}")
         w_all = hid.weight.detach().permute(1, 0, 2).reshape(width, k * hidden).to(dtype)
         out_w = out.weight.detach().float()
         return AllHeadsWeights(trunk, w_all, hid.bias.detach().reshape(k * hidden).to(dtype),
@@ -386,7 +390,8 @@ def q_variance(critic: Critic, norm: InputNorm, o: torch.Tensor, g: torch.Tensor
         w = critic.net.all_heads_weights(compute_dtype(o.device))
         n, k = o.shape[0], w.out_w.shape[0]
         out = o.new_empty(n, dtype=torch.float32)
-        q, scratch = o.new_empty(k, min(chunk, n), 1), w.scratch(min(chunk, n))
+        q = o.new_empty(k, min(chunk, n), 1, dtype=torch.float32)
+        scratch = w.scratch(min(chunk, n))
         for s in range(0, n, chunk):
             e = min(s + chunk, n)
             x = torch.cat([norm(o[s:e], g[s:e]), u[s:e] / critic.max_u], dim=-1)
