@@ -27,9 +27,7 @@ from bher.common.bus.messages import (
 )
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config.settings import TrainConfig, rows_for
-from bher.common.envs.base import GoalEnv
-from bher.common.envs.batch import WorkerEnvs
-from bher.common.envs.registry import make_env
+from bher.common.envs.batch import env_batch
 from bher.common.nets.policy import Policy
 from bher.common.rundir import derived_seed
 from bher.common.types import EnvSpec, Episodes
@@ -120,7 +118,7 @@ class ActorServer:
         self.policy = Policy(spec, cfg.agent)
         self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
         self.rows = rows_for(heads, cfg)  # the head of each env (HER-style: one head, 8 envs)
-        envs = [make_env(cfg.env, packages=cfg.env_packages) for _ in self.rows]
+        envs = env_batch(cfg.env, len(self.rows), packages=cfg.env_packages)
         seed = derived_seed(cfg.seed, "actor", min(heads))
         self.worker = RolloutWorker(envs, self.policy, self.rows, seed=seed)
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
@@ -196,10 +194,8 @@ class EvaluatorServer:
         rows = rows_for(list(range(cfg.agent.heads)), cfg)
         # env_workers spreads the evaluation's simulators over worker processes: its 80
         # episodes an epoch (robotics preset) are more env steps than training's
-        workers = cfg.env_workers_for(len(rows), evaluator=True)
-        envs: list[GoalEnv] | WorkerEnvs = (
-            WorkerEnvs(cfg.env, len(rows), workers, cfg.env_packages) if workers > 1
-            else [make_env(cfg.env, packages=cfg.env_packages) for _ in rows])
+        envs = env_batch(cfg.env, len(rows), cfg.env_workers_for(len(rows), evaluator=True),
+                         cfg.env_packages)
         self.worker = RolloutWorker(envs, self.policy, rows,
                                     seed=derived_seed(cfg.seed, "evaluate"))
         try:

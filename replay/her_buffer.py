@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from bher.common.types import Batch, Transitions
@@ -20,13 +22,10 @@ class HERBuffer:
         self.variance = np.zeros(capacity, np.float64)
         self.size = 0
         self.next = 0
-        # B_h changes once per cycle and is sampled n_batches times in between: the
-        # probabilities and their CDF are computed once per change (2/3 of a draw's time).
-        self._dist_key: tuple | None = None
-        self._dist: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-        self.changes = 0  # pushes and loads; `changed()` counts one
-        self._by_origin_key = -1
-        self._by_origin = (float("nan"), float("nan"))
+        # B_h changes once per cycle and is sampled n_batches times in between: what is
+        # derived from its contents (the probabilities and their CDF, 2/3 of a draw's time;
+        # the per-origin means) is kept here until the next change (`changed`).
+        self._derived: dict[tuple, Any] = {}
 
     def push(self, tr: Transitions, variance: np.ndarray) -> None:
         """Append transitions with their variances, dropping the oldest when full. A push of
@@ -64,7 +63,7 @@ class HERBuffer:
 
     def changed(self) -> None:
         """Call after writing the arrays directly (a checkpoint's load)."""
-        self.changes += 1
+        self._derived.clear()
 
     def probs(self, mode: str, temperature: float, eps: float) -> np.ndarray:
         return self._distribution(mode, temperature, eps)[0]
@@ -72,11 +71,11 @@ class HERBuffer:
     def _distribution(self, mode: str, temperature: float,
                       eps: float) -> tuple[np.ndarray, np.ndarray]:
         """(probabilities, CDF) over B_h's transitions, recomputed only after a change."""
-        key = (mode, temperature, eps, self.changes)
-        if key != self._dist_key:
+        key = ("distribution", mode, temperature, eps)
+        if key not in self._derived:
             p = sampling_probs(self.variance[: self.size], mode, temperature, eps)
-            self._dist, self._dist_key = (p, cumulative(p)), key
-        return self._dist
+            self._derived[key] = (p, cumulative(p))
+        return self._derived[key]
 
     def sample(self, heads: int, batch_size: int, mode: str, temperature: float, eps: float,
                rng: np.random.Generator, weighted: bool = True) -> Batch:
@@ -93,9 +92,9 @@ class HERBuffer:
     def variance_by_origin(self) -> tuple[float, float]:
         """Mean Q variance of relabeled and of original transitions now in B_h (nan if none);
         computed once per change (the learner reads it with every minibatch)."""
-        if self._by_origin_key != self.changes:
+        if ("by_origin",) not in self._derived:
             v, m = self.variance[: self.size], self.relabeled[: self.size]
             rel = float(v[m].mean()) if m.any() else float("nan")
             orig = float(v[~m].mean()) if (~m).any() else float("nan")
-            self._by_origin, self._by_origin_key = (rel, orig), self.changes
-        return self._by_origin
+            self._derived[("by_origin",)] = (rel, orig)
+        return self._derived[("by_origin",)]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
@@ -22,7 +22,7 @@ from tqdm import tqdm
 from bher.actor.rollout import RolloutWorker
 from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml
 from bher.common.envs.base import GoalEnv, env_spec
-from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs
+from bher.common.envs.batch import EnvBatch, LocalEnvs, env_batch
 from bher.common.envs.registry import make_env
 from bher.common.nets.device import resolve_device
 from bher.common.nets.policy import Policy
@@ -67,10 +67,11 @@ class SyncTrainer:
         seed_everything(cfg.seed)
         # one row per episode of a cycle: every head plays cycle_episodes / K of them
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
-        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads))
+        self._env_workers = cfg.env_workers_for(len(heads))
+        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads), self._env_workers)
         # the environment whose compute_reward the replay calls: here, beside any workers
         reward_env = (self._reward_env if self._reward_env is not None
-                      else cast(Sequence[GoalEnv], envs)[0])
+                      else cast(LocalEnvs, envs).envs[0])
         try:
             self.spec = env_spec(reward_env)
             self.cfg = cfg = resolve(cfg, self.spec.horizon)
@@ -86,7 +87,7 @@ class SyncTrainer:
             self.replay = ReplayCore(cfg, self.spec, reward_env.compute_reward, self.rng)
         except BaseException:  # stop any env worker processes
             for batch in (envs, eval_envs):
-                (LocalEnvs(batch) if isinstance(batch, Sequence) else batch).close()
+                batch.close()
             if self._reward_env is not None:
                 self._reward_env.close()
             raise
@@ -97,7 +98,7 @@ class SyncTrainer:
         """Rollouts with env worker processes run the policy on one torch thread: a second
         one spins between the policy's small matmuls, on a core a worker needs."""
         threads = torch.get_num_threads()
-        if self.cfg.env_workers_for(self.explorer.rows) > 1:
+        if self._env_workers > 1:
             torch.set_num_threads(1)
         try:
             yield
@@ -194,26 +195,22 @@ class SyncTrainer:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
 
 
-def _make_envs(cfg: TrainConfig, rows: int) -> tuple[
-        Sequence[GoalEnv] | EnvBatch, Sequence[GoalEnv] | EnvBatch, GoalEnv | None]:
-    """The exploring and the evaluating rows' environments, here or in worker processes;
-    with workers, also one environment here for its compute_reward."""
-    workers = cfg.env_workers_for(rows)
-    kw = {"packages": cfg.env_packages}
-    if workers == 1:
-        envs = [make_env(cfg.env, **kw) for _ in range(rows)]
-        return envs, [make_env(cfg.env, **kw) for _ in range(rows)], None
-    local = make_env(cfg.env, **kw)  # fails here, with the registry's message, if unknown
-    pools: list[WorkerEnvs] = []
+def _make_envs(cfg: TrainConfig, rows: int,
+               workers: int) -> tuple[EnvBatch, EnvBatch, GoalEnv | None]:
+    """The exploring and the evaluating rows' environments, here or in `workers` worker
+    processes; with workers, also one environment here for its compute_reward."""
+    local = make_env(cfg.env, packages=cfg.env_packages) if workers > 1 else None
+    batches: list[EnvBatch] = []
     try:
         for _ in range(2):
-            pools.append(WorkerEnvs(cfg.env, rows, workers, cfg.env_packages))
+            batches.append(env_batch(cfg.env, rows, workers, cfg.env_packages))
     except BaseException:
-        for pool in pools:
-            pool.close()
-        local.close()
+        for batch in batches:
+            batch.close()
+        if local is not None:
+            local.close()
         raise
-    return pools[0], pools[1], local
+    return batches[0], batches[1], local
 
 
 def train(cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> RunResult:

@@ -22,6 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from bher.common.envs.base import DEFAULT_T, GoalEnv
+from bher.common.envs.registry import make_env
 
 _READY, _ERROR, _RESET, _STEP, _CLOSE = b"K", b"E", b"R", b"S", b"C"
 
@@ -73,6 +74,16 @@ class LocalEnvs:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def env_batch(name: str, size: int, workers: int = 1, packages: str = "",
+              max_episode_steps: int = DEFAULT_T) -> LocalEnvs | WorkerEnvs:
+    """`size` environments `name` (as `make_env` makes them): in this process for `workers`
+    1, else in that many worker processes."""
+    if workers > 1:
+        return WorkerEnvs(name, size, workers, packages, max_episode_steps)
+    return LocalEnvs([make_env(name, packages=packages, max_episode_steps=max_episode_steps)
+                      for _ in range(size)])
 
 
 class EnvWorkerError(RuntimeError):
@@ -192,8 +203,6 @@ class WorkerEnvs:
 
 def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps: int) -> None:
     """A worker's loop: make n environments, then answer reset/step messages until close."""
-    from bher.common.envs.registry import make_env  # the child imports the simulator
-
     # Ctrl-C reaches the terminal's whole process group: the parent ends this worker (close
     # message or end of file), so the worker does not print a traceback of its own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
