@@ -5,8 +5,12 @@ Run by hand:
                                   [--repeats 3] [--profile]
 
 Columns, all in env steps per second of one process (one core):
+  library   the gymnasium env as the library ships it (made by gym.make as GymGoalEnv makes
+            it), one env, pre-drawn uniformly random actions; '-' where bher drives no
+            library env
   bare      the underlying simulator alone, one env, pre-drawn uniformly random actions: the
-            gymnasium env bher wraps (made by gym.make as GymGoalEnv makes it), or for
+            same gymnasium env with the robot joint lookups indexed once, as bher steps it
+            (same observations to the bit; envs/indexed_utils.py), or for
             SawyerReach / SawyerDoor MuJoCo's mj_step on the scene bher drives (the mocap
             targets those actions give, set, then SUBSTEPS steps); Point2DLargeEnv has none
             (it is numpy only)
@@ -17,6 +21,7 @@ Columns, all in env steps per second of one process (one core):
             lock-step, one policy evaluation per step for all rows (row i played by head i),
             exploration noise, episode arrays filled
   ratio     rollout / bare (rollout / wrapper where there is no bare env)
+  vs lib    rollout / library
 
 Every loop resets its envs every T steps. Each figure is the best of `--repeats` timed runs,
 the runs of the four loops interleaved, so a neighbour's load on a shared machine shows up as
@@ -71,14 +76,17 @@ def _wrapper_sim(name: str, steps: int, rng: np.random.Generator) -> tuple[Any, 
     return env.reset, lambda t: env.step(actions[t]), env.close
 
 
-def _gym_sim(gym_id: str, t_max: int, steps: int,
-             rng: np.random.Generator) -> tuple[Any, Any, Any]:
+def _gym_sim(gym_id: str, t_max: int, steps: int, rng: np.random.Generator,
+             indexed: bool = True) -> tuple[Any, Any, Any]:
     import gymnasium as gym
 
     from bher.common.envs.gym_goal import register_robotics
+    from bher.common.envs.indexed_utils import index_robot_lookups
 
     register_robotics()
     env = gym.make(gym_id, max_episode_steps=t_max, disable_env_checker=True)
+    if indexed:
+        index_robot_lookups(env.unwrapped)
     env.reset(seed=0)
     high = float(env.action_space.high[0])
     actions = rng.uniform(-high, high, (steps, env.action_space.shape[0])).astype(np.float32)
@@ -137,7 +145,8 @@ def main() -> None:
     print(f"torch threads {args.threads}, {k} heads, {args.episodes} episodes x {k} envs "
           f"per timed run, best of {args.repeats}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cpus")
-    print(f"{'env':<16} {'bare':>7} {'bare xK':>8} {'wrapper':>8} {'rollout':>8} {'ratio':>6}")
+    print(f"{'env':<16} {'library':>7} {'bare':>7} {'bare xK':>8} {'wrapper':>8} {'rollout':>8} "
+          f"{'ratio':>6} {'vs lib':>6}")
     profiles = []
     for name in args.env:
         rng = np.random.default_rng(0)
@@ -146,6 +155,11 @@ def main() -> None:
         steps = args.episodes * t_max * k
         closers: list[Callable[[], Any]] = [env.close]
         loops: dict[str, Loop] = {}
+        e = entry(name)
+        if e is not None and e.gym_id:
+            lib = _gym_sim(e.gym_id, t_max, steps, rng, indexed=False)
+            closers.append(lib[2])
+            loops["library"] = _lockstep([lib[:2]], t_max, steps)
         first = _bare_sim(name, t_max, steps, rng)
         if first is not None:
             rest = [_bare_sim(name, t_max, steps // k, rng) for _ in range(k - 1)]
@@ -176,8 +190,10 @@ def main() -> None:
                 best[key] = max(best[key], n / (time.perf_counter() - t0))
         raw = best.get("bare") or best["wrapper"]
         cells = [f"{best[c]:>{w}.0f}" if c in best else f"{'-':>{w}}"
-                 for c, w in (("bare", 7), ("bare xK", 8), ("wrapper", 8), ("rollout", 8))]
-        print(f"{name:<16} {' '.join(cells)} {best['rollout'] / raw:>5.2f}x", flush=True)
+                 for c, w in (("library", 7), ("bare", 7), ("bare xK", 8), ("wrapper", 8),
+                              ("rollout", 8))]
+        vs_lib = f"{best['rollout'] / best['library']:>5.2f}x" if "library" in best else f"{'-':>6}"
+        print(f"{name:<16} {' '.join(cells)} {best['rollout'] / raw:>5.2f}x {vs_lib}", flush=True)
         if args.profile:
             prof = cProfile.Profile()
             prof.runcall(worker.generate, explore=True)

@@ -462,3 +462,62 @@ def test_learner_dimensions_need_no_simulator() -> None:
     assert spec_for("FetchPush-v4").goal_dim == 3
     with pytest.raises(UnknownEnvironmentError, match="FetchReach"):
         spec_for("NoSuchEnv-v0")
+
+
+@pytest.mark.parametrize("env_id", ["FetchReach-v4", "HandReach-v3", "FetchPush-v4",
+                                    "HandManipulatePenRotate-v1"])
+def test_indexed_robot_lookups_give_the_library_observations(env_id: str) -> None:
+    """bher's envs answer robot_get_obs from addresses found once; the same seeds and actions
+    must give the library's own observations, rewards and success to the bit."""
+    import gymnasium as gym
+
+    from bher.common.envs.gym_goal import register_robotics
+    from bher.common.envs.indexed_utils import IndexedMujocoUtils
+
+    register_robotics()
+    library = gym.make(env_id, max_episode_steps=50, disable_env_checker=True)
+    library.reset(seed=5)  # as GymGoalEnv's constructor does: the solver warm-starts from it
+    ours = GymGoalEnv(env_id, seed=5)
+    assert isinstance(ours._env.unwrapped._utils, IndexedMujocoUtils)
+    assert not isinstance(library.unwrapped._utils, IndexedMujocoUtils)
+    mine = ours._env
+    rng = np.random.default_rng(1)
+    for episode in range(2):
+        a, _ = library.reset(seed=5 + episode)
+        b, _ = mine.reset(seed=5 + episode)
+        for t in range(50):
+            for k in a:
+                assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), (episode, t, k)
+            u = rng.uniform(-1, 1, library.action_space.shape).astype(np.float32)
+            a, ra, _, _, ia = library.step(u)
+            b, rb, _, _, ib = mine.step(u)
+            assert ra == rb and ia["is_success"] == ib["is_success"]
+    library.close()
+    ours.close()
+
+
+def test_indexed_robot_lookups_fall_back_where_a_joint_has_several_dofs() -> None:
+    """A robot joint with more than one degree of freedom takes the library's own path."""
+    import mujoco
+    from gymnasium_robotics.utils import mujoco_utils
+
+    from bher.common.envs.indexed_utils import IndexedMujocoUtils
+
+    xml = """<mujoco><worldbody>
+      <body name="a"><joint name="robot0:hinge" type="hinge"/><geom size=".1"/></body>
+      <body name="b" pos="1 0 0"><joint name="robot0:ball" type="ball"/><geom size=".1"/>
+      </body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.arange(model.nq) + 1.0
+    utils = IndexedMujocoUtils(mujoco_utils, model)
+    names = ("robot0:hinge",)
+    assert np.array_equal(utils.robot_get_obs(model, data, names)[0],
+                          mujoco_utils.robot_get_obs(model, data, names)[0])
+    assert utils._robot[names] is not None
+    both = ("robot0:hinge", "robot0:ball")
+    with pytest.raises(ValueError):  # the library's own ragged stack, reached unchanged
+        mujoco_utils.robot_get_obs(model, data, both)
+    with pytest.raises(ValueError):
+        utils.robot_get_obs(model, data, both)
+    assert utils._robot[both] is None

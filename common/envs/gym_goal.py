@@ -18,6 +18,7 @@ from bher.common.envs.base import (
     action_bound,
     pop_seed,
 )
+from bher.common.envs.indexed_utils import index_robot_lookups
 
 
 def _hand_manipulate_reward(env: Any, ag: np.ndarray, g: np.ndarray, info: Any) -> np.ndarray:
@@ -57,7 +58,8 @@ class GymGoalEnv:
 
     The reward convention is probed once at construction (compute_reward(g, g) versus
     far-away / perturbed goals): 0/-1 is kept, 1/0 (PointMaze) is shifted by -1, anything
-    else (dense rewards) raises ValueError. is_success is info["is_success"], else
+    else (dense rewards) raises ValueError. The robotics envs' per-step joint lookups are
+    indexed once (`indexed_utils`; same values to the bit). is_success is info["is_success"], else
     info["success"], else reward == 0. The env is made with max_episode_steps=T. If it
     terminates before T, the remaining steps repeat the last observation, reward and info
     (is_success unchanged) with terminated=True, so an episode always has exactly T steps.
@@ -84,6 +86,7 @@ class GymGoalEnv:
             env.close()
             raise ValueError(f"{env_id!r} is not a goal env: {why}")
         self._env = env
+        index_robot_lookups(u)  # same observations, without a name search per joint per step
         self._compute = u.compute_reward
         if hasattr(u, "ignore_z_target_rotation") and getattr(u, "reward_type", "") == "sparse":
             self._compute = partial(_hand_manipulate_reward, u)
