@@ -10,7 +10,8 @@ the minibatch sampling, the updates, the target networks and the evaluation. Per
 phases are scaled to the preset's cycles per epoch and the evaluation to its
 n_test_rollouts, so the last column is a whole epoch's estimate. Threads 0 is torch's
 default (both cores here, as `bher train` uses when it is the only busy process). Env workers
-is bher train's env_workers (1: the simulators step in the trainer's process).
+is bher train's env_workers (1: every simulator steps in the trainer's process; 0, the
+default: the evaluation's in 2 worker processes, the exploring rollouts' here).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def _timed(obj: Any, name: str, key: str, totals: collections.Counter) -> None:
 
 
 def measure(env: str, cycles: int, threads: int, precision: str,
-            env_workers: int = 1) -> dict[str, float]:
+            env_workers: int = 0) -> dict[str, float]:
     torch.set_num_threads(threads or DEFAULT_THREADS)  # undo an earlier setting's
     with tempfile.TemporaryDirectory(prefix="bench_epoch-") as tmp:
         cfg = build_config(env, overrides={
@@ -77,7 +78,7 @@ def main() -> None:
     p.add_argument("--cycles", type=int, default=10, help="cycles measured per setting")
     p.add_argument("--threads", type=int, nargs="+", default=[0, 1])
     p.add_argument("--precision", nargs="+", default=["float32", "bfloat16"])
-    p.add_argument("--env-workers", type=int, nargs="+", default=[1])
+    p.add_argument("--env-workers", type=int, nargs="+", default=[0])
     args = p.parse_args()
     preset = build_config(args.env)
     print(f"# {args.env} preset: seconds per epoch ({preset.n_cycles} cycles x "

@@ -76,27 +76,32 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
     cfg = build_config("FetchReach", overrides={
         "epochs": 1, "n_cycles": 2, "n_batches": 2, "n_test_rollouts": 1, "random_init": 2,
         "batch_size": 16, "torch_threads": 1, "agent": {"heads": 2}})
+    import os
+
+    # 0, the default: the evaluation's rows in min(2, cores) workers, the exploring ones here
+    default = 2 if len(os.sched_getaffinity(0)) > 1 else 0
     rows = []
-    for workers in (1, 2):
+    for workers, explore_procs, eval_procs in ((1, 0, 0), (2, 2, 2), (0, 0, default)):
         c = dataclasses.replace(cfg, env_workers=workers, out=str(tmp_path / f"w{workers}"))
         trainer = SyncTrainer(c, progress=False, verbose=False, tensorboard=False)
-        procs = [p for w in (trainer.explorer, trainer.evaluator)
-                 for p in getattr(w.envs, "_procs", [])]
-        assert len(procs) == (4 if workers == 2 else 0)
+        per_role = [getattr(w.envs, "_procs", []) for w in (trainer.explorer, trainer.evaluator)]
+        assert [len(p) for p in per_role] == [explore_procs, eval_procs]
+        procs = [p for role in per_role for p in role]
         result = trainer.run()
         rows.append((result.success_rates, trainer.replay.original.o[:trainer.replay.original.size],
                      [p.detach().clone() for p in trainer.agent.critic.parameters()]))
         assert all(p.poll() is not None for p in procs)  # the run stopped its workers
-    (r1, o1, p1), (r2, o2, p2) = rows
-    assert r1 == r2
-    np.testing.assert_array_equal(o1, o2)
-    for a, b in zip(p1, p2, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    r1, o1, p1 = rows[0]
+    for r2, o2, p2 in rows[1:]:
+        assert r1 == r2
+        np.testing.assert_array_equal(o1, o2)
+        for a, b in zip(p1, p2, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
 def test_env_workers_resolve_per_role() -> None:
-    """0 (the default) gives bher run's evaluator worker processes, and nothing else; an
-    explicit count is kept, at most one per row."""
+    """0 (the default) gives evaluations (bher train's and bher run's evaluator) worker
+    processes, and nothing else; an explicit count is kept, at most one per row."""
     import os
 
     cores = len(os.sched_getaffinity(0))

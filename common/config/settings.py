@@ -163,8 +163,9 @@ class TrainConfig:
     evaluating ones each) and of bher run's evaluator: 1 steps them in that process; n > 1
     spreads a rollout's rows over n worker processes (at most one per row), so that the
     simulators run on n cores while the policy runs in the process: the same episodes. 0
-    picks: 2 (or the cores, if fewer) for bher run's evaluator, which would otherwise pace
-    the run, and 1 elsewhere and for Point2DLargeEnv, whose step costs less than a message."""
+    picks: 2 (or the cores, if fewer) for evaluations (bher train's and bher run's
+    evaluator), which play more episodes than an epoch's training does, and 1 for the
+    exploring rollouts and for Point2DLargeEnv, whose step costs less than a message."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
