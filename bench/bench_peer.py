@@ -34,6 +34,11 @@ What is compared, per seed (FetchReach-v4 of gymnasium-robotics, T = 50, bher's 
         the zoo's FetchReach entry that sac.yml and tqc.yml share, less SAC's ent_coef, with
         ddpg.yml's default exploration noise (normal, std 0.1); SB3 DDPG defaults otherwise.
 
+The environment: both sides step gymnasium-robotics' MuJoCo FetchReach; bher's wrapper finds
+the robot joints' addresses once (common/envs/indexed_utils.py: the library's observations to
+the bit, about 1.4x its step rate here), SB3 steps the env as gym.make returns it, as its
+users do.
+
 Counting:
   - env steps include every random warm-up step (bher's 800 random-action steps, SB3's 1 000
     learning_starts steps); evaluation steps are not counted.
