@@ -20,7 +20,8 @@ What is compared, per seed (FetchReach-v4 of gymnasium-robotics, T = 50, bher's 
         `--bher-set KEY=VALUE` (repeatable) changes the preset through build_config's
         overrides: KEY a TrainConfig field, nested with dots (agent.precision), VALUE read as
         int, float, true/false or else a string; the header lists them. The fields the bench
-        sets itself (seed, torch_threads, n_cycles, n_test_rollouts, out, agent.device) and
+        sets itself (seed, torch_threads, n_cycles, n_test_rollouts, out, agent.device,
+        env_workers 1: every simulator in the run's process, as SB3's) and
         agent.heads cannot be set. n_batches also sizes B_h and its per-cycle refill (both
         batch_size x n_batches x K unless replay.her_buffer_size / replay.refill are set).
   sac   SB3 SAC + HerReplayBuffer with rl-baselines3-zoo's FetchReach entry (hyperparams/sac.yml
@@ -103,7 +104,7 @@ DDPG_NOISE_STD = 0.1  # ddpg.yml's default: noise_type normal, noise_std 0.1
 
 
 BHER_FIXED = ("seed", "torch_threads", "n_cycles", "n_test_rollouts", "out", "agent.device",
-              "agent.heads")
+              "agent.heads", "env_workers")
 """bher fields that `--bher-set` may not change: the bench sets them (heads: HEADS)."""
 
 
@@ -216,6 +217,8 @@ def _bher_overrides(spec: RunSpec) -> dict[str, Any]:
     """The bench's own bher settings with `--bher-set`'s merged in (they never collide)."""
     return _deep_merge(spec.bher_overrides, {
         "seed": spec.seed, "torch_threads": 1, "n_cycles": 1, "n_test_rollouts": spec.eval_rollouts,
+        # every simulator in the run's own process, as SB3's: one core per run on both sides
+        "env_workers": 1,
         "out": str(Path(spec.workdir) / f"bher-s{spec.seed}"), "agent": {"device": "cpu"}})
 
 
