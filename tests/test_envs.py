@@ -497,7 +497,8 @@ def test_indexed_robot_lookups_give_the_library_observations(env_id: str) -> Non
 
 
 def test_indexed_robot_lookups_fall_back_where_a_joint_has_several_dofs() -> None:
-    """A robot joint with more than one degree of freedom takes the library's own path."""
+    """A robot joint with more than one degree of freedom, or an unknown name, takes the
+    library's own path."""
     import mujoco
     from gymnasium_robotics.utils import mujoco_utils
 
@@ -515,6 +516,13 @@ def test_indexed_robot_lookups_fall_back_where_a_joint_has_several_dofs() -> Non
     assert np.array_equal(utils.robot_get_obs(model, data, names)[0],
                           mujoco_utils.robot_get_obs(model, data, names)[0])
     assert utils._robot[names] is not None
+    utils.set_joint_qpos(model, data, "robot0:hinge", 0.25)
+    assert data.qpos[0] == 0.25 and utils._qpos["robot0:hinge"] == slice(0, 1)
+    quat = np.array([0.0, 1.0, 0.0, 0.0])
+    utils.set_joint_qpos(model, data, "robot0:ball", quat)  # the library's own path
+    assert np.array_equal(data.qpos[1:5], quat) and utils._qpos["robot0:ball"] is None
+    with pytest.raises(AssertionError, match="not part of the model"):
+        utils.set_joint_qpos(model, data, "no_such_joint", 0.0)
     both = ("robot0:hinge", "robot0:ball")
     with pytest.raises(ValueError):  # the library's own ragged stack, reached unchanged
         mujoco_utils.robot_get_obs(model, data, both)

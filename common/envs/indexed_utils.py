@@ -4,7 +4,9 @@ The library's `robot_get_obs` looks every robot joint up by name on every step, 
 calls per joint: on HandReach (24 robot joints) that costs more than the 20 physics substeps, on
 FetchReach about a third of them. `IndexedMujocoUtils` stands in for the library's `mujoco_utils`
 module on one env (`env.unwrapped._utils`, the only way the robotics envs reach it) and answers
-`robot_get_obs` with one gather over addresses found once; every other helper is the library's.
+`robot_get_obs` with one gather over addresses found once, and `set_joint_qpos` of a one-dof
+joint (the Fetch envs hold the gripper's two fingers in place that way every step) with a
+slice found once; every other helper is the library's.
 Its values are the library's to the bit (tests/test_envs.py compares them step by step).
 """
 
@@ -26,6 +28,7 @@ class IndexedMujocoUtils:
         # joint names -> (qpos addresses, qvel addresses) of the robot's joints, or None where
         # a joint has more than one degree of freedom (the library's code path then)
         self._robot: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray] | None] = {}
+        self._qpos: dict[str, slice | None] = {}  # a one-dof joint's qpos slice, else None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._utils, name)
@@ -50,6 +53,21 @@ class IndexedMujocoUtils:
             return self._utils.robot_get_obs(model, data, joint_names)
         # the library stacks one 1-element copy per joint into [n, 1] and squeezes it
         return np.squeeze(data.qpos[found[0]]), np.squeeze(data.qvel[found[1]])
+
+
+    def set_joint_qpos(self, model: Any, data: Any, name: str, value: Any) -> None:
+        if model is not self._model:
+            return self._utils.set_joint_qpos(model, data, name, value)
+        if name not in self._qpos:
+            i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            one = i >= 0 and model.jnt_type[i] in _ONE_DOF
+            start = int(model.jnt_qposadr[i]) if one else 0
+            self._qpos[name] = slice(start, start + 1) if one else None
+        where = self._qpos[name]
+        if where is None:  # unknown names and multi-dof joints: the library's checks
+            return self._utils.set_joint_qpos(model, data, name, value)
+        data.qpos[where] = np.array(value)
+        return None
 
 
 def index_robot_lookups(unwrapped: Any) -> bool:
