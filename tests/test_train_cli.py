@@ -58,3 +58,26 @@ def test_unknown_environment_is_a_clear_error(capsys, tmp_path) -> None:
     err = capsys.readouterr().err
     assert "NoSuchEnv-v0" in err and "FetchReach" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_precision_note_only_for_float32_robotics_runs_on_amx_cpus() -> None:
+    from bher.common.app.cli import precision_note
+
+    amx = {"avx512f", "amx_tile", "amx_bf16"}
+    assert precision_note("float32", "cpu", 256, amx) is not None
+    assert "--agent.precision bfloat16" in str(precision_note("float32", "cpu", 256, amx))
+    assert precision_note("bfloat16", "cpu", 256, amx) is None
+    assert precision_note("float32", "cuda", 256, amx) is None
+    assert precision_note("float32", "cpu", 64, amx) is None  # goal-reaching presets
+    assert precision_note("float32", "cpu", 256, {"avx512f"}) is None
+
+
+def test_cpu_flags_reads_this_machine() -> None:
+    import platform
+
+    from bher.common.nets.device import cpu_flags
+
+    flags = cpu_flags()
+    assert isinstance(flags, set)
+    if sys.platform == "linux" and platform.machine() == "x86_64":
+        assert "sse2" in flags  # every x86-64 CPU has it

@@ -38,6 +38,19 @@ TRAIN = ("Train BHER in one process (paper Algorithm 2): every head plays an epi
          "--config FILE (TOML) overrides the env preset and the options given override the file.")
 
 
+def precision_note(precision: str, device_type: str, batch_size: int,
+                   flags: set[str]) -> str | None:
+    """A one-line hint for a float32 run of a robotics-sized preset on a CPU with bfloat16
+    matrix units (AMX), where the update's matmuls are most of an epoch."""
+    if precision != "float32" or device_type != "cpu" or batch_size < 256:
+        return None
+    if "amx_bf16" not in flags:
+        return None
+    return ("note: this CPU has bfloat16 matrix units (AMX); --agent.precision bfloat16 runs "
+            "the update's and the scoring's matmuls in bfloat16, much faster on it "
+            "(docs/benchmarks.md); float32 is the paper's")
+
+
 def _train(argv: list[str]) -> int:
     args = parse(TrainArgs, argv, "bher train", TRAIN)
     cfg = args.cfg
@@ -47,6 +60,15 @@ def _train(argv: list[str]) -> int:
           f"{cfg.n_cycles} cycles x {cfg.n_batches} updates (batch {cfg.batch_size}), priority "
           f"{cfg.replay.priority} T={cfg.replay.temperature:g}, run dir {cfg.run_dir()}",
           flush=True)
+    from bher.common.nets.device import cpu_flags, resolve_device
+
+    try:
+        device_type = resolve_device(cfg.agent.device).type
+    except ValueError:
+        device_type = ""  # e.g. cuda without a GPU: train() reports it
+    note = precision_note(cfg.agent.precision, device_type, cfg.batch_size, cpu_flags())
+    if note:
+        print(note, flush=True)
     result = train(cfg, progress=not args.no_progress)
     print(f"final success rate {result.success_rates[-1]:.3f}; run directory {result.run_dir}")
     return 0
