@@ -192,9 +192,9 @@ class EvaluatorServer:
         self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
                                       keep_epoch_weights=True)
         rows = rows_for(list(range(cfg.agent.heads)), cfg)
-        # env_workers spreads the evaluation's simulators over worker processes: its 80
-        # episodes an epoch (robotics preset) are more env steps than training's
-        envs = env_batch(cfg.env, len(rows), cfg.env_workers_for(len(rows), evaluator=True),
+        # env_workers spreads the evaluation's simulators over this process and workers: its
+        # 80 episodes an epoch (goal-reaching presets) are more env steps than training's
+        envs = env_batch(cfg.env, len(rows), cfg.env_workers_for(len(rows)),
                          cfg.env_packages)
         self.worker = RolloutWorker(envs, self.policy, rows,
                                     seed=derived_seed(cfg.seed, "evaluate"))

@@ -10,8 +10,8 @@ the minibatch sampling, the updates, the target networks and the evaluation. Per
 phases are scaled to the preset's cycles per epoch and the evaluation to its
 n_test_rollouts, so the last column is a whole epoch's estimate. Threads 0 is torch's
 default (both cores here, as `bher train` uses when it is the only busy process). Env workers
-is bher train's env_workers (1: every simulator steps in the trainer's process; 0, the
-default: the evaluation's in 2 worker processes, the exploring rollouts' here).
+is bher train's env_workers (1: every simulator steps in the trainer's process; n: the
+trainer's process and n - 1 worker processes; 0, the default: 2 here).
 """
 
 from __future__ import annotations

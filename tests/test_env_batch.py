@@ -13,7 +13,7 @@ from bher.actor.rollout import RolloutWorker
 from bher.common.app.trainer import SyncTrainer
 from bher.common.config.settings import AgentConfig, build_config
 from bher.common.envs.base import env_spec
-from bher.common.envs.batch import EnvWorkerError, LocalEnvs, WorkerEnvs
+from bher.common.envs.batch import EnvWorkerError, LocalEnvs, WorkerEnvs, env_batch
 from bher.common.envs.registry import make_env
 from bher.common.nets.policy import Policy
 
@@ -25,9 +25,19 @@ def fetch_workers():
     pool.close()
 
 
-def test_worker_envs_play_the_episodes_local_envs_play(fetch_workers) -> None:
-    """Same seeds and policy: exploring (noisy) and greedy episodes equal to the bit, and the
-    rows split unevenly over the workers (2 + 1)."""
+@pytest.fixture(scope="module")
+def fetch_here_and_worker():
+    pool = env_batch("FetchReach", 3, 2)  # rows 0-1 here, row 2 in one worker
+    assert isinstance(pool, WorkerEnvs) and len(pool._procs) == 1
+    yield pool
+    pool.close()
+
+
+@pytest.mark.parametrize("pool_name", ["fetch_workers", "fetch_here_and_worker"])
+def test_worker_envs_play_the_episodes_local_envs_play(pool_name, request) -> None:
+    """Same seeds and policy: exploring (noisy) and greedy episodes equal to the bit, with the
+    rows split unevenly over two workers (2 + 1) or between this process and one (2 + 1)."""
+    fetch_workers = request.getfixturevalue(pool_name)
     torch.manual_seed(0)
     spec = env_spec(make_env("FetchReach"))
     policy = Policy(spec, AgentConfig(heads=3))
@@ -50,6 +60,12 @@ def test_worker_envs_reject_bad_actions_and_bad_sizes(fetch_workers) -> None:
     fetch_workers.step_all(np.zeros((3, 4), np.float32), o, ag, s)  # still usable
     with pytest.raises(ValueError, match="env workers must be in 1..3"):
         WorkerEnvs("FetchReach", 3, 4)
+    with pytest.raises(ValueError, match="env workers must be in 1..1"):
+        WorkerEnvs("FetchReach", 3, 2, here=2)
+    with pytest.raises(ValueError, match="rows kept here"):
+        WorkerEnvs("FetchReach", 3, 1, here=3)
+    with pytest.raises(ValueError, match="2 seeds for 3"):
+        fetch_workers.reset_all([1, 2], o, ag, np.empty((3, 3), np.float32))
     with pytest.raises(ValueError, match="no environments"):
         LocalEnvs([])
 
@@ -71,6 +87,20 @@ def test_a_worker_that_fails_or_dies_is_a_clear_error() -> None:
     assert all(p.poll() is not None for p in procs)  # none left running
 
 
+def test_a_dead_worker_beside_rows_kept_here_is_a_clear_error() -> None:
+    pool = env_batch("Point2DLargeEnv", 2, 2)  # row 0 here, row 1 in a worker
+    proc = pool._procs[0]
+    proc.kill()
+    proc.wait()
+    o, ag, s = np.empty((2, 2), np.float32), np.empty((2, 2), np.float32), np.empty(2)
+    with pytest.raises(EnvWorkerError, match="env worker 0 exited"):
+        pool.step_all(np.zeros((2, 2), np.float32), o, ag, s)
+    with pytest.raises(EnvWorkerError, match="unusable after an earlier error"):
+        pool.step_all(np.zeros((2, 2), np.float32), o, ag, s)
+    pool.close()
+    assert pool._local is None
+
+
 def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
     """env_workers only moves where the simulators step: the run's numbers are the same."""
     cfg = build_config("FetchReach", overrides={
@@ -78,10 +108,10 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
         "batch_size": 16, "torch_threads": 1, "agent": {"heads": 2}})
     import os
 
-    # 0, the default: the evaluation's rows in min(2, cores) workers, the exploring ones here
-    default = 2 if len(os.sched_getaffinity(0)) > 1 else 0
+    # n: this process and n - 1 workers; 0, the default: min(2, cores)
+    default = 1 if len(os.sched_getaffinity(0)) > 1 else 0
     rows = []
-    for workers, explore_procs, eval_procs in ((1, 0, 0), (2, 2, 2), (0, 0, default)):
+    for workers, explore_procs, eval_procs in ((1, 0, 0), (2, 1, 1), (0, default, default)):
         c = dataclasses.replace(cfg, env_workers=workers, out=str(tmp_path / f"w{workers}"))
         trainer = SyncTrainer(c, progress=False, verbose=False, tensorboard=False)
         per_role = [getattr(w.envs, "_procs", []) for w in (trainer.explorer, trainer.evaluator)]
@@ -99,18 +129,18 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_env_workers_resolve_per_role() -> None:
-    """0 (the default) gives evaluations (bher train's and bher run's evaluator) worker
-    processes, and nothing else; an explicit count is kept, at most one per row."""
+def test_env_workers_resolve() -> None:
+    """0 (the default) gives min(2, cores), 1 for Point2DLargeEnv and for a single row; an
+    explicit count is kept, at most one per row."""
     import os
 
     cores = len(os.sched_getaffinity(0))
     cfg = build_config("FetchReach")
     assert cfg.env_workers == 0
-    assert cfg.env_workers_for(8) == 1
-    assert cfg.env_workers_for(8, evaluator=True) == min(2, cores)
-    assert build_config("Point2DLargeEnv").env_workers_for(8, evaluator=True) == 1
+    assert cfg.env_workers_for(8) == min(2, cores)
+    assert cfg.env_workers_for(1) == 1
+    assert build_config("Point2DLargeEnv").env_workers_for(8) == 1
     three = dataclasses.replace(cfg, env_workers=3)
-    assert three.env_workers_for(8) == 3 and three.env_workers_for(2, evaluator=True) == 2
+    assert three.env_workers_for(8) == 3 and three.env_workers_for(2) == 2
     with pytest.raises(Exception, match="env_workers must be >= 0"):
         build_config("FetchReach", overrides={"env_workers": -1})

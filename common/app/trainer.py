@@ -68,9 +68,7 @@ class SyncTrainer:
         # one row per episode of a cycle: every head plays cycle_episodes / K of them
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
         self._env_workers = cfg.env_workers_for(len(heads))
-        self._eval_workers = cfg.env_workers_for(len(heads), evaluator=True)
-        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads), self._env_workers,
-                                                       self._eval_workers)
+        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads), self._env_workers)
         # the environment whose compute_reward the replay calls: here, beside any workers
         reward_env = (self._reward_env if self._reward_env is not None
                       else cast(LocalEnvs, envs).envs[0])
@@ -96,11 +94,11 @@ class SyncTrainer:
         self.run_dir = cfg.run_dir()
 
     @contextlib.contextmanager
-    def _acting(self, workers: int) -> Iterator[None]:
+    def _acting(self) -> Iterator[None]:
         """Rollouts with env worker processes run the policy on one torch thread: a second
         one spins between the policy's small matmuls, on a core a worker needs."""
         threads = torch.get_num_threads()
-        if workers > 1:
+        if self._env_workers > 1:
             torch.set_num_threads(1)
         try:
             yield
@@ -154,7 +152,7 @@ class SyncTrainer:
             return
         rounds = max(1, self.cfg.random_init // self.explorer.rows)
         for _ in range(rounds):
-            with self._acting(self._env_workers):
+            with self._acting():
                 episodes = self.explorer.generate(explore=True, random_actions=True)
             self.replay.insert(episodes, refill_credit=False)
         self.agent.set_normalizer(self.replay.o_stats.state_dict(),
@@ -169,7 +167,7 @@ class SyncTrainer:
         for _ in bar:
             # Lines 4-12: every head plays one exploratory episode into B_o.
             self._sync_policy()
-            with self._acting(self._env_workers):
+            with self._acting():
                 episodes = self.explorer.generate(explore=True)
             self.replay.insert(episodes)
             # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h,
@@ -184,7 +182,7 @@ class SyncTrainer:
         row = self.learner.end_epoch(time.perf_counter() - start)
         # Line 19: every head, noise-free; success at the last step.
         self._sync_policy()
-        with self._acting(self._eval_workers):
+        with self._acting():
             row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
         if self.verbose:
             tqdm.write(f"epoch {epoch + 1}: success {row['success_rate']:.3f}  env steps "
@@ -197,16 +195,15 @@ class SyncTrainer:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
 
 
-def _make_envs(cfg: TrainConfig, rows: int, workers: int,
-               eval_workers: int) -> tuple[EnvBatch, EnvBatch, GoalEnv | None]:
-    """The exploring and the evaluating rows' environments, here or in `workers` /
-    `eval_workers` worker processes; with exploring workers, also one environment here for
-    its compute_reward."""
+def _make_envs(cfg: TrainConfig, rows: int,
+               workers: int) -> tuple[EnvBatch, EnvBatch, GoalEnv | None]:
+    """The exploring and the evaluating rows' environments, each over `workers` processes
+    (`env_batch`); with workers, also one environment here for its compute_reward."""
     local = make_env(cfg.env, packages=cfg.env_packages) if workers > 1 else None
     batches: list[EnvBatch] = []
     try:
-        for n in (workers, eval_workers):
-            batches.append(env_batch(cfg.env, rows, n, cfg.env_packages))
+        for _ in range(2):
+            batches.append(env_batch(cfg.env, rows, workers, cfg.env_packages))
     except BaseException:
         for batch in batches:
             batch.close()

@@ -160,12 +160,12 @@ class TrainConfig:
     a distributed run (many processes share few cores)."""
     env_workers: int = 0
     """Processes that step the rollout environments of bher train (its exploring ones and its
-    evaluating ones each) and of bher run's evaluator: 1 steps them in that process; n > 1
-    spreads a rollout's rows over n worker processes (at most one per row), so that the
-    simulators run on n cores while the policy runs in the process: the same episodes. 0
-    picks: 2 (or the cores, if fewer) for evaluations (bher train's and bher run's
-    evaluator), which play more episodes than an epoch's training does, and 1 for the
-    exploring rollouts and for Point2DLargeEnv, whose step costs less than a message."""
+    evaluating ones, each) and of bher run's evaluator: 1 steps them in that process; n > 1
+    keeps a share of the rows there and puts the others in n - 1 worker processes (at most
+    one per row), so that the simulators run on n cores while the policy runs in the
+    process: the same episodes. 0 picks 2 (or the cores, if fewer), and 1 for
+    Point2DLargeEnv, whose step costs less than a message. bher run's actors step their
+    environments in their own processes."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Network and DDPG settings."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -180,11 +180,11 @@ class TrainConfig:
     def refill(self) -> int:
         return self.replay.refill or self.her_buffer_size()
 
-    def env_workers_for(self, rows: int, evaluator: bool = False) -> int:
-        """The env worker processes of a rollout of `rows` rows (env_workers, 0 resolved)."""
+    def env_workers_for(self, rows: int) -> int:
+        """The processes that step a rollout of `rows` rows (env_workers, 0 resolved)."""
         if self.env_workers:
             return min(self.env_workers, rows)
-        if not evaluator or canonical_name(self.env) == "Point2DLargeEnv":
+        if canonical_name(self.env) == "Point2DLargeEnv":
             return 1
         return max(1, min(2, len(os.sched_getaffinity(0)), rows))
 

@@ -2,10 +2,16 @@
 processes so that the simulators run on several cores at once.
 
 `LocalEnvs` steps a list of environments here. `WorkerEnvs` makes the same environments in
-`workers` child processes (each a contiguous share of the rows) and steps them all at once:
-a step sends every worker its rows' actions, then collects their observations. Both give the
-same numbers for the same seeds and actions. Messages between this process and its workers
-are raw float32 / JSON bytes over a socket pair, never pickles.
+`workers` child processes (each a contiguous share of the rows), optionally keeping the first
+`here` rows in this process, and steps them all at once: a step sends every worker its rows'
+actions, steps the rows kept here meanwhile, then collects the workers' observations. Both
+give the same numbers for the same seeds and actions. Messages between this process and its
+workers are raw float32 / JSON bytes over a socket pair, never pickles.
+
+`env_batch(..., workers=n)` spreads the rows over n processes: this one and n - 1 workers.
+Keeping a share here matters on a virtual machine: a process that sleeps through a whole
+step (as the caller does while only workers step) takes up to ~0.5 ms to wake here, more
+than a FetchReach step.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from typing import Protocol
 
@@ -76,14 +82,21 @@ class LocalEnvs:
             env.close()
 
 
+def _local(name: str, n: int, packages: str, max_episode_steps: int) -> LocalEnvs:
+    return LocalEnvs([make_env(name, packages=packages, max_episode_steps=max_episode_steps)
+                      for _ in range(n)])
+
+
 def env_batch(name: str, size: int, workers: int = 1, packages: str = "",
               max_episode_steps: int = DEFAULT_T) -> LocalEnvs | WorkerEnvs:
-    """`size` environments `name` (as `make_env` makes them): in this process for `workers`
-    1, else in that many worker processes."""
+    """`size` environments `name` (as `make_env` makes them) spread over `workers` processes
+    (at most one per row): all in this process for 1; else the first share here and one share
+    in each of `workers` - 1 worker processes."""
+    workers = min(workers, size)
     if workers > 1:
-        return WorkerEnvs(name, size, workers, packages, max_episode_steps)
-    return LocalEnvs([make_env(name, packages=packages, max_episode_steps=max_episode_steps)
-                      for _ in range(size)])
+        here = len(np.array_split(np.arange(size), workers)[0])
+        return WorkerEnvs(name, size, workers - 1, packages, max_episode_steps, here=here)
+    return _local(name, size, packages, max_episode_steps)
 
 
 class EnvWorkerError(RuntimeError):
@@ -91,7 +104,8 @@ class EnvWorkerError(RuntimeError):
 
 
 class WorkerEnvs:
-    """`size` environments `name` (made as `make_env` makes them) in `workers` processes.
+    """`size` environments `name` (made as `make_env` makes them): rows [0, here) in this
+    process, the others in `workers` processes.
 
     Each worker is `python -m bher.common.envs.batch`, started with the interpreter of this
     process and talking over a socket pair, so that nothing of the caller's main module is
@@ -99,14 +113,18 @@ class WorkerEnvs:
     threads is forked."""
 
     def __init__(self, name: str, size: int, workers: int, packages: str = "",
-                 max_episode_steps: int = DEFAULT_T) -> None:
-        if not 1 <= workers <= size:
-            raise ValueError(f"env workers must be in 1..{size} (the rows), got {workers}")
+                 max_episode_steps: int = DEFAULT_T, here: int = 0) -> None:
+        if not 0 <= here < size:
+            raise ValueError(f"rows kept here must be in 0..{size - 1}, got {here}")
+        if not 1 <= workers <= size - here:
+            raise ValueError(f"env workers must be in 1..{size - here} (the rows), got {workers}")
         self.size, self.max_episode_steps = size, max_episode_steps
-        shares = np.array_split(np.arange(size), workers)
+        self._here = here
+        shares = np.array_split(np.arange(here, size), workers)
         self._rows = [(int(s[0]), int(s[-1]) + 1) for s in shares]
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen] = []
+        self._local: LocalEnvs | None = None
         self._broken = False  # an exchange failed part-way: replies would be out of step
         try:
             for lo, hi in self._rows:
@@ -117,7 +135,12 @@ class WorkerEnvs:
                          name, str(hi - lo), packages, str(max_episode_steps)],
                         pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL))
                 self._conns.append(Connection(ours.detach()))
+            if here:  # made while the workers make theirs
+                self._local = _local(name, here, packages, max_episode_steps)
             dims = {tuple(np.frombuffer(self._reply(i), np.int64)) for i in range(workers)}
+            if self._local is not None:
+                e = self._local.envs[0]
+                dims.add((e.observation_dim, e.goal_dim, e.action_dim))
             if len(dims) != 1:
                 raise EnvWorkerError(f"env workers report different dimensions: {dims}")
         except BaseException:
@@ -132,15 +155,17 @@ class WorkerEnvs:
             code = None
         return EnvWorkerError(f"env worker {i} exited (code {code})")
 
-    def _exchange(self, msgs: list[bytes]) -> list[bytes]:
-        """Send every worker its message, then collect every reply. After a failure part-way
-        some replies stay unread and would answer the next call: the pool refuses further
-        use instead."""
+    def _exchange(self, msgs: list[bytes], here: Callable[[LocalEnvs], None]) -> list[bytes]:
+        """Send every worker its message, run `here` on the rows kept here meanwhile, then
+        collect every reply. After a failure part-way some replies stay unread and would
+        answer the next call: the pool refuses further use instead."""
         if self._broken:
             raise EnvWorkerError("env workers unusable after an earlier error")
         self._broken = True
         for i, msg in enumerate(msgs):
             self._send(i, msg)
+        if self._local is not None:
+            here(self._local)
         replies = [self._reply(i) for i in range(len(msgs))]
         self._broken = False
         return replies
@@ -166,8 +191,12 @@ class WorkerEnvs:
 
     def reset_all(self, seeds: Sequence[int | None], o: np.ndarray, ag: np.ndarray,
                   g: np.ndarray) -> None:
+        if len(seeds) != self.size:
+            raise ValueError(f"{len(seeds)} seeds for {self.size} environments")
+        h = self._here
         replies = self._exchange([_RESET + json.dumps(list(seeds[lo:hi])).encode()
-                                  for lo, hi in self._rows])
+                                  for lo, hi in self._rows],
+                                 lambda envs: envs.reset_all(seeds[:h], o[:h], ag[:h], g[:h]))
         od, gd = self._od, self._gd
         for i, (lo, hi) in enumerate(self._rows):
             rows = self._rows_of(replies[i], i, od + 2 * gd)
@@ -178,7 +207,10 @@ class WorkerEnvs:
         actions = np.ascontiguousarray(actions, np.float32)
         if actions.shape != (self.size, self._ad):
             raise ValueError(f"actions of shape {actions.shape}, expected {(self.size, self._ad)}")
-        replies = self._exchange([_STEP + actions[lo:hi].tobytes() for lo, hi in self._rows])
+        h = self._here
+        replies = self._exchange(
+            [_STEP + actions[lo:hi].tobytes() for lo, hi in self._rows],
+            lambda envs: envs.step_all(actions[:h], o[:h], ag[:h], success[:h]))
         od, gd = self._od, self._gd
         for i, (lo, hi) in enumerate(self._rows):
             rows = self._rows_of(replies[i], i, od + gd + 1)
@@ -199,6 +231,9 @@ class WorkerEnvs:
         for conn in self._conns:
             conn.close()
         self._conns, self._procs = [], []
+        if self._local is not None:
+            self._local.close()
+            self._local = None
 
 
 def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps: int) -> None:
