@@ -144,3 +144,30 @@ def test_env_workers_resolve() -> None:
     assert three.env_workers_for(8) == 3 and three.env_workers_for(2) == 2
     with pytest.raises(Exception, match="env_workers must be >= 0"):
         build_config("FetchReach", overrides={"env_workers": -1})
+
+
+def test_an_error_of_the_rows_kept_here_leaves_the_workers_in_step(monkeypatch) -> None:
+    """A local env that raises mid-step: the error reaches the caller, the workers' replies
+    are read, and the next step is answered with that step's observations."""
+    pool = env_batch("Point2DLargeEnv", 2, 2)  # row 0 here, row 1 in a worker
+    o, ag, s = np.empty((2, 2), np.float32), np.empty((2, 2), np.float32), np.empty(2)
+    pool.reset_all([0, 1], o, ag, np.empty((2, 2), np.float32))
+    env = pool.local_env
+    step = env.step
+
+    def fails_once(action):
+        monkeypatch.setattr(env, "step", step)
+        raise RuntimeError("local env failed")
+
+    monkeypatch.setattr(env, "step", fails_once)
+    with pytest.raises(RuntimeError, match="local env failed"):
+        pool.step_all(np.zeros((2, 2), np.float32), o, ag, s)
+    pool.step_all(np.full((2, 2), 0.5, np.float32), o, ag, s)
+    # the worker's row took both steps: zeros (in the failed call), then 0.5
+    reference = make_env("Point2DLargeEnv")
+    reference.reset(seed=1)
+    reference.step(np.zeros(2, np.float32))
+    expected = reference.step(np.full(2, 0.5, np.float32))[0]["observation"]
+    np.testing.assert_array_equal(o[1], np.asarray(expected, np.float32))
+    pool.close()
+    reference.close()

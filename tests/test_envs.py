@@ -529,3 +529,9 @@ def test_indexed_robot_lookups_fall_back_where_a_joint_has_several_dofs() -> Non
     with pytest.raises(ValueError):
         utils.robot_get_obs(model, data, both)
     assert utils._robot[both] is None
+    import copy
+
+    assert copy.copy(utils).robot_get_obs(model, data, names)[0] == data.qpos[0]
+    bare = IndexedMujocoUtils.__new__(IndexedMujocoUtils)  # as copy and pickle first make it
+    assert not hasattr(bare, "get_site_xpos")  # an AttributeError, not a RecursionError
+    assert copy.copy(utils).get_site_xpos is mujoco_utils.get_site_xpos

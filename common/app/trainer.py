@@ -22,8 +22,7 @@ from tqdm import tqdm
 from bher.actor.rollout import RolloutWorker
 from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml
 from bher.common.envs.base import GoalEnv, env_spec
-from bher.common.envs.batch import EnvBatch, LocalEnvs, env_batch
-from bher.common.envs.registry import make_env
+from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs, env_batch
 from bher.common.nets.device import resolve_device
 from bher.common.nets.policy import Policy
 from bher.common.rundir import derived_seed, library_versions, seed_everything
@@ -68,11 +67,9 @@ class SyncTrainer:
         # one row per episode of a cycle: every head plays cycle_episodes / K of them
         heads = rows_for(list(range(cfg.agent.heads)), cfg)
         self._env_workers = cfg.env_workers_for(len(heads))
-        envs, eval_envs, self._reward_env = _make_envs(cfg, len(heads), self._env_workers)
-        # the environment whose compute_reward the replay calls: here, beside any workers
-        reward_env = (self._reward_env if self._reward_env is not None
-                      else cast(LocalEnvs, envs).envs[0])
+        envs, eval_envs = _make_envs(cfg, len(heads), self._env_workers)
         try:
+            reward_env = _reward_env(envs)
             self.spec = env_spec(reward_env)
             self.cfg = cfg = resolve(cfg, self.spec.horizon)
             device = resolve_device(cfg.agent.device)
@@ -88,8 +85,6 @@ class SyncTrainer:
         except BaseException:  # stop any env worker processes
             for batch in (envs, eval_envs):
                 batch.close()
-            if self._reward_env is not None:
-                self._reward_env.close()
             raise
         self.run_dir = cfg.run_dir()
 
@@ -142,8 +137,6 @@ class SyncTrainer:
         """Close the environments (and stop their worker processes, if any)."""
         self.explorer.close()
         self.evaluator.close()
-        if self._reward_env is not None:
-            self._reward_env.close()
 
     def _random_init(self) -> None:
         """The authors' random_init: episodes of random actions into B_o before training (as
@@ -195,11 +188,9 @@ class SyncTrainer:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
 
 
-def _make_envs(cfg: TrainConfig, rows: int,
-               workers: int) -> tuple[EnvBatch, EnvBatch, GoalEnv | None]:
+def _make_envs(cfg: TrainConfig, rows: int, workers: int) -> tuple[EnvBatch, EnvBatch]:
     """The exploring and the evaluating rows' environments, each over `workers` processes
-    (`env_batch`); with workers, also one environment here for its compute_reward."""
-    local = make_env(cfg.env, packages=cfg.env_packages) if workers > 1 else None
+    (`env_batch`: the first share of the rows in this one)."""
     batches: list[EnvBatch] = []
     try:
         for _ in range(2):
@@ -207,10 +198,17 @@ def _make_envs(cfg: TrainConfig, rows: int,
     except BaseException:
         for batch in batches:
             batch.close()
-        if local is not None:
-            local.close()
         raise
-    return batches[0], batches[1], local
+    return batches[0], batches[1]
+
+
+def _reward_env(batch: EnvBatch) -> GoalEnv:
+    """The environment whose compute_reward (a pure function of the goals) the replay calls:
+    one that the exploring rollout keeps in this process."""
+    env = batch.envs[0] if isinstance(batch, LocalEnvs) else cast(WorkerEnvs, batch).local_env
+    if env is None:
+        raise ValueError("the exploring rollout keeps no environment in this process")
+    return env
 
 
 def train(cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> RunResult:

@@ -83,8 +83,15 @@ class LocalEnvs:
 
 
 def _local(name: str, n: int, packages: str, max_episode_steps: int) -> LocalEnvs:
-    return LocalEnvs([make_env(name, packages=packages, max_episode_steps=max_episode_steps)
-                      for _ in range(n)])
+    envs: list[GoalEnv] = []
+    try:
+        for _ in range(n):
+            envs.append(make_env(name, packages=packages, max_episode_steps=max_episode_steps))
+    except BaseException:
+        for env in envs:
+            env.close()
+        raise
+    return LocalEnvs(envs)
 
 
 def env_batch(name: str, size: int, workers: int = 1, packages: str = "",
@@ -129,12 +136,12 @@ class WorkerEnvs:
         try:
             for lo, hi in self._rows:
                 ours, theirs = socket.socketpair()
-                with theirs:
+                with ours, theirs:
                     self._procs.append(subprocess.Popen(
                         [sys.executable, "-m", "bher.common.envs.batch", str(theirs.fileno()),
                          name, str(hi - lo), packages, str(max_episode_steps)],
                         pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL))
-                self._conns.append(Connection(ours.detach()))
+                    self._conns.append(Connection(ours.detach()))
             if here:  # made while the workers make theirs
                 self._local = _local(name, here, packages, max_episode_steps)
             dims = {tuple(np.frombuffer(self._reply(i), np.int64)) for i in range(workers)}
@@ -148,6 +155,11 @@ class WorkerEnvs:
             raise
         (self._od, self._gd, self._ad), = dims
 
+    @property
+    def local_env(self) -> GoalEnv | None:
+        """One of the environments kept in this process (None if every row is a worker's)."""
+        return self._local.envs[0] if self._local is not None else None
+
     def _exited(self, i: int) -> EnvWorkerError:
         try:
             code = self._procs[i].wait(timeout=1)
@@ -157,17 +169,24 @@ class WorkerEnvs:
 
     def _exchange(self, msgs: list[bytes], here: Callable[[LocalEnvs], None]) -> list[bytes]:
         """Send every worker its message, run `here` on the rows kept here meanwhile, then
-        collect every reply. After a failure part-way some replies stay unread and would
-        answer the next call: the pool refuses further use instead."""
+        collect every reply. After a worker's failure part-way some replies stay unread and
+        would answer the next call: the pool refuses further use instead. An error of the
+        rows kept here is raised after the replies are read, so the workers stay in step."""
         if self._broken:
             raise EnvWorkerError("env workers unusable after an earlier error")
         self._broken = True
         for i, msg in enumerate(msgs):
             self._send(i, msg)
+        local_error: Exception | None = None
         if self._local is not None:
-            here(self._local)
+            try:
+                here(self._local)
+            except Exception as exc:
+                local_error = exc
         replies = [self._reply(i) for i in range(len(msgs))]
         self._broken = False
+        if local_error is not None:
+            raise local_error
         return replies
 
     def _send(self, i: int, msg: bytes) -> None:

@@ -31,7 +31,12 @@ class IndexedMujocoUtils:
         self._qpos: dict[str, slice | None] = {}  # a one-dof joint's qpos slice, else None
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._utils, name)
+        # only for the library's other helpers; never for this object's own state or
+        # protocols (copy and pickle probe for __setstate__ before __init__ has run)
+        utils = self.__dict__.get("_utils")
+        if utils is None or name.startswith("__") or name in ("_model", "_robot", "_qpos"):
+            raise AttributeError(name)
+        return getattr(utils, name)
 
     def _addresses(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray] | None:
         model = self._model
@@ -73,10 +78,8 @@ class IndexedMujocoUtils:
 def index_robot_lookups(unwrapped: Any) -> bool:
     """Give a gymnasium-robotics MuJoCo env indexed robot lookups; False (and nothing changed)
     for an env that does not use the library's mujoco_utils."""
-    try:
-        from gymnasium_robotics.utils import mujoco_utils
-    except ImportError:
-        return False
+    from gymnasium_robotics.utils import mujoco_utils
+
     if getattr(unwrapped, "_utils", None) is not mujoco_utils or not hasattr(unwrapped, "model"):
         return False
     unwrapped._utils = IndexedMujocoUtils(mujoco_utils, unwrapped.model)
