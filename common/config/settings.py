@@ -78,7 +78,8 @@ class AgentConfig:
     """Matmuls of the learner's update and of the Q-variance scoring: float32, or bfloat16
     (torch.autocast: the trunk's and hidden layers' matmuls in bfloat16 with float32
     accumulation; output layers, parameters, Adam state and losses in float32), several
-    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32."""
+    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32. Over
+    20 HandReach epochs (one seed each) float32 learned better after epoch 10."""
 
 
 @dataclass
