@@ -268,15 +268,16 @@ def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps
             pass  # the parent is gone; the next receive ends the loop
 
     try:
-        envs = [make_env(name, packages=packages, max_episode_steps=max_episode_steps)
-                for _ in range(n)]
+        envs = _local(name, n, packages, max_episode_steps)
     except Exception as exc:
         error(exc)
         return
-    e = envs[0]
+    e = envs.envs[0]
     od, gd, ad = e.observation_dim, e.goal_dim, e.action_dim
     conn.send_bytes(_READY + np.array([od, gd, ad], np.int64).tobytes())
+    # one reply buffer; LocalEnvs writes the rows' observations into its column views
     out = np.empty((n, od + gd + gd), np.float32)
+    o, ag, g, success = out[:, :od], out[:, od:od + gd], out[:, od + gd:], out[:, od + gd]
     while True:
         try:
             msg = conn.recv_bytes()
@@ -287,25 +288,17 @@ def _serve(conn: Connection, name: str, n: int, packages: str, max_episode_steps
             break
         try:
             if kind == _RESET:
-                seeds = json.loads(body)
-                for i, env in enumerate(envs):
-                    ob = env.reset(seed=seeds[i])
-                    out[i, :od], out[i, od:od + gd] = ob["observation"], ob["achieved_goal"]
-                    out[i, od + gd:] = ob["desired_goal"]
+                envs.reset_all(json.loads(body), o, ag, g)
                 conn.send_bytes(_READY + out.tobytes())
             elif kind == _STEP:
-                actions = np.frombuffer(body, np.float32).reshape(n, ad).copy()
-                for i, env in enumerate(envs):
-                    ob, _, _, _, info = env.step(actions[i])
-                    out[i, :od], out[i, od:od + gd] = ob["observation"], ob["achieved_goal"]
-                    out[i, od + gd] = info["is_success"]
+                envs.step_all(np.frombuffer(body, np.float32).reshape(n, ad).copy(), o, ag,
+                              success)
                 conn.send_bytes(_READY + out[:, :od + gd + 1].tobytes())
             else:
                 raise ValueError(f"unknown message {kind!r}")
         except Exception as exc:
             error(exc)
-    for env in envs:
-        env.close()
+    envs.close()
 
 
 if __name__ == "__main__":  # a worker: fd name rows packages max_episode_steps
