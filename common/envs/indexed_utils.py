@@ -38,13 +38,16 @@ class IndexedMujocoUtils:
             raise AttributeError(name)
         return getattr(utils, name)
 
+    def _one_dof(self, name: str) -> int | None:
+        """Joint `name`'s id where the model has it with one degree of freedom, else None."""
+        i = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        return i if i >= 0 and self._model.jnt_type[i] in _ONE_DOF else None
+
     def _addresses(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray] | None:
-        model = self._model
-        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
-               for n in names if n.startswith("robot")]
-        if any(i < 0 or model.jnt_type[i] not in _ONE_DOF for i in ids):
+        ids = [self._one_dof(n) for n in names if n.startswith("robot")]
+        if None in ids:
             return None
-        ids_a = np.asarray(ids, np.int64)
+        ids_a, model = np.asarray(ids, np.int64), self._model
         return model.jnt_qposadr[ids_a].astype(np.int64), model.jnt_dofadr[ids_a].astype(np.int64)
 
     def robot_get_obs(self, model: Any, data: Any, joint_names: Any) -> tuple[np.ndarray, ...]:
@@ -59,15 +62,13 @@ class IndexedMujocoUtils:
         # the library stacks one 1-element copy per joint into [n, 1] and squeezes it
         return np.squeeze(data.qpos[found[0]]), np.squeeze(data.qvel[found[1]])
 
-
     def set_joint_qpos(self, model: Any, data: Any, name: str, value: Any) -> None:
         if model is not self._model:
             return self._utils.set_joint_qpos(model, data, name, value)
         if name not in self._qpos:
-            i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-            one = i >= 0 and model.jnt_type[i] in _ONE_DOF
-            start = int(model.jnt_qposadr[i]) if one else 0
-            self._qpos[name] = slice(start, start + 1) if one else None
+            i = self._one_dof(name)
+            start = None if i is None else int(model.jnt_qposadr[i])
+            self._qpos[name] = None if start is None else slice(start, start + 1)
         where = self._qpos[name]
         if where is None:  # unknown names and multi-dof joints: the library's checks
             return self._utils.set_joint_qpos(model, data, name, value)
