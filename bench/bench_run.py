@@ -1,30 +1,66 @@
 """`bher run` against `bher train`: wall time to evaluation success >= 0.9, same preset and seeds.
 
 Run by hand:  python bench/bench_run.py [--env FetchReach] [--seeds 3] [--epochs 15]
-                                        [--actors 2] [--precision float32]
+                                        [--actors 2] [--precision float32] [--no-preload]
 
 Each seed runs `bher train` (the one-process runner, torch's default threads) and then `bher run`
 (router, replay, learner, 2 actors, evaluator as processes, 1 torch thread each), one at a
-time, both stopping at the first epoch whose evaluation reaches 0.9. Time is counted from the
-call (process start-up, imports and environment construction included) to the moment that
-evaluation is known: what a user waits. The table gives per-seed figures, medians and the
+time, both stopping at the first epoch whose evaluation reaches 0.9. Each runs in a fresh
+Python process, and its time is counted from that process's start (interpreter, imports and
+environment construction included) to the moment its runner returns: what a user waits.
+`--no-preload` starts each of bher run's processes in its own interpreter instead of forking
+them from bher run's fork server. The table gives per-seed figures, medians and the
 ratio run/train (issue target: <= 1.2) and, for bher run, the CPU seconds of each process.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bher.common.app.launch import Launcher
-from bher.common.app.trainer import SyncTrainer
 from bher.common.config.settings import build_config
 
 
+def child(how: str, cfg_json: str) -> None:
+    """One timed run in this (fresh) process; prints a JSON line with its result."""
+    spec = json.loads(cfg_json)
+    cfg = build_config(spec["env"], overrides=spec["overrides"])
+    cpu: dict[str, float] = {}
+    if how == "train":
+        from bher.common.app.trainer import SyncTrainer
+
+        rates = SyncTrainer(cfg, progress=False, verbose=False,
+                            tensorboard=False).run(until_success=0.9).success_rates
+    else:
+        from bher.common.app.launch import Launcher
+
+        out = Launcher(cfg, actors=spec["actors"], sync=spec["sync"], progress=False,
+                       until_success=0.9, preload=spec["preload"]).run()
+        rates, cpu = [out.evals[e] for e in sorted(out.evals)], out.cpu_s
+    print(json.dumps({"rates": rates, "cpu": cpu, "end": time.time()}), flush=True)
+
+
+def timed(how: str, spec: dict) -> tuple[list[float], float, dict[str, float]]:
+    start = time.time()
+    proc = subprocess.run([sys.executable, __file__, "--child", how, json.dumps(spec)],
+                          capture_output=True, text=True, check=False)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise SystemExit(f"bher {how} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    result = json.loads(lines[-1])
+    return result["rates"], result["end"] - start, result["cpu"]
+
+
 def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--child":
+        child(sys.argv[2], sys.argv[3])
+        return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--env", default="FetchReach")
     p.add_argument("--seeds", type=int, default=3)
@@ -32,30 +68,26 @@ def main() -> None:
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--precision", default="float32", choices=("float32", "bfloat16"))
     p.add_argument("--sync", action="store_true", help="bher run --sync (lock-step)")
+    p.add_argument("--no-preload", action="store_true",
+                   help="bher run's processes each in their own interpreter (no fork server)")
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_run-") as tmp:
         for seed in range(args.seeds):
             for how in ("train", "run"):
-                cfg = build_config(args.env, overrides={
-                    "epochs": args.epochs, "seed": seed, "out": str(Path(tmp) / f"{how}-{seed}"),
-                    "agent": {"precision": args.precision}})
-                t0 = time.perf_counter()
-                cpu: dict[str, float] = {}
-                if how == "train":
-                    rates = SyncTrainer(cfg, progress=False, verbose=False,
-                                        tensorboard=False).run(until_success=0.9).success_rates
-                else:
-                    out = Launcher(cfg, actors=args.actors, sync=args.sync, progress=False,
-                                   until_success=0.9).run()
-                    rates, cpu = [out.evals[e] for e in sorted(out.evals)], out.cpu_s
-                wall = time.perf_counter() - t0
+                spec = {"env": args.env, "actors": args.actors, "sync": args.sync,
+                        "preload": not args.no_preload, "overrides": {
+                            "epochs": args.epochs, "seed": seed,
+                            "out": str(Path(tmp) / f"{how}-{seed}"),
+                            "agent": {"precision": args.precision}}}
+                rates, wall, cpu = timed(how, spec)
                 reached = next((i + 1 for i, r in enumerate(rates) if r >= 0.9), None)
                 rows.append((how, seed, reached, wall, cpu))
                 print(f"{how} seed {seed}: epoch {reached}, {wall:.1f} s", flush=True)
     print(f"\n# bher run vs bher train: {args.env}, time to success >= 0.9 "
           f"(precision {args.precision}, {args.actors} actor processes"
-          f"{', bher run --sync' if args.sync else ''})\n")
+          f"{', bher run --sync' if args.sync else ''}"
+          f"{', no fork server' if args.no_preload else ''})\n")
     print("| runner | seed | epoch reached | wall s | CPU s by process |")
     print("|---|---|---|---|---|")
     for how, seed, reached, wall, cpu in rows:

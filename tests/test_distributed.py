@@ -19,9 +19,10 @@ from bher.learner.metrics import read_metrics
 
 
 def _launch(env: str, out: Path, *, sync: bool, epochs: int, until: float | None = 0.9,
-            actors: int = 2, **overrides):
+            actors: int = 2, preload: bool = True, **overrides):
     cfg = build_config(env, overrides={"out": str(out), "epochs": epochs, **overrides})
-    return Launcher(cfg, actors=actors, sync=sync, progress=False, until_success=until).run()
+    return Launcher(cfg, actors=actors, sync=sync, progress=False, until_success=until,
+                    preload=preload).run()
 
 
 @pytest.mark.slow
@@ -38,8 +39,11 @@ def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path) -> 
     assert all(code is not None for code in out.returncodes.values()), "a process was left"
     # every process's CPU time was measured (the learner and the actors did real work)
     assert {"replay", "learner", "evaluator"} <= set(out.cpu_s), out.cpu_s
+    # (the imports are the fork server's: the actors' own work on this numpy env is ~0.2 s)
     assert out.cpu_s["learner"] > 0.5 and sum(v for k, v in out.cpu_s.items()
-                                              if k.startswith("actor-")) > 0.5, out.cpu_s
+                                              if k.startswith("actor-")) > 0.2, out.cpu_s
+    # the children were forked from the server that imported their libraries (~1.5 s CPU)
+    assert out.cpu_s.get("forkserver", 0.0) > 0.5, out.cpu_s
 
 
 @pytest.mark.slow
@@ -49,7 +53,10 @@ def test_distributed_and_synchronous_runs_are_comparable(tmp_path) -> None:
     cfg = build_config("Point2DLargeEnv", overrides={"out": str(tmp_path / "train"),
                                                      "epochs": 30, "seed": 1})
     sync_rates = SyncTrainer(cfg, progress=False).run(until_success=0.9).success_rates
-    out = _launch("Point2DLargeEnv", tmp_path / "run", sync=False, epochs=30, seed=1)
+    # each child in its own interpreter here: the path without the fork server stays tested
+    out = _launch("Point2DLargeEnv", tmp_path / "run", sync=False, epochs=30, seed=1,
+                  preload=False)
+    assert "forkserver" not in out.cpu_s, out.cpu_s
     dist = [out.evals[e] for e in sorted(out.evals)]
     assert max(sync_rates) >= 0.9 and max(dist) >= 0.9, (sync_rates, dist)
     # both cross 0.9 within a few epochs of each other

@@ -85,6 +85,9 @@ class RunArgs:
     tolerance: Tolerance = 1.0
     no_shm: NoShm = False
     no_progress: NoProgress = False
+    no_preload: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    """Start each process in its own interpreter instead of forking it from a process that
+    imported torch, Zenoh and the simulator once (Linux); slower to start."""
 
 
 RUN = ("Run BHER as a distributed service on this machine: an in-process Zenoh router on a free "
@@ -141,7 +144,8 @@ def _run(argv: list[str]) -> int:
           f"{'lock-step' if args.sync else f'tolerance {args.tolerance:g} cycles'}, "
           f"run dir {cfg.run_dir()}", flush=True)
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
-                        shm=not args.no_shm, progress=not args.no_progress)
+                        shm=not args.no_shm, progress=not args.no_progress,
+                        preload=not args.no_preload)
     try:
         outcome = launcher.run()
     except RuntimeError as exc:

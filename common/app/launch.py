@@ -20,6 +20,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from bher.common.app.forkserver import ForkServer, ForkServerError, ServedProcess
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_metrics, encode_control
@@ -54,7 +55,7 @@ def cap_log(path: Path, max_bytes: int) -> bool:
 class Child:
     name: str
     cmd: list[str]
-    proc: subprocess.Popen | None = None
+    proc: subprocess.Popen | ServedProcess | None = None
     log_path: Path | None = None
     restarts: int = 0
 
@@ -94,6 +95,16 @@ def proc_table() -> ProcTable:
         except (OSError, ValueError, IndexError):
             continue  # gone meanwhile
     return table
+
+
+def own_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of one process alone (not of its children); None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            f = fh.read().rsplit(")", 1)[1].split()
+        return sum(int(x) for x in f[11:13]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def cpu_seconds(pid: int, table: ProcTable | None = None) -> float | None:
@@ -167,7 +178,7 @@ class Launcher:
     def __init__(self, cfg: TrainConfig, *, actors: int = 2, sync: bool = False,
                  tolerance: float = 1.0, shm: bool = True, progress: bool = True,
                  child_args: list[str] | None = None,
-                 until_success: float | None = None) -> None:
+                 until_success: float | None = None, preload: bool = True) -> None:
         from bher.common.config.settings import resolve
         from bher.common.envs.registry import spec_for
         from bher.common.rundir import library_versions
@@ -188,6 +199,10 @@ class Launcher:
         self.max_restarts = 3
         self.max_log_bytes = MAX_LOG_BYTES
         self.until_success = until_success  # tests: stop once an evaluation reaches it
+        # children forked from one process that imported their libraries once (Linux only:
+        # elsewhere fork after those imports is not safe); else each its own interpreter
+        self.preload = preload and sys.platform.startswith("linux")
+        self.forks: ForkServer | None = None
         self.stop = threading.Event()
         self.evals: dict[int, float] = {}
         self.actor_rates: dict[str, list[float]] = {}
@@ -219,10 +234,25 @@ class Launcher:
         fh = child.log_path.open("a")
         # own session: Ctrl-C reaches us only, and we stop the children in order
         # the child stops itself (and checkpoints) if this launcher dies, even by kill -9
+        if self.forks is not None and self.forks.alive and child.cmd[:2] == [sys.executable, "-m"]:
+            try:
+                child.proc = self.forks.spawn(child.cmd[2], [*child.cmd[3:], *extra],
+                                              child.log_path)
+                fh.close()
+                return
+            except ForkServerError as exc:
+                log.warning("fork server: %s; starting %s in its own interpreter", exc,
+                            child.name)
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
         child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh, stderr=subprocess.STDOUT,
                                       start_new_session=True, env=env)
         fh.close()
+
+    def _preload_modules(self) -> list[str]:
+        from bher.common.envs.registry import simulator_imports
+
+        return ["bher.replay.main", "bher.learner.main", "bher.actor.main",
+                *simulator_imports(self.cfg.env, self.cfg.env_packages)]
 
     def _supervise(self, child: Child) -> None:
         """A child that died is started again (the learner resumes from its checkpoint, the
@@ -249,6 +279,10 @@ class Launcher:
         previous = signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         outcome = RunOutcome(self.run_dir, [])
         try:
+            if self.preload:
+                self.forks = ForkServer(self._preload_modules(),
+                                        self.run_dir / "logs" / "forkserver.log",
+                                        label=str(self.run_dir))
             for child in children:
                 self._start(child)
             print(f"bher run: router {endpoint}, run {self.keys.run}, "
@@ -260,6 +294,8 @@ class Launcher:
             outcome.actor_steps_per_s = {k: list(v) for k, v in self.actor_rates.items()}
             self.cpu.sample(children)
             outcome.cpu_s = dict(self.cpu.total)
+            if self.forks is not None and (own := own_cpu_seconds(self.forks.proc.pid)):
+                outcome.cpu_s["forkserver"] = own  # the imports the children did not repeat
             outcome.learner_epoch_at_eval = dict(self.learner_epoch_at_eval)
         finally:
             control.put(encode_control("stop"))
@@ -269,6 +305,8 @@ class Launcher:
             bus.undeclare_all([control])
             monitor.close()
             router.close()
+            if self.forks is not None:
+                self.forks.close()
             prune_orphans()
         outcome.returncodes = {c.name: c.proc.returncode if c.proc else None for c in children}
         metrics = self.run_dir / "metrics.csv"

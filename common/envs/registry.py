@@ -130,6 +130,24 @@ def import_packages(modules: str | list[str] | tuple[str, ...]) -> None:
                 f"cannot import env package {module!r}: {exc}") from None
 
 
+SIMULATOR_IMPORTS = {
+    "gym_goal": ("gymnasium_robotics",),
+    "sawyer": ("mujoco", "metaworld.env_dict"),
+}
+"""What each env module imports when it builds its first environment."""
+
+
+def simulator_imports(name: str, packages: str = "") -> list[str]:
+    """The modules that make_env(name) will import, for a process that imports them ahead
+    (bher run's fork server): the env's own module, its simulator's packages, `packages`."""
+    listed = [m.strip() for m in packages.split(",") if m.strip()]
+    e = entry(name)
+    if e is None:
+        return [*listed, "bher.common.envs.gym_goal", "gymnasium_robotics"]  # a gymnasium id
+    module = e.factory.split(":", 1)[0]
+    return [*listed, f"bher.common.envs.{module}", *SIMULATOR_IMPORTS.get(module, ())]
+
+
 def _unknown(name: str) -> UnknownEnvironmentError:
     return UnknownEnvironmentError(
         f"unknown environment {name!r}: known are {', '.join(ENVS)} (aliases: "

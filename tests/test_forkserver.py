@@ -1,0 +1,146 @@
+"""The fork server that starts bher run's children: exit codes, logs, sessions, signals, its
+own death, bad requests; and a bher run whose children it forked."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from helpers import wait_for
+
+from bher.common.app.forkserver import ForkServer, ForkServerError
+from bher.common.bus.parent import PARENT_ENV
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux fork server")
+
+CHILD = '''
+import os, sys, time
+from bher.common.bus.parent import PARENT_ENV, watch_parent
+mode = sys.argv[1]
+print("argv", sys.argv[1:], "parent", os.environ.get(PARENT_ENV), "ppid", os.getppid(),
+      "own session", os.getsid(0) == os.getpid(), "name", __name__, flush=True)
+if mode == "code":
+    sys.exit(int(sys.argv[2]))
+if mode == "message":
+    sys.exit("a message for the log")
+if mode == "raise":
+    raise RuntimeError("boom in the child")
+if mode == "sleep":
+    watch_parent()
+    time.sleep(60)
+'''
+
+
+@pytest.fixture
+def server(tmp_path):
+    (tmp_path / "fs_child.py").write_text(CHILD)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    fs = ForkServer(["json"], tmp_path / "server.log", label="test-label", env=env)
+    yield fs
+    fs.close()
+
+
+def test_exit_codes_output_and_environment(server, tmp_path) -> None:
+    log = tmp_path / "a.log"
+    child = server.spawn("fs_child", ["code", "3"], log)
+    assert child.wait(timeout=30) == 3 and child.poll() == 3
+    out = log.read_text()
+    assert "argv ['code', '3']" in out and f"parent {server.proc.pid}" in out
+    assert f"ppid {server.proc.pid}" in out and "own session True" in out
+    assert "name __main__" in out
+
+    assert server.spawn("fs_child", ["code", "0"], tmp_path / "b.log").wait(timeout=30) == 0
+    msg = server.spawn("fs_child", ["message"], tmp_path / "c.log")
+    assert msg.wait(timeout=30) == 1
+    assert "a message for the log" in (tmp_path / "c.log").read_text()
+    boom = server.spawn("fs_child", ["raise"], tmp_path / "d.log")
+    assert boom.wait(timeout=30) == 1
+    text = (tmp_path / "d.log").read_text()
+    assert "Traceback" in text and "RuntimeError: boom in the child" in text
+    missing = server.spawn("no_such_module_here", [], tmp_path / "e.log")
+    assert missing.wait(timeout=30) == 1
+    assert "No module named no_such_module_here" in (tmp_path / "e.log").read_text()
+
+
+def test_signals_and_timeouts_reach_the_child(server, tmp_path) -> None:
+    child = server.spawn("fs_child", ["sleep"], tmp_path / "s.log")
+    assert child.poll() is None
+    with pytest.raises(subprocess.TimeoutExpired):
+        child.wait(timeout=0.3)
+    child.kill()
+    assert child.wait(timeout=30) == -signal.SIGKILL
+    other = server.spawn("fs_child", ["sleep"], tmp_path / "t.log")
+    other.terminate()
+    assert other.wait(timeout=30) == -signal.SIGTERM
+    other.kill()  # already gone: no error
+
+
+def test_children_share_the_server_s_label_and_get_their_own_name(server, tmp_path) -> None:
+    child = server.spawn("fs_child", ["sleep"], tmp_path / "s.log")
+    try:
+        wait_for(lambda: (tmp_path / "s.log").exists() and (tmp_path / "s.log").read_text(),
+                 30, "the child's first line")
+        found = subprocess.run(["pgrep", "-f", "test-label"], capture_output=True,
+                               text=True).stdout.split()
+        assert {str(server.proc.pid), str(child.pid)} <= set(found)
+        assert Path(f"/proc/{child.pid}/comm").read_text().strip() == "bher-fs_child"
+    finally:
+        child.kill()
+        child.wait(timeout=30)
+
+
+def test_a_dead_server_stops_its_children_and_refuses_new_ones(server, tmp_path) -> None:
+    child = server.spawn("fs_child", ["sleep"], tmp_path / "s.log")
+    wait_for(lambda: (tmp_path / "s.log").exists() and (tmp_path / "s.log").read_text(),
+             30, "the child to run")
+    os.kill(server.proc.pid, signal.SIGKILL)
+    # the child's parent-death signal stops it; its exit code is lost with the server
+    assert child.wait(timeout=30) == 1
+    assert not server.alive
+    with pytest.raises(ForkServerError):
+        server.spawn("fs_child", ["code", "0"], tmp_path / "x.log")
+
+
+def test_a_bad_request_is_answered_with_an_error_and_changes_nothing(tmp_path) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "bher.common.app.forkserver", "json"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, PARENT_ENV: str(os.getpid())})
+    try:
+        assert "ready" in json.loads(proc.stdout.readline())
+        for bad in ("not json", json.dumps({"module": "json"}), json.dumps([1, 2])):
+            proc.stdin.write(bad + "\n")
+            proc.stdin.flush()
+            assert "bad request" in json.loads(proc.stdout.readline())["error"]
+        proc.stdin.write(json.dumps({"module": "json.tool", "args": ["--help"],
+                                     "log": str(tmp_path / "ok.log")}) + "\n")
+        proc.stdin.flush()
+        pid = json.loads(proc.stdout.readline())["pid"]
+        assert json.loads(proc.stdout.readline()) == {"exit": pid, "code": 0}
+        assert "usage" in (tmp_path / "ok.log").read_text()
+    finally:
+        proc.stdin.close()
+        assert proc.wait(timeout=30) == 0  # stdin closed: the server stops
+
+
+def test_the_launcher_dying_stops_the_server(tmp_path) -> None:
+    """kill -9 of the process that made the server: the server stops (parent-death signal)."""
+    code = ("import sys, time; from pathlib import Path\n"
+            "from bher.common.app.forkserver import ForkServer\n"
+            f"fs = ForkServer(['json'], Path({str(tmp_path / 'server.log')!r}))\n"
+            "fs.spawn('json.tool', ['--help'], Path(sys.argv[1])).wait(30)\n"
+            "print(fs.proc.pid, flush=True); time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "c.log")],
+                              stdout=subprocess.PIPE, text=True)
+    server_pid = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and Path(f"/proc/{server_pid}").exists():
+        time.sleep(0.05)
+    assert not Path(f"/proc/{server_pid}").exists()
