@@ -144,3 +144,19 @@ def test_the_launcher_dying_stops_the_server(tmp_path) -> None:
     while time.monotonic() < deadline and Path(f"/proc/{server_pid}").exists():
         time.sleep(0.05)
     assert not Path(f"/proc/{server_pid}").exists()
+
+
+@pytest.mark.parametrize("name", ["FetchReach", "SawyerReach", "Point2DLargeEnv", "FetchPush-v4"])
+def test_simulator_imports_are_modules_that_make_env_imports(name: str) -> None:
+    """What the fork server imports ahead for an env is what building that env imports
+    anyway (in a fresh interpreter): nothing extra, no misspelt module."""
+    code = ("import sys\n"
+            "from bher.common.envs.registry import make_env, simulator_imports\n"
+            f"mods = simulator_imports({name!r})\n"
+            "assert mods and not any(m in sys.modules for m in mods if 'bher' not in m), mods\n"
+            f"make_env({name!r}).close()\n"
+            "print([m for m in mods if m not in sys.modules])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"

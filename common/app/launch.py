@@ -252,6 +252,7 @@ class Launcher:
         from bher.common.envs.registry import simulator_imports
 
         return ["bher.replay.main", "bher.learner.main", "bher.actor.main",
+                "torch.utils.tensorboard",  # the learner's metrics writer
                 *simulator_imports(self.cfg.env, self.cfg.env_packages)]
 
     def _supervise(self, child: Child) -> None:
