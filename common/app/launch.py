@@ -269,9 +269,18 @@ class Launcher:
 
     def run(self) -> RunOutcome:
         prune_orphans()  # segments left by crashed runs
-        router, endpoint = bus.open_router(shm=None if self.shm else False)
-        monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
-                                                  multicast=False))
+        if self.preload:  # first, so that its imports overlap the router's start (~0.5 s)
+            self.forks = ForkServer(self._preload_modules(),
+                                    self.run_dir / "logs" / "forkserver.log",
+                                    label=str(self.run_dir))
+        try:
+            router, endpoint = bus.open_router(shm=None if self.shm else False)
+            monitor = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
+                                                      multicast=False))
+        except BaseException:
+            if self.forks is not None:
+                self.forks.close()
+            raise
         inbox = bus.Inbox(monitor)
         inbox.subscriber("metrics", self.keys.all_metrics, with_key=True,
                          max_item_bytes=bus.SMALL_MESSAGE_BYTES)
@@ -280,10 +289,6 @@ class Launcher:
         previous = signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         outcome = RunOutcome(self.run_dir, [])
         try:
-            if self.preload:
-                self.forks = ForkServer(self._preload_modules(),
-                                        self.run_dir / "logs" / "forkserver.log",
-                                        label=str(self.run_dir))
             for child in children:
                 self._start(child)
             print(f"bher run: router {endpoint}, run {self.keys.run}, "
