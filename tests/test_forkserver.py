@@ -34,6 +34,10 @@ if mode == "raise":
 if mode == "sleep":
     watch_parent()
     time.sleep(60)
+if mode == "exit-hooks":  # ends as an interpreter does: atexit, then non-daemon threads
+    import atexit, threading
+    atexit.register(lambda: print("atexit ran", flush=True))
+    threading.Thread(target=lambda: (time.sleep(0.3), print("thread finished"))).start()
 '''
 
 
@@ -63,6 +67,10 @@ def test_exit_codes_output_and_environment(server, tmp_path) -> None:
     assert boom.wait(timeout=30) == 1
     text = (tmp_path / "d.log").read_text()
     assert "Traceback" in text and "RuntimeError: boom in the child" in text
+    hooks = server.spawn("fs_child", ["exit-hooks"], tmp_path / "h.log")
+    assert hooks.wait(timeout=30) == 0
+    text = (tmp_path / "h.log").read_text()
+    assert "thread finished" in text and "atexit ran" in text, text
     missing = server.spawn("no_such_module_here", [], tmp_path / "e.log")
     assert missing.wait(timeout=30) == 1
     assert "No module named no_such_module_here" in (tmp_path / "e.log").read_text()

@@ -58,13 +58,15 @@ def set_process_name(name: str) -> None:
 
 
 def _run_child(module: str, args: list[str], log: str, server_pid: int,
-               close_fds: list[int]) -> None:
-    """In the forked child: become what `python -m module args` with output to `log` would be,
-    run it, and leave without returning into the server's loop."""
+               close_fds: list[int]) -> int:
+    """In the forked child: become what `python -m module args` with output to `log` would be
+    and run it; returns its exit code, which the caller raises as SystemExit so that this
+    interpreter ends as any would (atexit handlers, non-daemon threads joined, stdio flushed)."""
     code = 1
     try:
         os.setsid()  # as start_new_session: Ctrl-C reaches the launcher only
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD, signal.SIGPIPE):
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a fresh interpreter's
+        for sig in (signal.SIGTERM, signal.SIGCHLD):
             signal.signal(sig, signal.SIG_DFL)
         out = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         null = os.open(os.devnull, os.O_RDONLY)
@@ -84,12 +86,7 @@ def _run_child(module: str, args: list[str], log: str, server_pid: int,
     except BaseException:  # noqa: BLE001 - whatever it was, it goes to the child's log
         traceback.print_exc()
         code = 1
-    finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(code)  # never the server's atexit handlers or its loop
+    return code
 
 
 def _reply(out: int, message: dict[str, Any]) -> None:
@@ -144,8 +141,8 @@ def serve(argv: list[str]) -> int:
             sys.stdout.flush()
             sys.stderr.flush()
             pid = os.fork()
-            if pid == 0:
-                _run_child(module, args, log, os.getppid(), [requests, replies])
+            if pid == 0:  # the child: nothing on the way out of this loop catches SystemExit
+                raise SystemExit(_run_child(module, args, log, os.getppid(), [requests, replies]))
             children.add(pid)
             _reply(replies, {"pid": pid})
 
