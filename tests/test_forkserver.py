@@ -168,3 +168,22 @@ def test_simulator_imports_are_modules_that_make_env_imports(name: str) -> None:
                          timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_bher_run_starts_its_children_itself_when_the_fork_server_dies(tmp_path, monkeypatch,
+                                                                        caplog) -> None:
+    from bher.common.app.launch import Launcher
+    from bher.common.config.settings import build_config
+
+    (tmp_path / "mods").mkdir()
+    (tmp_path / "mods" / "dies_on_import.py").write_text("import os\nos._exit(7)\n")
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path / 'mods'}{os.pathsep}"
+                       f"{os.environ.get('PYTHONPATH', '')}")
+    cfg = build_config("Point2DLargeEnv", overrides={"out": str(tmp_path / "run"), "epochs": 2})
+    launcher = Launcher(cfg, progress=False)
+    monkeypatch.setattr(launcher, "_preload_modules", lambda: ["dies_on_import"])
+    with caplog.at_level("WARNING", logger="bher.run"):
+        out = launcher.run()
+    assert "fork server" in caplog.text and "own interpreter" in caplog.text
+    assert all(code == 0 for code in out.returncodes.values()), out.returncodes
+    assert sorted(out.evals) == [1, 2] and "forkserver" not in out.cpu_s

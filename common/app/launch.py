@@ -203,6 +203,7 @@ class Launcher:
         # elsewhere fork after those imports is not safe); else each its own interpreter
         self.preload = preload and sys.platform.startswith("linux")
         self.forks: ForkServer | None = None
+        self._forks_failed = False
         self.stop = threading.Event()
         self.evals: dict[int, float] = {}
         self.actor_rates: dict[str, list[float]] = {}
@@ -231,22 +232,25 @@ class Launcher:
 
     def _start(self, child: Child, extra: tuple[str, ...] = ()) -> None:
         child.log_path = self.run_dir / "logs" / f"{child.name}.log"
-        fh = child.log_path.open("a")
         # own session: Ctrl-C reaches us only, and we stop the children in order
         # the child stops itself (and checkpoints) if this launcher dies, even by kill -9
-        if self.forks is not None and self.forks.alive and child.cmd[:2] == [sys.executable, "-m"]:
+        forks = None if self._forks_failed else self.forks
+        if forks is not None and child.cmd[:2] == [sys.executable, "-m"]:
             try:
-                child.proc = self.forks.spawn(child.cmd[2], [*child.cmd[3:], *extra],
-                                              child.log_path)
-                fh.close()
+                if not forks.alive:
+                    raise ForkServerError(f"it exited with code {forks.proc.poll()}")
+                child.proc = forks.spawn(child.cmd[2], [*child.cmd[3:], *extra], child.log_path)
                 return
-            except ForkServerError as exc:
-                log.warning("fork server: %s; starting %s in its own interpreter", exc,
-                            child.name)
+            except ForkServerError as exc:  # from now on every child gets its own interpreter
+                log.warning("fork server: %s (see %s); starting %s and the processes after it "
+                            "in their own interpreters", exc,
+                            self.run_dir / "logs" / "forkserver.log", child.name)
+                self._forks_failed = True  # (those it forked keep running)
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
-        child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh, stderr=subprocess.STDOUT,
-                                      start_new_session=True, env=env)
-        fh.close()
+        with child.log_path.open("a") as fh:
+            child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh,
+                                          stderr=subprocess.STDOUT, start_new_session=True,
+                                          env=env)
 
     def _preload_modules(self) -> list[str]:
         from bher.common.envs.registry import simulator_imports
