@@ -122,18 +122,20 @@ class ActorServer:
         seed = derived_seed(cfg.seed, "actor", min(heads))
         self.worker = RolloutWorker(envs, self.policy, self.rows, seed=seed)
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
-        self.unacked: deque[tuple[int, Episodes, int]] = deque()  # resent until acknowledged
+        # (seq, episodes, weights version, warm-up?), each resent until acknowledged
+        self.unacked: deque[tuple[int, Episodes, int, bool]] = deque()
         self.instance = uuid.uuid4().hex[:12]  # a restart is a new instance: seq from 0
         self.seq = 0
         self.inserted = 0
         self.refused = 0
+        self.warmup_done = False
 
     def _insert(self, stop: threading.Event) -> float:
         waited = 0.0
         while self.unacked:
-            seq, episodes, version = self.unacked[0]
+            seq, episodes, version, warmup = self.unacked[0]
             payload = encode_insert(self.ident, self.instance, seq, self.rows, episodes,
-                                    version)
+                                    version, warmup)
             try:
                 msg, w = bus.request_until_served(self.session, self.keys.insert(self.ident),
                                                   payload,
@@ -145,11 +147,35 @@ class ActorServer:
                 continue
             waited += w  # includes the replay's parking of the final attempt
             self.unacked.popleft()
-            self.inserted += episodes.n_episodes
+            if warmup and msg.get("stored") == 0 and not msg.get("duplicate"):
+                log.info("the replay holds the run's warm-up episodes already; skipping ours")
+                self.warmup_done = True
+            else:
+                self.inserted += episodes.n_episodes
         return waited
+
+    def _warmup(self, stop: threading.Event) -> None:
+        """The authors' random_init, this actor's share: rounds of uniformly random-action
+        episodes of its rows, inserted as warm-up before any policy episode (they need no
+        weights, so they overlap the learner's start)."""
+        rounds = self.cfg.warmup_rounds()
+        for _ in range(rounds):
+            if self.warmup_done or stop.is_set():
+                return
+            episodes = self.worker.generate(explore=True, random_actions=True)
+            self.unacked.append((self.seq, episodes, -1, True))
+            self.seq += 1
+            self._insert(stop)
+        if rounds:
+            log.info("actor %s: %d warm-up episodes of random actions inserted", self.ident,
+                     self.inserted)
 
     def run(self, stop: threading.Event) -> None:
         stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
+        try:
+            self._warmup(stop_any)
+        except InterruptedError:
+            return
         self.weights.join(stop_any)
         log.info("actor %s playing heads %s (%s)", self.ident, self.heads,
                  "lock-step" if self.sync else "asynchronous")
@@ -160,7 +186,7 @@ class ActorServer:
                 t0 = time.perf_counter()
                 episodes = self.worker.generate(explore=True)
                 play_s = time.perf_counter() - t0
-                self.unacked.append((self.seq, episodes, version))
+                self.unacked.append((self.seq, episodes, version, False))
                 self.seq += 1
                 waited = self._insert(stop_any)
                 self.pub_metrics.put(encode_metrics(f"actor-{self.ident}", "episodes", {
@@ -174,7 +200,7 @@ class ActorServer:
         except InterruptedError:
             pass
         log.info("actor %s stops after %d episodes (%d unacknowledged)", self.ident,
-                 self.inserted, sum(e.n_episodes for _, e, _ in self.unacked))
+                 self.inserted, sum(e.n_episodes for _, e, _, _ in self.unacked))
 
     def close(self) -> None:
         self.worker.close()

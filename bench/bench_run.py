@@ -7,7 +7,8 @@ Each seed runs `bher train` (the one-process runner, torch's default threads) an
 (router, replay, learner, 2 actors, evaluator as processes, 1 torch thread each), one at a
 time, both stopping at the first epoch whose evaluation reaches 0.9. Each runs in a fresh
 Python process, and its time is counted from that process's start (interpreter, imports and
-environment construction included) to the moment its runner returns: what a user waits.
+environment construction included) to the moment it prints the evaluation that reaches 0.9:
+what a user waits. "s to the end" adds the stop (checkpoints, bher run's plot).
 `--no-preload` starts each of bher run's processes in its own interpreter instead of forking
 them from bher run's fork server. The table gives per-seed figures, medians and the
 ratio run/train (issue target: <= 1.2) and, for bher run, the CPU seconds of each process.
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import statistics
 import subprocess
 import sys
@@ -35,7 +38,7 @@ def child(how: str, cfg_json: str) -> None:
     if how == "train":
         from bher.common.app.trainer import SyncTrainer
 
-        rates = SyncTrainer(cfg, progress=False, verbose=False,
+        rates = SyncTrainer(cfg, progress=False, verbose=True,
                             tensorboard=False).run(until_success=0.9).success_rates
     else:
         from bher.common.app.launch import Launcher
@@ -46,15 +49,27 @@ def child(how: str, cfg_json: str) -> None:
     print(json.dumps({"rates": rates, "cpu": cpu, "end": time.time()}), flush=True)
 
 
-def timed(how: str, spec: dict) -> tuple[list[float], float, dict[str, float]]:
+def timed(how: str, spec: dict) -> tuple[list[float], float | None, float, dict[str, float]]:
+    """Runs one child; returns its success rates, the seconds from its start to the line that
+    printed the first success >= 0.9 (None if none), to its runner's return, and its CPU."""
     start = time.time()
-    proc = subprocess.run([sys.executable, __file__, "--child", how, json.dumps(spec)],
-                          capture_output=True, text=True, check=False)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        raise SystemExit(f"bher {how} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    result = json.loads(lines[-1])
-    return result["rates"], result["end"] - start, result["cpu"]
+    proc = subprocess.Popen([sys.executable, __file__, "--child", how, json.dumps(spec)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    printed: dict[int, float] = {}  # epoch: when its "epoch N: success" line arrived
+    result = None
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if m := re.match(r"epoch (\d+): success", line):
+            printed.setdefault(int(m.group(1)), time.time() - start)
+        elif line.startswith("{"):
+            result = json.loads(line)
+    err = proc.stderr.read() if proc.stderr else ""
+    if proc.wait() != 0 or result is None:
+        raise SystemExit(f"bher {how} failed ({proc.returncode}):\n{err[-3000:]}")
+    rates = result["rates"]
+    reached = next((i + 1 for i, r in enumerate(rates) if r >= 0.9), None)
+    return rates, printed.get(reached) if reached else None, result["end"] - start, result["cpu"]
 
 
 def main() -> None:
@@ -80,21 +95,23 @@ def main() -> None:
                             "epochs": args.epochs, "seed": seed,
                             "out": str(Path(tmp) / f"{how}-{seed}"),
                             "agent": {"precision": args.precision}}}
-                rates, wall, cpu = timed(how, spec)
+                rates, wall, total, cpu = timed(how, spec)
                 reached = next((i + 1 for i, r in enumerate(rates) if r >= 0.9), None)
-                rows.append((how, seed, reached, wall, cpu))
-                print(f"{how} seed {seed}: epoch {reached}, {wall:.1f} s", flush=True)
+                rows.append((how, seed, reached, wall, total, cpu))
+                print(f"{how} seed {seed}: epoch {reached}, {wall or 0:.1f} s to 0.9, "
+                      f"{total:.1f} s to the end", flush=True)
     print(f"\n# bher run vs bher train: {args.env}, time to success >= 0.9 "
           f"(precision {args.precision}, {args.actors} actor processes"
           f"{', bher run --sync' if args.sync else ''}"
           f"{', no fork server' if args.no_preload else ''})\n")
-    print("| runner | seed | epoch reached | wall s | CPU s by process |")
-    print("|---|---|---|---|---|")
-    for how, seed, reached, wall, cpu in rows:
-        procs = ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()) or "one process"
-        print(f"| bher {how} | {seed} | {reached or 'never'} | {wall:.1f} | {procs} |")
-    med = {how: statistics.median(w for h, _, r, w, _ in rows if h == how and r)
-           for how in ("train", "run") if any(h == how and r for h, _, r, _, _ in rows)}
+    print("| runner | seed | epoch reached | s to 0.9 | s to the end | CPU s by process |")
+    print("|---|---|---|---|---|---|")
+    for how, seed, reached, wall, total, cpu in rows:
+        procs = ", ".join(f"{k} {v:.1f}" for k, v in cpu.items()) or "one process"
+        shown = f"{wall:.1f}" if wall is not None else "-"
+        print(f"| bher {how} | {seed} | {reached or 'never'} | {shown} | {total:.1f} | {procs} |")
+    med = {how: statistics.median(w for h, _, r, w, _, _ in rows if h == how and r)
+           for how in ("train", "run") if any(h == how and r for h, _, r, _, _, _ in rows)}
     print()
     for how, m in med.items():
         print(f"- median wall s to 0.9, bher {how}: {m:.1f}")

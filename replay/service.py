@@ -88,6 +88,9 @@ class ReplayServer:
         self.wait_s: Counter[str] = Counter()
         self.last_seq: dict[tuple[str, str], int] = {}  # (actor, instance): last acknowledged
         self.inserts_by_actor: Counter[str] = Counter()
+        # random_init episodes: stored outside the rate limiter's count, up to this run's share
+        self.warmup_quota = cfg.warmup_rounds() * cfg.cycle_episodes()
+        self.warmup_inserted = 0
         # cycles between the weights that played an episode and the critic that scored it
         self.lag_last = self.lag_sum = self.lag_max = 0
         self.samples_by_learner: Counter[str] = Counter()
@@ -127,8 +130,12 @@ class ReplayServer:
     def _apply_insert(self, req: InsertRequest) -> None:
         """Store an accepted insert (also when replaying the log after a restart)."""
         n = req.episodes.n_episodes
-        self.core.insert(req.episodes)
-        self.limiter.insert(n)
+        # warm-up episodes owe B_h no refill and the learner no cycle (bher train's random_init)
+        self.core.insert(req.episodes, refill_credit=not req.warmup)
+        if req.warmup:
+            self.warmup_inserted += n
+        else:
+            self.limiter.insert(n)
         self.inserts_by_actor[req.actor] += n
         key = (req.actor, req.instance)
         self.last_seq.pop(key, None)  # most recently inserting last: the oldest go first
@@ -146,7 +153,14 @@ class ReplayServer:
                 "stored": 0, "duplicate": True, "seq": req.seq,
                 "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
             return True
-        if not self.limiter.can_insert(req.episodes.n_episodes):
+        if req.warmup and self.warmup_inserted + req.episodes.n_episodes > self.warmup_quota:
+            # the run's warm-up is complete (e.g. a restarted actor plays it again): not stored
+            self.counts["warmup_beyond_quota"] += 1
+            self._acks.append((query, encode("insert_ok", {
+                "stored": 0, "duplicate": False, "seq": req.seq,
+                "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
+            return True
+        if not req.warmup and not self.limiter.can_insert(req.episodes.n_episodes):
             return False
         if self.log is not None and not self._disk_room(len(raw)):
             self.errors["disk_full"] += 1
@@ -157,12 +171,13 @@ class ReplayServer:
         if self.log is not None:
             self.log.append(raw)  # durable before the acknowledgement goes out
         self._apply_insert(req)
-        self.lag_last = max(0, self.scorer.version - req.version)  # a resumed learner: lower
-        self.lag_sum += self.lag_last
-        self.lag_max = max(self.lag_max, self.lag_last)
+        if not req.warmup:  # random actions: no policy to lag
+            self.lag_last = max(0, self.scorer.version - req.version)  # a resumed learner: lower
+            self.lag_sum += self.lag_last
+            self.lag_max = max(self.lag_max, self.lag_last)
         waited = time.monotonic() - since
         self.wait_s["insert"] += waited
-        self.counts["inserts"] += 1
+        self.counts["warmup_inserts" if req.warmup else "inserts"] += 1
         self._acks.append((query, encode("insert_ok", {
             "stored": req.episodes.n_episodes, "duplicate": False, "seq": req.seq,
             "total_episodes": self.limiter.inserted, "waited_s": waited})))
@@ -234,6 +249,7 @@ class ReplayServer:
             "restored_log_samples": self.restored["log_samples"],
             "log_bytes": self.log.size_bytes() if self.log is not None else 0,
             "inserted_episodes": self.limiter.inserted, "sampled_batches": self.limiter.sampled,
+            "warmup_episodes": self.warmup_inserted,
             "original_episodes": self.core.original.size,
             "original_transitions": self.core.original.n_transitions,
             "her_size": self.core.her.size, "critic_version": self.scorer.version,
@@ -375,6 +391,7 @@ class ReplayServer:
         state = {"core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
                  "last_seq": [[a, i, s] for (a, i), s in self.last_seq.items()],
                  "inserts_by_actor": dict(self.inserts_by_actor),
+                 "warmup_inserted": self.warmup_inserted,
                  "log_segment": pos.segment,
                  "log_offset": pos.offset}
         try:
@@ -405,6 +422,7 @@ class ReplayServer:
                                  "start afresh)") from None
             self.last_seq = {(a, i): int(s) for a, i, s in state["last_seq"]}
             self.inserts_by_actor = Counter(state["inserts_by_actor"])
+            self.warmup_inserted = int(state.get("warmup_inserted", 0))  # absent before warm-up
             if "inserted" not in state["core"]:  # a snapshot from before the core counted
                 self.core.inserted = self.limiter.inserted
                 self.core.refill_due = float(state.get("refill_due", 0.0))

@@ -31,8 +31,9 @@ def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path) -> 
     assert max(out.evals.values()) >= 0.9, out.evals
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
     assert rows, "the learner wrote no metrics"
+    warmup = 2  # random_init 20: 2 rounds of 8 random-action episodes before the first cycle
     for r in rows:  # lock-step: exactly one cycle (8 episodes, 5 updates) per epoch
-        assert r["env_steps"] == r["epoch"] * 8 * 50 and r["updates"] == r["epoch"] * 5
+        assert r["env_steps"] == (warmup + r["epoch"]) * 8 * 50 and r["updates"] == r["epoch"] * 5
     for name in ("config.toml", "checkpoint.pt", "success_rate.png"):
         assert (tmp_path / "run" / name).exists(), name
     assert any((tmp_path / "run" / "tensorboard").iterdir())
@@ -64,7 +65,7 @@ def test_distributed_and_synchronous_runs_are_comparable(tmp_path) -> None:
     assert abs(first[0] - first[1]) <= 8, (sync_rates, dist)
     for r in read_metrics(tmp_path / "run" / "metrics.csv"):
         assert r["updates"] == r["epoch"] * 5
-        cycles_in = r["env_steps"] / (8 * 50)
+        cycles_in = r["env_steps"] / (8 * 50) - 2  # less the 2 warm-up rounds
         assert abs(cycles_in - r["epoch"]) <= 2.0 + 1e-9, r  # tolerance 1 cycle each way
 
 

@@ -125,6 +125,7 @@ def _bad_inserts(spec: EnvSpec) -> list[tuple[str, bytes]]:
         ("out_of_range", encode_insert("a", "i1", 0, [0], ep._replace(u=big_u), 0)),
         ("bad_field", encode_insert("a", "i1", 0, [K + 3], ep, 0)),
         ("version", msgpack.packb({**good, "v": True})),
+        ("bad_field", msgpack.packb({**good, "warmup": 1})),
         ("missing_field", msgpack.packb({k: v for k, v in good.items() if k != "seq"})),
         ("bad_array", msgpack.packb({**good, "o": {"__nd__": 1, "dtype": "<f4",
                                                   "shape": [1, 51, 2], "data": b"\x00" * 7}})),
@@ -239,3 +240,66 @@ def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypat
         stop.set()
         thread.join(timeout=5)
         server.close()
+
+
+def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share(
+        client, tmp_path) -> None:
+    """The authors' random_init in bher run: warm-up episodes go into B_o and the normalizer
+    but not into the rate limiter's count (as bher train's), at most warmup_rounds x C of them
+    (a restarted actor's second warm-up is acknowledged and not stored), and a restarted
+    replay remembers how many it holds."""
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={
+        "agent": {"heads": K}, "n_batches": 2, "random_init": 4}), T)
+    assert cfg.warmup_rounds() * cfg.cycle_episodes() == 4
+    keys, data = Keys("t"), tmp_path / "data"
+
+    def serve():
+        server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=0.0,
+                              park_s=0.3, stats_every_s=0.5, data_dir=data)
+        stop = threading.Event()
+        thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+        thread.start()
+
+        def close() -> None:
+            stop.set()
+            thread.join(timeout=5)
+            server.close()
+        return server, close
+
+    server, close = serve()
+    s = client()
+    try:
+        for seq in range(2):  # lock-step: two ordinary inserts in a row would be held
+            ack = _ask(s, keys.insert("a"), encode_insert("a", "i1", seq, [0, 1],
+                                                          _episodes(spec, 2, seq), -1, True))
+            assert ack["type"] == "insert_ok" and ack["stored"] == 2, ack
+        st = _stats(s)
+        assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) == \
+            (0, 4, 4)
+        assert server.core.o_stats.state_dict()["count"] > 0
+        # no cycle of policy episodes yet: the learner still waits
+        assert _ask(s, keys.sample, encode_sample_request("L", K, 16))["type"] == "busy"
+        beyond = _ask(s, keys.insert("b"), encode_insert("b", "j1", 0, [0, 1],
+                                                         _episodes(spec, 2, 7), -1, True))
+        assert beyond["stored"] == 0 and beyond["duplicate"] is False
+        assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 2, [0, 1],
+                                                       _episodes(spec, 2, 2), 0))["stored"] == 2
+        assert _ask(s, keys.sample, encode_sample_request("L", K, 16))["type"] == "batch"
+        st = _stats(s)
+        assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) == \
+            (2, 4, 6)
+        assert st["policy_lag_max"] == 0 and st["errors_total"] == 0
+    finally:
+        close()
+    server, close = serve()  # restored from the episode log and the snapshot written at close
+    try:
+        st = _stats(s)
+        assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) == \
+            (2, 4, 6)
+        late = _ask(s, keys.insert("c"), encode_insert("c", "k1", 0, [0, 1],
+                                                       _episodes(spec, 2, 9), -1, True))
+        assert late["stored"] == 0
+    finally:
+        close()

@@ -141,10 +141,7 @@ class SyncTrainer:
     def _random_init(self) -> None:
         """The authors' random_init: episodes of random actions into B_o before training (as
         many rounds of one episode per row as fit in cfg.random_init, at least one)."""
-        if not self.cfg.random_init:
-            return
-        rounds = max(1, self.cfg.random_init // self.explorer.rows)
-        for _ in range(rounds):
+        for _ in range(self.cfg.warmup_rounds()):
             with self._acting():
                 episodes = self.explorer.generate(explore=True, random_actions=True)
             self.replay.insert(episodes, refill_credit=False)

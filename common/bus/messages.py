@@ -27,14 +27,17 @@ class InsertRequest(NamedTuple):
     heads: list[int]
     episodes: Episodes
     version: int
+    warmup: bool = False  # random-action episodes of the authors' random_init
 
 
 def encode_insert(actor: str, instance: str, seq: int, heads: list[int], ep: Episodes,
-                  version: int) -> bytes:
-    return encode("insert", {"actor": actor, "instance": instance, "seq": seq, "heads": heads,
-                             "version": version,
-                             "o": ep.o, "ag": ep.ag, "g": ep.g, "u": ep.u,
-                             "success": ep.success})
+                  version: int, warmup: bool = False) -> bytes:
+    msg = {"actor": actor, "instance": instance, "seq": seq, "heads": heads,
+           "version": version, "o": ep.o, "ag": ep.ag, "g": ep.g, "u": ep.u,
+           "success": ep.success}
+    if warmup:  # absent otherwise: an ordinary insert is byte-for-byte what it was
+        msg["warmup"] = True
+    return encode("insert", msg)
 
 
 def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
@@ -47,6 +50,7 @@ def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
     seq, version = field(msg, "seq", int), field(msg, "version", int)
     if seq < 0:
         raise ProtocolError("bad_field", f"seq must be >= 0, got {seq}")
+    warmup = field(msg, "warmup", bool) if "warmup" in msg else False
     heads = field(msg, "heads", list)
     if not 1 <= len(heads) <= max_episodes:
         raise ProtocolError("bad_field", f"an insert carries 1..{max_episodes} episodes (one "
@@ -64,7 +68,7 @@ def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
     )
     if np.any(np.abs(ep.u) > spec.max_u * (1 + 1e-5)):
         raise ProtocolError("out_of_range", f"actions outside [-{spec.max_u}, {spec.max_u}]")
-    return InsertRequest(actor, instance, seq, heads, ep, version)
+    return InsertRequest(actor, instance, seq, heads, ep, version, warmup)
 
 
 def insert_bytes_bound(spec: EnvSpec, max_episodes: int) -> int:
@@ -75,7 +79,7 @@ def insert_bytes_bound(spec: EnvSpec, max_episodes: int) -> int:
                   np.zeros((e, t + 1, spec.goal_dim), np.float32),
                   np.zeros((e, t, spec.goal_dim), np.float32),
                   np.zeros((e, t, spec.act_dim), np.float32), np.zeros(e, np.float32))
-    return 2 * len(encode_insert("a" * 64, "i" * 64, 2**62, [0] * e, ep, 2**62)) + 4096
+    return 2 * len(encode_insert("a" * 64, "i" * 64, 2**62, [0] * e, ep, 2**62, True)) + 4096
 
 
 class SampleRequest(NamedTuple):

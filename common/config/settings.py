@@ -147,8 +147,9 @@ class TrainConfig:
     """Episodes per cycle; 0 means one per head (K). HER-style baselines play 8 with one head."""
     random_init: int = 20
     """Episodes of uniformly random actions stored before training (the authors' 20, split
-    over the heads: random_init // K per head, at least one each); 0 for none. bher train
-    only: the distributed actors start with the policy."""
+    over the heads: random_init // K per head, at least one each); 0 for none. In bher run
+    each actor plays its heads' share before its first policy episode; the replay stores them
+    outside the rate limiter's count, as bher train does."""
     n_test_rollouts: int = 10
     """Evaluation rollouts per epoch; in each rollout every head plays one noise-free episode."""
     seed: int = 0
@@ -180,6 +181,12 @@ class TrainConfig:
 
     def refill(self) -> int:
         return self.replay.refill or self.her_buffer_size()
+
+    def warmup_rounds(self) -> int:
+        """Rounds of random-action episodes before training (the authors' random_init): each
+        round is one episode per row of a cycle (cycle_episodes in all), at least one round
+        when random_init > 0."""
+        return max(1, self.random_init // self.cycle_episodes()) if self.random_init else 0
 
     def env_workers_for(self, rows: int) -> int:
         """The processes that step a rollout of `rows` rows (env_workers, 0 resolved)."""
