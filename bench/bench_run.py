@@ -53,8 +53,9 @@ def timed(how: str, spec: dict) -> tuple[list[float], float | None, float, dict[
     """Runs one child; returns its success rates, the seconds from its start to the line that
     printed the first success >= 0.9 (None if none), to its runner's return, and its CPU."""
     start = time.time()
+    errors = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty child cannot block
     proc = subprocess.Popen([sys.executable, __file__, "--child", how, json.dumps(spec)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdout=subprocess.PIPE, stderr=errors, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     printed: dict[int, float] = {}  # epoch: when its "epoch N: success" line arrived
     result = None
@@ -64,7 +65,9 @@ def timed(how: str, spec: dict) -> tuple[list[float], float | None, float, dict[
             printed.setdefault(int(m.group(1)), time.time() - start)
         elif line.startswith("{"):
             result = json.loads(line)
-    err = proc.stderr.read() if proc.stderr else ""
+    errors.seek(0)
+    err = errors.read()
+    errors.close()
     if proc.wait() != 0 or result is None:
         raise SystemExit(f"bher {how} failed ({proc.returncode}):\n{err[-3000:]}")
     rates = result["rates"]

@@ -26,8 +26,10 @@ def _launch(env: str, out: Path, *, sync: bool, epochs: int, until: float | None
 
 
 @pytest.mark.slow
-def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path) -> None:
-    out = _launch("Point2DLargeEnv", tmp_path / "run", sync=True, epochs=30)
+def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path, caplog) -> None:
+    with caplog.at_level("WARNING", logger="bher.run"):
+        out = _launch("Point2DLargeEnv", tmp_path / "run", sync=True, epochs=30)
+    assert "fork server" not in caplog.text  # every child was forked by it
     assert max(out.evals.values()) >= 0.9, out.evals
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
     assert rows, "the learner wrote no metrics"
@@ -43,7 +45,7 @@ def test_distributed_point2d_reaches_0_9_and_keeps_the_paper_ratio(tmp_path) -> 
     # (the imports are the fork server's: the actors' own work on this numpy env is ~0.2 s)
     assert out.cpu_s["learner"] > 0.5 and sum(v for k, v in out.cpu_s.items()
                                               if k.startswith("actor-")) > 0.2, out.cpu_s
-    # the children were forked from the server that imported their libraries (~1.5 s CPU)
+    # the server imported the children's libraries (~1.5 s CPU), not they
     assert out.cpu_s.get("forkserver", 0.0) > 0.5, out.cpu_s
 
 

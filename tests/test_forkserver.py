@@ -44,8 +44,11 @@ if mode == "exit-hooks":  # ends as an interpreter does: atexit, then non-daemon
 @pytest.fixture
 def server(tmp_path):
     (tmp_path / "fs_child.py").write_text(CHILD)
+    (tmp_path / "fspkg").mkdir()
+    (tmp_path / "fspkg" / "__init__.py").write_text("")
+    (tmp_path / "fspkg" / "once.py").write_text('print("body ran as", __name__, flush=True)\n')
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    fs = ForkServer(["json"], tmp_path / "server.log", label="test-label", env=env)
+    fs = ForkServer(["json", "fspkg.once"], tmp_path / "server.log", label="test-label", env=env)
     yield fs
     fs.close()
 
@@ -67,6 +70,9 @@ def test_exit_codes_output_and_environment(server, tmp_path) -> None:
     assert boom.wait(timeout=30) == 1
     text = (tmp_path / "d.log").read_text()
     assert "Traceback" in text and "RuntimeError: boom in the child" in text
+    # a preloaded module runs once in the child, as __main__, as `python -m` runs it
+    assert server.spawn("fspkg.once", [], tmp_path / "once.log").wait(timeout=30) == 0
+    assert (tmp_path / "once.log").read_text() == "body ran as __main__\n"
     hooks = server.spawn("fs_child", ["exit-hooks"], tmp_path / "h.log")
     assert hooks.wait(timeout=30) == 0
     text = (tmp_path / "h.log").read_text()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import threading
 import time
@@ -255,9 +256,9 @@ def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share
     assert cfg.warmup_rounds() * cfg.cycle_episodes() == 4
     keys, data = Keys("t"), tmp_path / "data"
 
-    def serve():
+    def serve(data_dir=data):
         server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=0.0,
-                              park_s=0.3, stats_every_s=0.5, data_dir=data)
+                              park_s=0.3, stats_every_s=0.5, data_dir=data_dir)
         stop = threading.Event()
         thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
         thread.start()
@@ -291,9 +292,19 @@ def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share
         assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) == \
             (2, 4, 6)
         assert st["policy_lag_max"] == 0 and st["errors_total"] == 0
+        # as a crash would leave it: no snapshot yet, every acknowledged insert in the log
+        shutil.copytree(data, tmp_path / "crashed")
     finally:
         close()
-    server, close = serve()  # restored from the episode log and the snapshot written at close
+    for restored_from in (data, tmp_path / "crashed"):  # the snapshot; the log alone
+        server, close = serve(restored_from)
+        try:
+            st = _stats(s)
+            assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) \
+                == (2, 4, 6), restored_from
+        finally:
+            close()
+    server, close = serve()
     try:
         st = _stats(s)
         assert (st["inserted_episodes"], st["warmup_episodes"], st["original_episodes"]) == \

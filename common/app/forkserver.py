@@ -2,8 +2,9 @@
 MuJoCo, gymnasium-robotics: about 1.5-2 s of CPU each) once, then forks every child from
 itself, so that five children do not import the same libraries at once on a few cores.
 
-The server is started before anything in it opens a session, a thread pool or a simulator, so a
-fork copies a process that holds no locks. Each child runs its module as `python -m` would
+The server forks before it opens any Zenoh session, starts any thread of its own or builds a
+simulator, so a fork copies a process that holds no locks (the one thread the imports start,
+OpenBLAS's pool, handles fork itself). Each child runs its module as `python -m` would
 (`runpy`, `__main__`), in its own session, with its output in its log. The launcher holds a
 `ServedProcess` for it, with the part of `subprocess.Popen`'s interface that it uses; exit codes
 come back from the server, which is the children's parent. The server stops with the launcher
@@ -79,6 +80,8 @@ def _run_child(module: str, args: list[str], log: str, server_pid: int,
         # its command line stays the server's (which names the run); its name says what it is
         set_process_name("bher-" + module.removeprefix("bher.").split(".")[0])
         sys.argv = [module, *args]
+        # the preloaded copy goes: `python -m` runs a module once, as __main__ (its imports stay)
+        sys.modules.pop(module, None)
         runpy.run_module(module, run_name="__main__", alter_sys=True)
         code = 0
     except SystemExit as exc:
@@ -118,8 +121,8 @@ def serve(argv: list[str]) -> int:
         for pid in list(children):
             try:
                 done, status = os.waitpid(pid, os.WNOHANG)
-            except ChildProcessError:
-                done, status = pid, 0
+            except ChildProcessError:  # reaped elsewhere: its status is lost, not a success
+                done, status = pid, 1 << 8
             if done:
                 children.discard(pid)
                 _reply(replies, {"exit": pid, "code": os.waitstatus_to_exitcode(status)})
@@ -140,9 +143,10 @@ def serve(argv: list[str]) -> int:
                 continue
             sys.stdout.flush()
             sys.stderr.flush()
+            server_pid = os.getpid()  # before the fork: getppid() after it races our death
             pid = os.fork()
             if pid == 0:  # the child: nothing on the way out of this loop catches SystemExit
-                raise SystemExit(_run_child(module, args, log, os.getppid(), [requests, replies]))
+                raise SystemExit(_run_child(module, args, log, server_pid, [requests, replies]))
             children.add(pid)
             _reply(replies, {"pid": pid})
 
@@ -194,6 +198,8 @@ class ForkServer:
         for m in messages:
             if "exit" in m:
                 self.codes[int(m["exit"])] = int(m["code"])
+            elif "pid" in m:  # a new child; an old one's code under a reused pid is not its
+                self.codes.pop(int(m["pid"]), None)
         return messages
 
     def pump(self) -> None:
@@ -257,14 +263,28 @@ class ServedProcess:
     def __init__(self, server: ForkServer, pid: int) -> None:
         self.server, self.pid = server, pid
         self.returncode: int | None = None
+        # a handle on this very process: its exit shows (also as an unreaped zombie) and
+        # signals reach it even after its pid is reused; Linux >= 5.3
+        try:
+            self._pidfd: int | None = os.pidfd_open(pid)
+        except (AttributeError, OSError):
+            self._pidfd = None
+
+    def _gone(self) -> bool:
+        if self._pidfd is not None:
+            return bool(select.select([self._pidfd], [], [], 0.0)[0])
+        return not _exists(self.pid)
 
     def poll(self) -> int | None:
         if self.returncode is None:
             self.server.pump()
             if self.pid in self.server.codes:
                 self.returncode = self.server.codes[self.pid]
-            elif self.server.dead and not _exists(self.pid):
+            elif self.server.dead and self._gone():
                 self.returncode = 1
+            if self.returncode is not None and self._pidfd is not None:
+                os.close(self._pidfd)
+                self._pidfd = None
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
@@ -282,7 +302,10 @@ class ServedProcess:
     def send_signal(self, sig: int) -> None:
         if self.poll() is None:
             try:
-                os.kill(self.pid, sig)
+                if self._pidfd is not None:
+                    signal.pidfd_send_signal(self._pidfd, sig)
+                else:
+                    os.kill(self.pid, sig)
             except ProcessLookupError:
                 pass
 

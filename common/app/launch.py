@@ -245,7 +245,9 @@ class Launcher:
                 log.warning("fork server: %s (see %s); starting %s and the processes after it "
                             "in their own interpreters", exc,
                             self.run_dir / "logs" / "forkserver.log", child.name)
-                self._forks_failed = True  # (those it forked keep running)
+                self._forks_failed = True
+                if forks.alive:  # hung: it might still fork this request late, a second copy
+                    forks.proc.kill()  # its children stop with it and are started again
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
         with child.log_path.open("a") as fh:
             child.proc = subprocess.Popen([*child.cmd, *extra], stdout=fh,
