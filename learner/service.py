@@ -251,8 +251,11 @@ class LearnerServer:
                             sorted(missing))
                 return
             if pending is not None and not missing & set(pending):
-                time.sleep(1.0)  # their weights may still be on the way; then give up
-                if self._fetch_evaluations() is not None and missing & set(self._evals):
+                # their weights may still be on the way (published, not yet taken in by an
+                # evaluator busy with the epoch before): once evaluated or held, wait on
+                time.sleep(1.0)
+                again = self._fetch_evaluations()
+                if again is not None and missing & (set(again) | set(self._evals)):
                     continue
                 log.warning("the evaluator holds no weights of epochs %s: they stay without "
                             "a success rate", sorted(missing - set(self._evals)))

@@ -234,3 +234,36 @@ def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: 
         for pid in _run_tree(out):
             subprocess.run(["kill", "-9", str(pid)])
     assert (out / "checkpoint.pt").exists() and (out / "replay" / "replay.npz").exists()
+
+
+def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() -> None:
+    """At the end the learner asks which epochs the evaluator holds. Epoch 30's weights were
+    published while the evaluator was busy with epoch 29, so its first answer names none;
+    a second, a second later, names epoch 30 (now being evaluated): the learner waits for
+    that result instead of writing the row without one (a race seen in bher run)."""
+    import threading as th
+    from types import SimpleNamespace
+
+    from bher.learner.service import LearnerServer
+
+    row = {"epoch": 30, "env_steps": 60800, "updates": 750, "env_steps_per_s": 1.0,
+           "updates_per_s": 1.0}
+    answers = iter([[], [30], [30], []])  # what the evaluator holds, query by query
+    fake = SimpleNamespace(eval_wait_s=30.0, pending={30: dict(row)}, _evals={},
+                           _lock=th.Lock(), _evaluator_alive=lambda: True)
+    calls = []
+
+    def fetch():
+        calls.append(1)
+        held = next(answers)
+        if len(calls) == 4:  # the evaluation of epoch 30 arrives
+            fake._evals[30] = 1.0
+        return held
+
+    fake._fetch_evaluations = fetch
+    fake._flush = lambda m, w, final=False: LearnerServer._flush(fake, m, w, final)
+    rows: list[dict] = []
+    written: list[float] = []
+    LearnerServer._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
+                                     th.Event())
+    assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not fake.pending
