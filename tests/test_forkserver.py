@@ -127,7 +127,8 @@ def test_a_bad_request_is_answered_with_an_error_and_changes_nothing(tmp_path) -
                             env={**os.environ, PARENT_ENV: str(os.getpid())})
     try:
         assert "ready" in json.loads(proc.stdout.readline())
-        for bad in ("not json", json.dumps({"module": "json"}), json.dumps([1, 2])):
+        for bad in ("not json", json.dumps({"module": "json"}), json.dumps([1, 2]),
+                    json.dumps({"module": "json", "args": "--help", "log": "x"})):
             proc.stdin.write(bad + "\n")
             proc.stdin.flush()
             assert "bad request" in json.loads(proc.stdout.readline())["error"]

@@ -136,6 +136,8 @@ def serve(argv: list[str]) -> int:
             line, pending = pending.split(b"\n", 1)
             try:
                 req = json.loads(line)
+                if not isinstance(req["args"], list):
+                    raise TypeError("args must be a list")
                 module, args, log = str(req["module"]), [str(a) for a in req["args"]], \
                     str(req["log"])
             except (ValueError, KeyError, TypeError) as exc:
