@@ -76,6 +76,13 @@ ProcTable = dict[int, tuple[int, float]]
 """pid: (parent pid, CPU seconds of the process and of its children it has waited for)."""
 
 
+def _stat_fields(pid: int | str) -> list[str]:
+    """/proc/<pid>/stat's fields after the command's "(name)" (state, ppid, ...; utime is [11]);
+    OSError if the process is gone."""
+    with open(f"/proc/{pid}/stat") as fh:
+        return fh.read().rsplit(")", 1)[1].split()
+
+
 def proc_table() -> ProcTable:
     """Every process's parent and CPU seconds, from Linux /proc (empty elsewhere)."""
     table: ProcTable = {}
@@ -88,8 +95,7 @@ def proc_table() -> ProcTable:
         if not entry.isdigit():
             continue
         try:
-            with open(f"/proc/{entry}/stat") as fh:
-                f = fh.read().rsplit(")", 1)[1].split()  # after the command's "(name)"
+            f = _stat_fields(entry)
             # utime, stime, then cutime, cstime: the children it has reaped
             table[int(entry)] = (int(f[1]), sum(int(x) for x in f[11:15]) / tick)
         except (OSError, ValueError, IndexError):
@@ -100,9 +106,7 @@ def proc_table() -> ProcTable:
 def own_cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of one process alone (not of its children); None if gone."""
     try:
-        with open(f"/proc/{pid}/stat") as fh:
-            f = fh.read().rsplit(")", 1)[1].split()
-        return sum(int(x) for x in f[11:13]) / os.sysconf("SC_CLK_TCK")
+        return sum(int(x) for x in _stat_fields(pid)[11:13]) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
 
