@@ -49,9 +49,10 @@ def child(how: str, cfg_json: str) -> None:
     print(json.dumps({"rates": rates, "cpu": cpu, "end": time.time()}), flush=True)
 
 
-def timed(how: str, spec: dict) -> tuple[list[float], float | None, float, dict[str, float]]:
-    """Runs one child; returns its success rates, the seconds from its start to the line that
-    printed the first success >= 0.9 (None if none), to its runner's return, and its CPU."""
+def timed(how: str, spec: dict) -> tuple[int | None, float | None, float, dict[str, float]]:
+    """Runs one child; returns the first epoch whose success is >= 0.9 (None if none), the
+    seconds from its start to the line that printed it (None if none) and to its runner's
+    return, and its CPU."""
     start = time.time()
     errors = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty child cannot block
     proc = subprocess.Popen([sys.executable, __file__, "--child", how, json.dumps(spec)],
@@ -70,9 +71,9 @@ def timed(how: str, spec: dict) -> tuple[list[float], float | None, float, dict[
     errors.close()
     if proc.wait() != 0 or result is None:
         raise SystemExit(f"bher {how} failed ({proc.returncode}):\n{err[-3000:]}")
-    rates = result["rates"]
-    reached = next((i + 1 for i, r in enumerate(rates) if r >= 0.9), None)
-    return rates, printed.get(reached) if reached else None, result["end"] - start, result["cpu"]
+    reached = next((i + 1 for i, r in enumerate(result["rates"]) if r >= 0.9), None)
+    return reached, printed.get(reached) if reached else None, result["end"] - start, \
+        result["cpu"]
 
 
 def main() -> None:
@@ -98,8 +99,7 @@ def main() -> None:
                             "epochs": args.epochs, "seed": seed,
                             "out": str(Path(tmp) / f"{how}-{seed}"),
                             "agent": {"precision": args.precision}}}
-                rates, wall, total, cpu = timed(how, spec)
-                reached = next((i + 1 for i, r in enumerate(rates) if r >= 0.9), None)
+                reached, wall, total, cpu = timed(how, spec)
                 rows.append((how, seed, reached, wall, total, cpu))
                 print(f"{how} seed {seed}: epoch {reached}, {wall or 0:.1f} s to 0.9, "
                       f"{total:.1f} s to the end", flush=True)
