@@ -12,6 +12,11 @@ n_test_rollouts, so the last column is a whole epoch's estimate. Threads 0 is to
 default (both cores here, as `bher train` uses when it is the only busy process). Env workers
 is bher train's env_workers (1: every simulator steps in the trainer's process; n: the
 trainer's process and n - 1 worker processes; 0, the default: 2 here).
+
+The last columns bound the epoch from below: the matmul FLOPs of its updates and refills
+(counted from the layer sizes, as bench_learner counts an update's), and the seconds they
+take at the rate of a plain [4096, 256] x [256, 256] matmul in the row's precision on the
+row's threads, timed right after the row ("floor"). Rollouts and evaluation come on top.
 """
 
 from __future__ import annotations
@@ -25,9 +30,11 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+from bench_learner import matmul_peak, score_flops, update_flops
 
 from bher.common.app.trainer import SyncTrainer
-from bher.common.config.settings import build_config
+from bher.common.config.settings import TrainConfig, build_config
+from bher.common.types import EnvSpec
 
 PHASES = ("rollouts", "refill B_h", "sample", "updates", "targets")
 DEFAULT_THREADS = torch.get_num_threads()  # the trainer leaves threads 0 to torch
@@ -69,7 +76,15 @@ def measure(env: str, cycles: int, threads: int, precision: str,
         per_epoch = {k: totals[k] * preset.n_cycles / cycles for k in PHASES}
         per_epoch["evaluation"] = totals["evaluation"] * preset.n_test_rollouts / 2
         per_epoch["threads"] = torch.get_num_threads()
+        per_epoch["tflop"] = epoch_flops(preset, trainer.spec) / 1e12
         return per_epoch
+
+
+def epoch_flops(cfg: TrainConfig, spec: EnvSpec) -> float:
+    """Matmul FLOPs of one epoch's updates and B_h refills (the scoring of Algorithm 1)."""
+    k, hidden = cfg.agent.heads, cfg.agent.hidden
+    updates = cfg.n_cycles * cfg.n_batches * update_flops(k, cfg.batch_size, hidden, spec)
+    return updates + cfg.n_cycles * score_flops(k, cfg.refill(), hidden, spec)
 
 
 def main() -> None:
@@ -85,15 +100,18 @@ def main() -> None:
           f"{preset.n_batches} updates of {preset.agent.heads} x {preset.batch_size}, "
           f"{preset.n_test_rollouts} evaluation rollouts), from {args.cycles} cycles\n")
     cols = (*PHASES, "evaluation")
-    print("| precision | torch threads | env workers | " + " | ".join(cols) + " | epoch |")
-    print("|---|---|---|" + "---|" * (len(cols) + 1))
+    print("| precision | torch threads | env workers | " + " | ".join(cols)
+          + " | epoch | matmul TFLOP | GFLOP/s peak | floor |")
+    print("|---|---|---|" + "---|" * (len(cols) + 4))
     for precision in args.precision:
         for threads in args.threads:
             for workers in args.env_workers:
                 r = measure(args.env, args.cycles, threads, precision, workers)
                 total = sum(r[c] for c in cols)
+                peak = matmul_peak(2.0, getattr(torch, precision))  # threads as measure() left
                 print(f"| {precision} | {int(r['threads'])} | {workers} | "
-                      + " | ".join(f"{r[c]:.1f}" for c in cols) + f" | {total:.1f} |",
+                      + " | ".join(f"{r[c]:.1f}" for c in cols) + f" | {total:.1f} "
+                      f"| {r['tflop']:.2f} | {peak:.0f} | {1e3 * r['tflop'] / peak:.1f} |",
                       flush=True)
 
 

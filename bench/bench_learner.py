@@ -43,17 +43,33 @@ def make_batch(k: int, b: int, rng: np.random.Generator) -> Batch:
     return Batch(tr, np.ones((k, b), np.float32))
 
 
-def update_flops(k: int, b: int, hidden: int = 256) -> float:
+def update_flops(k: int, b: int, hidden: int = 256, spec: EnvSpec = SPEC) -> float:
     """Matmul FLOPs of one update of every head (2 per multiply-add)."""
     def forward(n_in: int, n_out: int) -> float:  # trunk 2 layers, head 1 layer + output
         sizes = [(n_in, hidden), (hidden, hidden), (hidden, hidden), (hidden, n_out)]
         return 2.0 * k * b * sum(i * o for i, o in sizes)
 
-    f_actor = forward(SPEC.obs_dim + SPEC.goal_dim, SPEC.act_dim)
-    f_critic = forward(SPEC.obs_dim + SPEC.goal_dim + SPEC.act_dim, 1)
+    f_actor = forward(spec.obs_dim + spec.goal_dim, spec.act_dim)
+    f_critic = forward(spec.obs_dim + spec.goal_dim + spec.act_dim, 1)
     # targets F_a + F_c; critic 3 F_c; actor F_a + F_c, then back through the critic's inputs
     # (F_c) and the actor (2 F_a)
     return 4 * f_actor + 6 * f_critic
+
+
+def score_flops(k: int, n: int, hidden: int = 256, spec: EnvSpec = SPEC) -> float:
+    """Matmul FLOPs of scoring n transitions with all k critic heads (the trunk once)."""
+    n_in = spec.obs_dim + spec.goal_dim + spec.act_dim
+    return 2.0 * n * (n_in * hidden + hidden * hidden + k * (hidden * hidden + hidden))
+
+
+def matmul_peak(seconds: float, dtype: torch.dtype = torch.float32,
+                device: torch.device | str = "cpu") -> float:
+    """GFLOP/s of a plain [4096, 256] x [256, 256] matmul in `dtype`: a ceiling for layers
+    256 wide."""
+    a = torch.randn(4096, 256, device=device, dtype=dtype)
+    w = torch.randn(256, 256, device=device, dtype=dtype)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+    return 2 * 4096 * 256 * 256 * rate(lambda: a @ w, seconds, sync) / 1e9
 
 
 def rate(step: Callable[[], object], seconds: float, sync: Callable[[], None]) -> float:
@@ -84,9 +100,7 @@ def main() -> None:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     k = args.heads
-    a = torch.randn(4096, 256, device=device)
-    w = torch.randn(256, 256, device=device)
-    peak = 2 * 4096 * 256 * 256 * rate(lambda: a @ w, args.seconds, sync) / 1e9
+    peak = matmul_peak(args.seconds, device=device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}, "
           f"K = {k}; matmul peak {peak:.0f} GFLOP/s")
     print(f"| batch | precision | {' | '.join(f'{m} upd/s' for m in MODES)} "

@@ -22,6 +22,9 @@ Columns, all in env steps per second of one process (one core):
             exploration noise, episode arrays filled
   ratio     rollout / bare (rollout / wrapper where there is no bare env)
   vs lib    rollout / library
+  act us    microseconds per step (all K rows) in Policy.act, exploration noise included:
+            inside the fastest timed rollout, then alone (the same call on one step's inputs
+            repeated, its weights and code hot in the caches)
 
 Every loop resets its envs every T steps. Each figure is the best of `--repeats` timed runs,
 the runs of the four loops interleaved, so a neighbour's load on a shared machine shows up as
@@ -130,6 +133,36 @@ def _bare_sim(name: str, t_max: int, steps: int,
     return None
 
 
+class _Timed:
+    """A callable that adds the time of each call of `f` to `seconds`."""
+
+    def __init__(self, f: Callable[..., Any]) -> None:
+        self.f, self.seconds = f, 0.0
+
+    def __call__(self, *args: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return self.f(*args)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
+def _act_alone(worker: RolloutWorker, act: Callable[..., np.ndarray], repeats: int) -> float:
+    """Microseconds per call of `act` on one step's inputs, called T times in a row; the best
+    of `repeats`."""
+    spec, n = worker.policy.spec, worker.rows
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(n, spec.obs_dim)).astype(np.float32)
+    g = rng.normal(size=(n, spec.goal_dim)).astype(np.float32)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(worker.horizon):
+            act(o, g, worker.heads, True, rng)
+        best = min(best, 1e6 * (time.perf_counter() - t0) / worker.horizon)
+    return best
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--env", nargs="+",
@@ -146,7 +179,7 @@ def main() -> None:
           f"per timed run, best of {args.repeats}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cpus")
     print(f"{'env':<16} {'library':>7} {'bare':>7} {'bare xK':>8} {'wrapper':>8} {'rollout':>8} "
-          f"{'ratio':>6} {'vs lib':>6}")
+          f"{'ratio':>6} {'vs lib':>6} {'act us':>7} {'alone':>6}")
     profiles = []
     for name in args.env:
         rng = np.random.default_rng(0)
@@ -175,6 +208,9 @@ def main() -> None:
                                list(range(k)), seed=0)
         closers.append(worker.close)
         worker.generate(explore=True)  # warm-up
+        act = worker.policy.act
+        meter = _Timed(act)
+        worker.policy.act = meter  # type: ignore[method-assign]
 
         def rollout(worker: RolloutWorker = worker) -> int:
             for _ in range(args.episodes):
@@ -183,17 +219,25 @@ def main() -> None:
 
         loops["rollout"] = rollout
         best = dict.fromkeys(loops, 0.0)
+        act_in = 0.0  # Policy.act's us per step in the fastest rollout run
         for _ in range(args.repeats):
             for key, loop in loops.items():
+                meter.seconds = 0.0
                 t0 = time.perf_counter()
                 n = loop()
-                best[key] = max(best[key], n / (time.perf_counter() - t0))
+                r = n / (time.perf_counter() - t0)
+                if r > best[key]:
+                    best[key] = r
+                    if key == "rollout":
+                        act_in = 1e6 * meter.seconds * k / n
+        act_alone = _act_alone(worker, act, 3)
         raw = best.get("bare") or best["wrapper"]
         cells = [f"{best[c]:>{w}.0f}" if c in best else f"{'-':>{w}}"
                  for c, w in (("library", 7), ("bare", 7), ("bare xK", 8), ("wrapper", 8),
                               ("rollout", 8))]
         vs_lib = f"{best['rollout'] / best['library']:>5.2f}x" if "library" in best else f"{'-':>6}"
-        print(f"{name:<16} {' '.join(cells)} {best['rollout'] / raw:>5.2f}x {vs_lib}", flush=True)
+        print(f"{name:<16} {' '.join(cells)} {best['rollout'] / raw:>5.2f}x {vs_lib} "
+              f"{act_in:>7.0f} {act_alone:>6.0f}", flush=True)
         if args.profile:
             prof = cProfile.Profile()
             prof.runcall(worker.generate, explore=True)
