@@ -9,6 +9,7 @@ from typing import Annotated
 
 import tyro
 
+from bher.common.app.openmp import default_openmp_spin
 from bher.common.config.flags import (
     Config,
     ConfigFile,
@@ -269,6 +270,7 @@ def usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    default_openmp_spin()  # before any command imports torch
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
