@@ -159,8 +159,9 @@ class TrainConfig:
     """Run directory; empty means runs/<env>-<variant>-s<seed> (bher train; bher run and the
     learner default to runs/<run name>)."""
     torch_threads: Annotated[int, tyro.conf.arg(aliases=("--threads",))] = 0
-    """torch intra-op threads; 0 means torch's default in bher train and 1 in each process of
-    a distributed run (many processes share few cores)."""
+    """torch intra-op threads; 0 means torch's default (one per physical core) in bher train
+    and 1 in each process of a distributed run (many processes share few cores). For several
+    bher train runs on one machine at once, give each 1 (bher experiment does)."""
     env_workers: int = 0
     """Processes that step the rollout environments of bher train (its exploring ones and its
     evaluating ones, each) and of bher run's evaluator: 1 steps them in that process; n > 1
