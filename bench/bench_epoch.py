@@ -13,45 +13,34 @@ default (both cores here, as `bher train` uses when it is the only busy process)
 is bher train's env_workers (1: every simulator steps in the trainer's process; n: the
 trainer's process and n - 1 worker processes; 0, the default: 2 here).
 
-The last columns bound the epoch from below: the matmul FLOPs of its updates and refills
-(counted from the layer sizes, as bench_learner counts an update's), and the seconds they
-take at the rate of a plain [4096, 256] x [256, 256] matmul in the row's precision on the
-row's threads, timed right after the row ("floor"). Rollouts and evaluation come on top.
+The last columns give an approximate floor for the epoch: the matmul FLOPs of its updates
+and refills (counted from the layer sizes, as bench_learner counts an update's), and the
+seconds they take at the rate of a plain [4096, 256] x [256, 256] matmul in the row's
+precision on the row's threads, timed right after the row ("floor"). Rollouts and
+evaluation come on top. Like the bher command, the bench sets GOMP_SPINCOUNT to 10 000
+unless GOMP_SPINCOUNT or OMP_WAIT_POLICY is set (common/app/openmp.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import tempfile
-import time
-from collections.abc import Callable
-from typing import Any
 
-import torch
-from bench_learner import matmul_peak, score_flops, update_flops
+from bher.common.app.openmp import default_openmp_spin
 
-from bher.common.app.trainer import SyncTrainer
-from bher.common.config.settings import TrainConfig, build_config
-from bher.common.types import EnvSpec
+default_openmp_spin()  # as the bher command sets it, before torch loads
+
+import torch  # noqa: E402
+from bench_learner import matmul_peak, score_flops, update_flops  # noqa: E402
+from timing import time_calls  # noqa: E402
+
+from bher.common.app.trainer import SyncTrainer  # noqa: E402
+from bher.common.config.settings import TrainConfig, build_config  # noqa: E402
+from bher.common.types import EnvSpec  # noqa: E402
 
 PHASES = ("rollouts", "refill B_h", "sample", "updates", "targets")
 DEFAULT_THREADS = torch.get_num_threads()  # the trainer leaves threads 0 to torch
-
-
-def _timed(obj: Any, name: str, key: str, totals: collections.Counter) -> None:
-    f: Callable[..., Any] = getattr(obj, name)
-
-    @functools.wraps(f)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return f(*args, **kwargs)
-        finally:
-            totals[key] += time.perf_counter() - t0
-
-    setattr(obj, name, wrapper)
 
 
 def measure(env: str, cycles: int, threads: int, precision: str,
@@ -71,7 +60,7 @@ def measure(env: str, cycles: int, threads: int, precision: str,
                                (trainer.agent, "update", "updates"),
                                (trainer.agent, "update_targets", "targets"),
                                (trainer.evaluator, "evaluate", "evaluation")):
-            _timed(obj, name, key, totals)
+            time_calls(obj, name, key, totals)
         trainer.run()
         per_epoch = {k: totals[k] * preset.n_cycles / cycles for k in PHASES}
         per_epoch["evaluation"] = totals["evaluation"] * preset.n_test_rollouts / 2
@@ -83,8 +72,9 @@ def measure(env: str, cycles: int, threads: int, precision: str,
 def epoch_flops(cfg: TrainConfig, spec: EnvSpec) -> float:
     """Matmul FLOPs of one epoch's updates and B_h refills (the scoring of Algorithm 1)."""
     k, hidden = cfg.agent.heads, cfg.agent.hidden
-    updates = cfg.n_cycles * cfg.n_batches * update_flops(k, cfg.batch_size, hidden, spec)
-    return updates + cfg.n_cycles * score_flops(k, cfg.refill(), hidden, spec)
+    shared = cfg.agent.shared_layers
+    updates = cfg.n_cycles * cfg.n_batches * update_flops(k, cfg.batch_size, hidden, spec, shared)
+    return updates + cfg.n_cycles * score_flops(k, cfg.refill(), hidden, spec, shared)
 
 
 def main() -> None:

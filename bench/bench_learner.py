@@ -3,8 +3,10 @@
 Run by hand:  python bench/bench_learner.py [--heads 8] [--batches 64 256] [--seconds 5]
                                             [--threads N] [--device cpu|cuda]
                                             [--precision float32 bfloat16]
+                                            [--env FetchReach] [--modes sequential ...]
 
-FetchReach's dimensions and the authors' network (2 shared layers + 1 per head, 256 wide).
+The dimensions of `--env` (FetchReach by default) and the authors' network (2 shared
+layers + 1 per head, 256 wide).
 One update = every head's critic and actor stepped once on its own minibatch ([K, B, ...]):
 - sequential: the authors' loop, head by head (the reference semantics);
 - batched: the same K per-head Adam optimizers, gradients from one batched pass;
@@ -13,7 +15,8 @@ The FLOPs of one update are its matmuls, counted from the layer sizes (`update_f
 target pass, the critic's forward and backward, the actor's forward, the critic's forward
 and its input-gradient pass, the actor's backward); "matmul peak" is a plain
 [4096, 256] x [256, 256] float32 matmul timed in the same process, a ceiling for layers this
-wide.
+wide. Like the bher command, the bench sets GOMP_SPINCOUNT to 10 000 unless GOMP_SPINCOUNT or
+OMP_WAIT_POLICY is set (common/app/openmp.py).
 """
 
 from __future__ import annotations
@@ -22,44 +25,63 @@ import argparse
 import time
 from collections.abc import Callable
 
-import numpy as np
-import torch
+from bher.common.app.openmp import default_openmp_spin
 
-from bher.common.config.settings import AgentConfig
-from bher.common.types import Batch, EnvSpec, Transitions
-from bher.learner.ddpg import MultiHeadDDPG
+default_openmp_spin()  # as the bher command sets it, before torch loads
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from bher.common.config.settings import AgentConfig  # noqa: E402
+from bher.common.types import Batch, EnvSpec, Transitions  # noqa: E402
+from bher.learner.ddpg import MultiHeadDDPG  # noqa: E402
 
 SPEC = EnvSpec(obs_dim=10, goal_dim=3, act_dim=4, max_u=1.0, horizon=50)
 MODES = ("sequential", "batched", "summed")
 
 
-def make_batch(k: int, b: int, rng: np.random.Generator) -> Batch:
-    tr = Transitions(o=rng.normal(size=(k, b, SPEC.obs_dim)).astype(np.float32),
-                     g=rng.normal(size=(k, b, SPEC.goal_dim)).astype(np.float32),
-                     u=rng.uniform(-1, 1, (k, b, SPEC.act_dim)).astype(np.float32),
+def make_batch(k: int, b: int, rng: np.random.Generator, spec: EnvSpec = SPEC) -> Batch:
+    tr = Transitions(o=rng.normal(size=(k, b, spec.obs_dim)).astype(np.float32),
+                     g=rng.normal(size=(k, b, spec.goal_dim)).astype(np.float32),
+                     u=rng.uniform(-1, 1, (k, b, spec.act_dim)).astype(np.float32),
                      r=-(rng.random((k, b)) < 0.5).astype(np.float32),
-                     o2=rng.normal(size=(k, b, SPEC.obs_dim)).astype(np.float32),
+                     o2=rng.normal(size=(k, b, spec.obs_dim)).astype(np.float32),
                      relabeled=np.ones((k, b), bool))
     return Batch(tr, np.ones((k, b), np.float32))
 
 
-def update_flops(k: int, b: int, hidden: int = 256, spec: EnvSpec = SPEC) -> float:
+def layers(n_in: int, n_out: int, hidden: int = 256,
+           shared_layers: int = 2) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """(in, out) of the trunk's layers and of one head's (its hidden layer and output)."""
+    trunk = [(n_in if i == 0 else hidden, hidden) for i in range(shared_layers)]
+    width = hidden if shared_layers else n_in
+    return trunk, [(width, hidden), (hidden, n_out)]
+
+
+def _macs(sizes: list[tuple[int, int]]) -> int:
+    return sum(i * o for i, o in sizes)
+
+
+def update_flops(k: int, b: int, hidden: int = 256, spec: EnvSpec = SPEC,
+                 shared_layers: int = 2) -> float:
     """Matmul FLOPs of one update of every head (2 per multiply-add)."""
-    def forward(n_in: int, n_out: int) -> float:  # trunk 2 layers, head 1 layer + output
-        sizes = [(n_in, hidden), (hidden, hidden), (hidden, hidden), (hidden, n_out)]
-        return 2.0 * k * b * sum(i * o for i, o in sizes)
+    def forward(n_in: int, n_out: int) -> float:  # every head: the trunk, then its own layers
+        trunk, head = layers(n_in, n_out, hidden, shared_layers)
+        return 2.0 * k * b * (_macs(trunk) + _macs(head))
 
     f_actor = forward(spec.obs_dim + spec.goal_dim, spec.act_dim)
     f_critic = forward(spec.obs_dim + spec.goal_dim + spec.act_dim, 1)
     # targets F_a + F_c; critic 3 F_c; actor F_a + F_c, then back through the critic's inputs
-    # (F_c) and the actor (2 F_a)
+    # (F_c) and the actor (2 F_a). It counts the first layers' input gradients, which are
+    # not computed (about 3% for HandReach).
     return 4 * f_actor + 6 * f_critic
 
 
-def score_flops(k: int, n: int, hidden: int = 256, spec: EnvSpec = SPEC) -> float:
+def score_flops(k: int, n: int, hidden: int = 256, spec: EnvSpec = SPEC,
+                shared_layers: int = 2) -> float:
     """Matmul FLOPs of scoring n transitions with all k critic heads (the trunk once)."""
-    n_in = spec.obs_dim + spec.goal_dim + spec.act_dim
-    return 2.0 * n * (n_in * hidden + hidden * hidden + k * (hidden * hidden + hidden))
+    trunk, head = layers(spec.obs_dim + spec.goal_dim + spec.act_dim, 1, hidden, shared_layers)
+    return 2.0 * n * (_macs(trunk) + k * _macs(head))
 
 
 def matmul_peak(seconds: float, dtype: torch.dtype = torch.float32,
@@ -83,6 +105,17 @@ def rate(step: Callable[[], object], seconds: float, sync: Callable[[], None]) -
     return n / (time.perf_counter() - t0)
 
 
+def _spec(env: str) -> EnvSpec:
+    from bher.common.envs.base import env_spec
+    from bher.common.envs.registry import make_env
+
+    e = make_env(env)
+    try:
+        return env_spec(e)
+    finally:
+        e.close()
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--heads", type=int, default=8)
@@ -92,7 +125,12 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", nargs="+", default=["float32", "bfloat16"],
                    help="agent.precision: bfloat16 runs the matmuls in bfloat16 (AMX, GPUs)")
+    p.add_argument("--env", default="FetchReach", help="whose dimensions the networks take")
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
+                   help="optimizer steps to time (the ratios need batched and the other)")
     args = p.parse_args()
+    spec = SPEC if args.env == "FetchReach" else _spec(args.env)
+    modes = list(args.modes)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -102,25 +140,29 @@ def main() -> None:
     k = args.heads
     peak = matmul_peak(args.seconds, device=device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}, "
-          f"K = {k}; matmul peak {peak:.0f} GFLOP/s")
-    print(f"| batch | precision | {' | '.join(f'{m} upd/s' for m in MODES)} "
+          f"{args.env} dimensions, K = {k}; matmul peak {peak:.0f} GFLOP/s")
+    print(f"| batch | precision | {' | '.join(f'{m} upd/s' for m in modes)} "
           f"| batched / sequential "
           f"| batched / summed | batched GFLOP/update | batched GFLOP/s | % of matmul peak |")
-    print("|---" * (len(MODES) + 7) + "|")
+    print("|---" * (len(modes) + 7) + "|")
     for b in args.batches:
-        batch = make_batch(k, b, rng)
+        batch = make_batch(k, b, rng, spec)
         for precision in args.precision:
             rates = {}
-            for mode in MODES:
+            for mode in modes:
                 cfg = AgentConfig(heads=k, update=mode, precision=precision)
-                agent = MultiHeadDDPG(SPEC, cfg, 0.98, device)
+                agent = MultiHeadDDPG(spec, cfg, 0.98, device)
                 rates[mode] = rate(lambda agent=agent, batch=batch: agent.update(batch),
                                    args.seconds, sync)
-            gflop = update_flops(k, b) / 1e9
-            achieved = gflop * rates["batched"]
-            print(f"| {b} | {precision} | {' | '.join(f'{rates[m]:.1f}' for m in MODES)} "
-                  f"| {rates['batched'] / rates['sequential']:.2f}x "
-                  f"| {rates['batched'] / rates['summed']:.2f}x | {gflop:.3f} | {achieved:.0f} "
+            gflop = update_flops(k, b, spec=spec) / 1e9
+            batched = rates.get("batched", float("nan"))
+            achieved = gflop * batched
+
+            def ratio(other: str, batched: float = batched, rates: dict = rates) -> str:
+                return f"{batched / rates[other]:.2f}x" if other in rates else "-"
+
+            print(f"| {b} | {precision} | {' | '.join(f'{rates[m]:.1f}' for m in modes)} "
+                  f"| {ratio('sequential')} | {ratio('summed')} | {gflop:.3f} | {achieved:.0f} "
                   f"| {100 * achieved / peak:.0f}% |", flush=True)
 
 

@@ -23,8 +23,9 @@ Columns, all in env steps per second of one process (one core):
   ratio     rollout / bare (rollout / wrapper where there is no bare env)
   vs lib    rollout / library
   act us    microseconds per step (all K rows) in Policy.act, exploration noise included:
-            inside the fastest timed rollout, then alone (the same call on one step's inputs
-            repeated, its weights and code hot in the caches)
+            inside the fastest timed rollout, then alone (the same call on one step's inputs,
+            contiguous arrays where the rollout passes strided views, repeated T times: its
+            weights and code hot in the caches)
 
 Every loop resets its envs every T steps. Each figure is the best of `--repeats` timed runs,
 the runs of the four loops interleaved, so a neighbour's load on a shared machine shows up as
@@ -35,6 +36,7 @@ of one rollout per env.
 from __future__ import annotations
 
 import argparse
+import collections
 import cProfile
 import os
 import pstats
@@ -44,6 +46,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from timing import time_calls
 
 from bher.actor.rollout import RolloutWorker
 from bher.common.config.settings import AgentConfig
@@ -133,20 +136,6 @@ def _bare_sim(name: str, t_max: int, steps: int,
     return None
 
 
-class _Timed:
-    """A callable that adds the time of each call of `f` to `seconds`."""
-
-    def __init__(self, f: Callable[..., Any]) -> None:
-        self.f, self.seconds = f, 0.0
-
-    def __call__(self, *args: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return self.f(*args)
-        finally:
-            self.seconds += time.perf_counter() - t0
-
-
 def _act_alone(worker: RolloutWorker, act: Callable[..., np.ndarray], repeats: int) -> float:
     """Microseconds per call of `act` on one step's inputs, called T times in a row; the best
     of `repeats`."""
@@ -209,8 +198,8 @@ def main() -> None:
         closers.append(worker.close)
         worker.generate(explore=True)  # warm-up
         act = worker.policy.act
-        meter = _Timed(act)
-        worker.policy.act = meter  # type: ignore[method-assign]
+        act_s: collections.Counter = collections.Counter()  # Policy.act's seconds in a run
+        untime = time_calls(worker.policy, "act", "act", act_s)
 
         def rollout(worker: RolloutWorker = worker) -> int:
             for _ in range(args.episodes):
@@ -222,15 +211,16 @@ def main() -> None:
         act_in = 0.0  # Policy.act's us per step in the fastest rollout run
         for _ in range(args.repeats):
             for key, loop in loops.items():
-                meter.seconds = 0.0
+                act_s.clear()
                 t0 = time.perf_counter()
                 n = loop()
                 r = n / (time.perf_counter() - t0)
                 if r > best[key]:
                     best[key] = r
                     if key == "rollout":
-                        act_in = 1e6 * meter.seconds * k / n
-        act_alone = _act_alone(worker, act, 3)
+                        act_in = 1e6 * act_s["act"] * k / n
+        untime()
+        act_alone = _act_alone(worker, act, args.repeats)
         raw = best.get("bare") or best["wrapper"]
         cells = [f"{best[c]:>{w}.0f}" if c in best else f"{'-':>{w}}"
                  for c, w in (("library", 7), ("bare", 7), ("bare xK", 8), ("wrapper", 8),

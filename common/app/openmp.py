@@ -1,27 +1,27 @@
-"""OpenMP's idle-spin setting for the processes `bher` starts, made before torch loads.
+"""OpenMP's idle-spin setting for the processes the `bher` command starts, made before torch
+loads.
 
 torch's CPU kernels run on libgomp's thread team. Between two parallel regions each idle
-thread spins GOMP_SPINCOUNT times before it sleeps (300 000 by default, about a millisecond).
+thread spins GOMP_SPINCOUNT times before it sleeps (300 000 by default, a few milliseconds).
 While another busy process shares the cores, a spinning thread holds a core that the thread
-it waits for needs. On a 2-core machine, two `bher train` runs at once each took 8x as long
-per HandReach epoch as one alone (928 s against 116 s; bench_epoch, docs/benchmarks.md).
-With 10 000 spins, a run alone took the same time and two at once 2.7x.
+it waits for needs. On a 2-core machine, two HandReach trainers at once each took 8x as long
+per epoch as one alone (bench_epoch: 928 s against 116 s), and two `bher train` runs of 4
+cycles 75 s each. With 10 000 spins: 308 s an epoch, and 31 s each (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import MutableMapping
 
 SPINCOUNT = "10000"
 
 
-def default_openmp_spin(environ: MutableMapping[str, str] = os.environ) -> bool:
-    """Set GOMP_SPINCOUNT to SPINCOUNT unless it is set already (a user's value wins).
+def default_openmp_spin(environ: MutableMapping[str, str] = os.environ) -> None:
+    """Set GOMP_SPINCOUNT to SPINCOUNT unless the user chose how idle threads wait (with
+    GOMP_SPINCOUNT or OMP_WAIT_POLICY: an explicit spin count would override the policy).
 
     libgomp reads it once, when torch first loads the library, so this must run before torch
-    is imported; it returns whether torch was still unloaded, i.e. whether the setting
-    applies to this process (child processes inherit it either way)."""
-    environ.setdefault("GOMP_SPINCOUNT", SPINCOUNT)
-    return "torch" not in sys.modules
+    is imported; child processes inherit it."""
+    if "GOMP_SPINCOUNT" not in environ and "OMP_WAIT_POLICY" not in environ:
+        environ["GOMP_SPINCOUNT"] = SPINCOUNT
