@@ -49,8 +49,8 @@ def precision_note(precision: str, device_type: str, batch_size: int,
         return None
     return ("note: this CPU has bfloat16 matrix units (AMX); --agent.precision bfloat16 runs "
             "the update's and the scoring's matmuls in bfloat16, much faster on it "
-            "(docs/benchmarks.md); float32 is the paper's, and over 20 HandReach epochs it "
-            "learned better than bfloat16 on both seeds run (docs/results.md)")
+            "(docs/benchmarks.md); float32 is the paper's (over 20 HandReach epochs and three "
+            "seeds the two learned alike within the seeds' spread: docs/results.md)")
 
 
 def _train(argv: list[str]) -> int:

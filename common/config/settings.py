@@ -79,8 +79,7 @@ class AgentConfig:
     (torch.autocast: the trunk's and hidden layers' matmuls in bfloat16 with float32
     accumulation; output layers, parameters, Adam state and losses in float32), several
     times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32. Over
-    20 HandReach epochs float32 learned better after epoch 10 than bfloat16, on both seeds
-    run."""
+    20 HandReach epochs and three seeds, the two learned alike within the seeds' spread."""
 
 
 @dataclass
