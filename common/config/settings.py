@@ -78,8 +78,8 @@ class AgentConfig:
     """Matmuls of the learner's update and of the Q-variance scoring: float32, or bfloat16
     (torch.autocast: the trunk's and hidden layers' matmuls in bfloat16 with float32
     accumulation; output layers, parameters, Adam state and losses in float32), several
-    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32. Over
-    20 HandReach epochs and three seeds, the two learned alike within the seeds' spread."""
+    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32. On
+    HandReach (20 epochs, three seeds) the two learned alike within the seeds' spread."""
 
 
 @dataclass
