@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bher.common.config.settings import AgentConfig  # noqa: E402
+from bher.common.envs.registry import spec_for  # noqa: E402
 from bher.common.types import Batch, EnvSpec, Transitions  # noqa: E402
 from bher.learner.ddpg import MultiHeadDDPG  # noqa: E402
 
@@ -105,17 +106,6 @@ def rate(step: Callable[[], object], seconds: float, sync: Callable[[], None]) -
     return n / (time.perf_counter() - t0)
 
 
-def _spec(env: str) -> EnvSpec:
-    from bher.common.envs.base import env_spec
-    from bher.common.envs.registry import make_env
-
-    e = make_env(env)
-    try:
-        return env_spec(e)
-    finally:
-        e.close()
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--heads", type=int, default=8)
@@ -129,7 +119,7 @@ def main() -> None:
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
                    help="optimizer steps to time (the ratios need batched and the other)")
     args = p.parse_args()
-    spec = SPEC if args.env == "FetchReach" else _spec(args.env)
+    spec = spec_for(args.env)  # the registry's dimensions, no simulator started
     modes = list(args.modes)
     if args.threads:
         torch.set_num_threads(args.threads)
