@@ -49,9 +49,7 @@ def critic_grad(agent: MultiHeadDDPG, batch: Batch, precision: str) -> torch.Ten
     w = torch.as_tensor(batch.weights)
     x, x2 = agent.norm(o, g), agent.norm(o2, g)
     with precision_context(CPU, precision):
-        with torch.no_grad():
-            q2 = agent.critic_target(x2, agent.actor_target(x2))
-            y = torch.clamp(r + agent.gamma * q2, -1.0 / (1.0 - agent.gamma), 0.0)
+        y = agent.td_target(x2, r)
         probes = agent.critic.net.trunk_probes()
         q = agent.critic(x, u, probes)
         loss = (w * (q - y).pow(2)).mean(dim=1)

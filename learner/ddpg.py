@@ -97,17 +97,21 @@ class MultiHeadDDPG:
         w = self._tensor(batch.weights)
         x, x2 = self.norm(o, g), self.norm(o2, g)
         with self._precision():  # outputs leave the float32 output layers (networks.py)
-            # y = clip(r + gamma * Q'_k(o2, g, pi'_k(o2, g)), -1/(1-gamma), 0), per head;
-            # the targets do not move within an update.
-            with torch.no_grad():
-                actor_t, critic_t = self._targets_cast or (self.actor_target, self.critic_target)
-                q2 = critic_t(x2, actor_t(x2))
-                y = torch.clamp(r + self.gamma * q2, -1.0 / (1.0 - self.gamma), 0.0)
+            y = self.td_target(x2, r)
             step = {"batched": self._update_batched, "sequential": self._update_sequential,
                     "summed": self._update_summed}[self.cfg.update]
             critic_loss, actor_loss, q_mean = step(x, u, y, w)
         self.updates += 1
         return UpdateStats(critic_loss, actor_loss, q_mean)
+
+    @torch.no_grad()
+    def td_target(self, x2: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """y = clip(r + gamma * Q'_k(o2, g, pi'_k(o2, g)), -1/(1-gamma), 0) per head, from the
+        normalized next inputs x2 [K, B, o+g]; the targets do not move within an update. Run
+        inside the update's precision context."""
+        actor_t, critic_t = self._targets_cast or (self.actor_target, self.critic_target)
+        q2 = critic_t(x2, actor_t(x2))
+        return torch.clamp(r + self.gamma * q2, -1.0 / (1.0 - self.gamma), 0.0)
 
     def _precision(self) -> torch.autocast:
         return precision_context(self.device, self.cfg.precision)
