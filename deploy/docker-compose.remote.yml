@@ -9,9 +9,17 @@
 #
 # The name `router` resolves to machine A inside the actor containers, so their command stays
 # `--connect tcp/router:7447` (and, with docker-compose.secure.yml added as well, the TLS
-# certificate's name `router` still matches).
+# certificate's name `router` still matches). On B the actor service builds the image (on A
+# the learner does).
 services:
   actor:
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      network: ${BHER_BUILD_NETWORK:-default}
+      args:
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+        TORCH_FIND_LINKS: ${TORCH_FIND_LINKS:-}
     extra_hosts:
       - "router:${BHER_ROUTER_ADDRESS:?set BHER_ROUTER_ADDRESS to the first machine's address}"
     environment:

@@ -108,3 +108,5 @@ services:
       - ${BHER_ENV}
       - --agent.heads
       - ${BHER_HEADS}
+      - --n-test-rollouts
+      - ${BHER_TEST_ROLLOUTS}

@@ -1,22 +1,35 @@
 # A local bher cluster: a Zenoh router and the replay, the learner, K actors and the evaluator.
+# Needs Docker Compose v2 (`docker compose`, v2.20 or later: the top-level `name:` and
+# `attach:`); compose v1 (`docker-compose`) refuses this file.
 #
 #   cd deploy && docker compose up --build --scale actor=8
 #
+# returns by itself at the end of the run: with status 0 once the learner has finished its
+# epochs (the `end` service waits for that), non-zero when the learner failed (it gave up after
+# its restarts, or never started). The router is not attached (`attach: false`): the command
+# returns without it; `docker compose down` removes it with the rest (the bher router of
+# docker-compose.bher-router.yml leaves by itself). For a long run in the background:
+#
+#   docker compose up -d --build --scale actor=8 --scale end=0 && docker compose logs -f
+#
+# (`--scale end=0`: `up -d` would otherwise wait for the learner to finish before returning).
+#
 # Variables come from .env (the environment name, K, epochs, run name); the shell overrides
-# them. Every client connects to the router by its service name: multicast scouting does not
-# cross the Docker bridge. Each actor replica plays head (replica index - 1) mod K
-# (BHER_HEAD=replica; see README.md). The `runs` volume holds the run directory /runs/<run>:
-# the learner's metrics.csv, checkpoint.pt and TensorBoard events, the replay's episode log and
-# checkpoints (replay/); a restarted learner (--resume) or replay continues from there.
-# tests/test_deploy.py starts every command below as written, so this file cannot drift from
-# the CLI.
+# them. The image is built once, by the learner service (the others use it as it is), with the
+# build arguments TORCH_INDEX_URL and TORCH_FIND_LINKS and the build network
+# BHER_BUILD_NETWORK from the shell (see README.md). Every client connects to the router by its
+# service name: multicast scouting does not cross the Docker bridge. Each actor replica plays
+# head (replica index - 1) mod K (BHER_HEAD=replica; see README.md). The `runs` volume holds the
+# run directory /runs/<run>: the learner's metrics.csv, checkpoint.pt and TensorBoard events,
+# the replay's episode log and checkpoints (replay/); a restarted learner (--resume) or replay
+# continues from there. tests/test_deploy.py starts every command below as written, so this
+# file cannot drift from the CLI; tests/test_docker_cluster.py runs it with Docker.
 name: bher
 
 x-bher: &bher
   image: bher:latest
-  build:
-    context: ..
-    dockerfile: deploy/Dockerfile
+  # built once, by the learner service below: never pulled (bher:latest is no registry's)
+  pull_policy: never
   init: true
   restart: on-failure
   stop_grace_period: 30s
@@ -30,8 +43,10 @@ services:
     volumes:
       - ./router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
+      - "${BHER_ROUTER_PORT:-7447}:7447"
     restart: unless-stopped
+    # `docker compose up` returns when the run is over without waiting for the router
+    attach: false
 
   replay:
     <<: *bher
@@ -53,6 +68,18 @@ services:
 
   learner:
     <<: *bher
+    # the one service that builds bher:latest: when it is missing, or with --build; never
+    # pulled (pull_policy: never, from x-bher)
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      network: ${BHER_BUILD_NETWORK:-default}
+      args:
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+        TORCH_FIND_LINKS: ${TORCH_FIND_LINKS:-}
+    # a learner that has failed four times (the engine counts over the whole run) is given up,
+    # and `up` returns its status
+    restart: on-failure:3
     command:
       - bher-learner
       - --connect
@@ -104,6 +131,22 @@ services:
       - ${BHER_ENV}
       - --agent.heads
       - ${BHER_HEADS}
+      - --n-test-rollouts
+      - ${BHER_TEST_ROLLOUTS}
+
+  # the end of the run, for `docker compose up`: it starts once the learner has exited with
+  # status 0 (its epochs done) and says so; a learner that failed makes `up` return non-zero
+  end:
+    image: bher:latest
+    pull_policy: never
+    network_mode: none
+    restart: "no"
+    deploy:
+      replicas: 1
+    depends_on:
+      learner:
+        condition: service_completed_successfully
+    command: ["python", "-c", "print('bher: the learner finished its epochs; the run is over')"]
 
 volumes:
   runs:

@@ -165,19 +165,38 @@ def test_env_file_names_the_environment_and_k() -> None:
 def test_compose_services_as_written() -> None:
     project = compose_local.load(variables={})
     services = project["services"]
-    assert set(services) == {"router", *BHER_SERVICES}
+    assert set(services) == {"router", "end", *BHER_SERVICES}
     router = services["router"]
     assert router["image"] == f"eclipse/zenoh:{constraint('eclipse-zenoh')}"
     config = compose_local.command(router)[compose_local.command(router).index("-c") + 1]
     mounted = dict((t, s) for s, t in compose_local.volumes(router))
     assert mounted[config] == "./router.json5" and (DEPLOY / "router.json5").exists()
     assert "7447:7447" in router.get("ports", [])
+    assert compose_local.load(variables={"BHER_ROUTER_PORT": "17447"})["services"]["router"][
+        "ports"] == ["17447:7447"]
+    # `docker compose up` returns without waiting for the router, which has no end of its own
+    assert router["attach"] is False
     env = compose_local.read_dotenv(DEPLOY / ".env")
+    # the image is built once, by the learner: the others use it and never pull it
+    builders = [name for name, svc in services.items() if "build" in svc]
+    assert builders == ["learner"], builders
+    build = services["learner"]["build"]
+    assert (DEPLOY / build["context"] / build["dockerfile"]).resolve() == DEPLOY / "Dockerfile"
+    # built when missing or with --build, never pulled, not rebuilt by a plain `up`
+    assert services["learner"]["pull_policy"] == "never"
+    assert build["network"] == "default"
+    assert build["args"] == {"TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu",
+                             "TORCH_FIND_LINKS": ""}
+    given = compose_local.load(variables={"TORCH_FIND_LINKS": "http://127.0.0.1:8000/",
+                                          "TORCH_INDEX_URL": "https://mirror.example/cpu",
+                                          "BHER_BUILD_NETWORK": "host"})["services"]
+    assert given["learner"]["build"]["network"] == "host"
+    assert given["learner"]["build"]["args"] == {"TORCH_INDEX_URL": "https://mirror.example/cpu",
+                                                 "TORCH_FIND_LINKS": "http://127.0.0.1:8000/"}
     for name in BHER_SERVICES:
         svc = services[name]
-        assert (DEPLOY / svc["build"]["context"] / svc["build"]["dockerfile"]).resolve() == \
-            DEPLOY / "Dockerfile", name
         assert svc["image"] == "bher:latest", name
+        assert svc["pull_policy"] == "never", name
         assert "router" in svc["depends_on"], name
         cmd = compose_local.command(svc)
         assert cmd[0] == ("bher-actor" if name in ("actor", "evaluator") else f"bher-{name}")
@@ -187,11 +206,19 @@ def test_compose_services_as_written() -> None:
         assert cmd[cmd.index("--env") + 1] == env["BHER_ENV"], name
         assert cmd[cmd.index("--agent.heads") + 1] == env["BHER_HEADS"], name
         assert cmd[cmd.index("--run") + 1] == env["BHER_RUN"], name
+        # a killed container comes back; the learner is given up after three restarts
+        assert svc["restart"] == ("on-failure:3" if name == "learner" else "on-failure"), name
     assert "--eval" in compose_local.command(services["evaluator"])
     actor = services["actor"]
     assert compose_local.environment(actor)["BHER_HEAD"] == "replica"
     assert not {"--head", "--heads", "--eval"} & set(compose_local.command(actor))
     assert int(actor["deploy"]["replicas"]) == int(env["BHER_HEADS"])
+    # the end of the run: `up` returns the learner's status through this dependency
+    end = services["end"]
+    assert end["depends_on"] == {"learner": {"condition": "service_completed_successfully"}}
+    assert end["image"] == "bher:latest" and end["pull_policy"] == "never"
+    assert end["restart"] == "no" and end["network_mode"] == "none"
+    assert end["deploy"]["replicas"] == 1  # so that `--scale end=0` skips it (up -d)
     # the run directory (metrics, checkpoints) and the replay's log and checkpoints are on a
     # named volume, and a restarted learner resumes
     for name, option in (("learner", "--out"), ("replay", "--data-dir")):
@@ -201,6 +228,43 @@ def test_compose_services_as_written() -> None:
                       if path.startswith(t + "/"))
         assert volume in project["volumes"], (name, volume)
     assert "--resume" in compose_local.command(services["learner"])
+
+
+def test_bher_router_override_takes_zenohds_arguments() -> None:
+    """docker-compose.bher-router.yml runs bher-router from the bher image with the arguments
+    of the zenohd service (the same file, the same peers), and leaves at the end of the run."""
+    from bher.common.app import router as router_main
+
+    base = compose_local.load(variables={})["services"]["router"]
+    files = [DEPLOY / "docker-compose.yml", DEPLOY / "docker-compose.bher-router.yml"]
+    peers = '["tcp/192.0.2.1:7447"]'
+    for variables, expected in (({}, "[]"), ({"BHER_PEER_ROUTERS": peers}, peers)):
+        router = compose_local.load(files, variables)["services"]["router"]
+        assert router["image"] == "bher:latest" and router["pull_policy"] == "never"
+        assert "build" not in router  # the learner builds the image
+        cmd = compose_local.command(router)
+        assert cmd[0] == "bher-router"
+        zenohd = compose_local.command(compose_local.load(variables=variables)["services"][
+            "router"])
+        assert cmd[1:len(zenohd) + 1] == zenohd, (cmd, zenohd)
+        assert cmd[cmd.index("--exit-with-run") + 1] == compose_local.read_dotenv(
+            DEPLOY / ".env")["BHER_RUN"]
+        assert router["restart"] == "on-failure" and router["attach"] is False
+        assert compose_local.volumes(router) == compose_local.volumes(base)
+        args = router_main.parse_args(cmd[1:])
+        mounted = {t: DEPLOY / s for s, t in compose_local.volumes(router)}
+        args.config = str(mounted[args.config])
+        cfg = router_main.make_config(args)
+        assert cfg.get_json("connect/endpoints") == expected
+        assert cfg.get_json("listen/endpoints") == '["tcp/0.0.0.0:7447"]'
+    # laid over the secured override too: the secured configuration, bher-router's command
+    secure = compose_local.load([DEPLOY / "docker-compose.yml",
+                                 DEPLOY / "docker-compose.secure.yml",
+                                 DEPLOY / "docker-compose.bher-router.yml"],
+                                {f"BHER_PASSWORD_{r.upper()}": "pw" for r in BHER_SERVICES})
+    router = secure["services"]["router"]
+    assert compose_local.command(router)[0] == "bher-router"
+    assert ("./router-secure.json5", "/etc/zenoh/router.json5") in compose_local.volumes(router)
 
 
 @pytest.mark.parametrize("name", BHER_SERVICES)
@@ -263,6 +327,11 @@ def test_remote_override_points_actors_at_the_first_machine() -> None:
                                  DEPLOY / "docker-compose.remote.yml"],
                                 {"BHER_ROUTER_ADDRESS": "192.0.2.10"})["services"]
     assert "router:192.0.2.10" in remote["actor"]["extra_hosts"]
+    # on the second machine the actor service builds the image, as the learner does on the
+    # first
+    base = compose_local.load(variables={})["services"]["learner"]
+    assert remote["actor"]["build"] == base["build"]
+    assert remote["actor"]["pull_policy"] == "never"
     assert compose_local.command(remote["actor"])[2] == ROUTER
     with pytest.raises(compose_local.InterpolationError):
         compose_local.load([DEPLOY / "docker-compose.yml", DEPLOY / "docker-compose.remote.yml"],
@@ -299,8 +368,14 @@ def test_dockerfile_pins_and_copies_what_exists() -> None:
     text = (DEPLOY / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
     torch = constraint("torch")
-    assert re.search(r"--index-url https://download\.pytorch\.org/whl/cpu\s+\"?torch==" +
-                     re.escape(torch), text), "torch must come from the CPU index, pinned"
+    # the torch source is a build argument: the CPU index by default, or a wheel directory
+    # or URL (the +cpu build); the version is the pinned one either way
+    assert re.search(r"^ARG TORCH_INDEX_URL=https://download\.pytorch\.org/whl/cpu$", text, re.M)
+    assert re.search(r"^ARG TORCH_FIND_LINKS=$", text, re.M)
+    assert re.search(r'--index-url "\$TORCH_INDEX_URL"\s+"torch==' + re.escape(torch) + '"',
+                     text), "torch must come from $TORCH_INDEX_URL, pinned"
+    assert re.search(r'--find-links "\$TORCH_FIND_LINKS"\s+"torch==' + re.escape(torch)
+                     + r'\+cpu"', text), "with $TORCH_FIND_LINKS: the pinned +cpu build"
     assert "-c constraints.txt" in text
     for src in re.findall(r"^COPY\s+(\S+)", text, re.M):
         assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
