@@ -1,0 +1,60 @@
+"""A test-only fault hook: end the replay at a named point of its write path (crash-point tests).
+
+`BHER_REPLAY_FAULT=<point>:<n>` makes the n-th passage through `<point>` end the process at once
+with `os._exit(FAULT_EXIT)`: no flush, no cleanup, no reply, as SIGKILL leaves it. Never set in
+production; unset, a point costs one comparison. docs/operations.md lists the points and what the
+crash-point sweep (tests/test_crash_points.py) found at each.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+ENV = "BHER_REPLAY_FAULT"
+FAULT_EXIT = 86
+"""The exit code of a process the hook ended (a crash test tells it from a real failure)."""
+
+POINTS = {
+    "log_write": "an insert or sampled record written to the log (in the page cache), unsynced",
+    "log_torn": "half of a record written: the torn write of a crash in mid-write",
+    "log_synced": "the log fsynced, the acknowledged mark not yet written, nothing answered",
+    "log_acked": "the acknowledged mark written and synced, nothing answered",
+    "checkpoint_write": "the checkpoint's temporary file written, not yet fsynced or renamed",
+    "checkpoint_renamed": "the checkpoint renamed into place, older log segments not yet dropped",
+    "segment_rotate": "a new log segment created, the directory not yet fsynced",
+}
+
+
+def _parse(text: str) -> tuple[str, int] | None:
+    if not text:
+        return None
+    point, _, count = text.partition(":")
+    if point not in POINTS or not count.isdigit() or int(count) < 1:
+        raise ValueError(f"${ENV}={text!r}: expected POINT:N with N >= 1 and POINT one of "
+                         f"{', '.join(POINTS)}")
+    return point, int(count)
+
+
+_armed: tuple[str, int] | None = None
+_passed = 0
+
+
+def arm() -> None:
+    """Read $BHER_REPLAY_FAULT (the replay does as it starts: a forked child has its own
+    environment); ValueError for a value that names no point."""
+    global _armed, _passed
+    _armed, _passed = _parse(os.environ.get(ENV, "")), 0
+
+
+def reached(point: str, last_words: Callable[[], object] | None = None) -> None:
+    """The process passes `point`; on the armed passage, run `last_words` (e.g. write half a
+    record, or push buffered bytes to the page cache as a write would have) and exit."""
+    global _passed
+    if _armed is None or point != _armed[0]:
+        return
+    _passed += 1
+    if _passed >= _armed[1]:
+        if last_words is not None:
+            last_words()
+        os._exit(FAULT_EXIT)
