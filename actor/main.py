@@ -11,8 +11,8 @@ from typing import Annotated, Any
 import tyro
 
 from bher.actor.replica import HEAD_ENV, head_of
-from bher.common.bus.process import Context, ProcessArgs, run_process
 from bher.common.config.flags import Flag, Sync, parse
+from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("A BHER actor: plays exploratory episodes for its heads with the learner's latest "
                "weights and inserts them into the replay. With --eval it is the evaluator: after "

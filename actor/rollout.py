@@ -3,32 +3,56 @@
 The policy is evaluated once per step for all rows (one batched forward over the heads), so a
 process hosting several heads pays one inference per step, not one per head. The
 environments step here or in worker processes (`bher.common.envs.batch`).
+
+Every row draws from streams of its own, named by its role, head and replica
+(`bher.common.rundir.seed_sequence`): its env's reset seed, its exploration noise, its
+warm-up actions. With the rows' slots in the run's full layout (`RowSlots`), a head's episodes
+are the same bits whichever process plays it and whichever heads share that process.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from typing import Literal
 
 import numpy as np
 
 from bher.common.envs.base import GoalEnv
 from bher.common.envs.batch import EnvBatch, LocalEnvs
-from bher.common.nets.policy import Policy
-from bher.common.rundir import derived_seed
+from bher.common.nets.policy import Policy, RowSlots
+from bher.common.rundir import generator, stream_int
 from bher.common.types import Episodes
+
+Role = Literal["explore", "evaluate"]
+
+
+def replicas(heads: Sequence[int]) -> list[int]:
+    """Each row's replica index among the rows of its head: [0, 0, 1] for heads [3, 5, 5]."""
+    seen: dict[int, int] = {}
+    out = []
+    for h in heads:
+        out.append(seen.get(int(h), 0))
+        seen[int(h)] = out[-1] + 1
+    return out
 
 
 class RolloutWorker:
     def __init__(self, envs: Sequence[GoalEnv] | EnvBatch, policy: Policy, heads: Sequence[int],
-                 seed: int) -> None:
+                 seed: int, role: Role = "explore", slots: RowSlots | None = None) -> None:
+        """`heads`: the head of each row; `seed`: the run's seed, from which each row's
+        streams are derived; `slots`: the rows' places in the run's full layout (default:
+        these rows are all of it)."""
         self.envs: EnvBatch = LocalEnvs(envs) if isinstance(envs, Sequence) else envs
         if self.envs.size != len(heads):
             raise ValueError(f"{self.envs.size} environments for {len(heads)} heads")
         self.policy = policy
         self.heads = np.asarray(heads, np.int64)
+        self.slots = slots or RowSlots.identity(len(heads))
         self.horizon = self.envs.max_episode_steps
-        self.rng = np.random.default_rng(seed)
-        self._seeds: list[int | None] = [derived_seed(seed, "env", i) for i in range(len(heads))]
+        keys = [("row", role, int(h), r) for h, r in zip(heads, replicas(heads), strict=True)]
+        self.noise = [generator(seed, *k, "noise") for k in keys]
+        self.warmup_rngs = [generator(seed, *k, "warmup") for k in keys]
+        self._seeds: list[int | None] = [stream_int(seed, *k, "env") for k in keys]
         self.steps = 0  # environment steps taken
 
     @property
@@ -49,12 +73,20 @@ class RolloutWorker:
         g[:, 1:] = g[:, :1]
         for t in range(t_max):
             if random_actions:
-                u[:, t] = self.rng.uniform(-spec.max_u, spec.max_u, (n, spec.act_dim))
+                for i, rng in enumerate(self.warmup_rngs):
+                    u[i, t] = rng.uniform(-spec.max_u, spec.max_u, spec.act_dim)
             else:
-                u[:, t] = self.policy.act(o[:, t], g[:, t], self.heads, explore, self.rng)
+                u[:, t] = self.policy.act(o[:, t], g[:, t], self.heads, explore, self.noise,
+                                          self.slots)
             self.envs.step_all(u[:, t], o[:, t + 1], ag[:, t + 1], success)
         self.steps += n * t_max
         return Episodes(o=o, ag=ag, g=g, u=u, success=success)
+
+    def warmup(self, rounds: int) -> Iterator[Episodes]:
+        """The authors' random_init: `rounds` episodes of every row with uniformly random
+        actions, one round at a time (the caller stores each before the next is played)."""
+        for _ in range(rounds):
+            yield self.generate(explore=True, random_actions=True)
 
     def evaluate(self, rollouts: int) -> float:
         """Noise-free success rate at the last step, over `rollouts` episodes of every row."""

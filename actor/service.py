@@ -13,7 +13,7 @@ from typing import Any
 
 import zenoh
 
-from bher.actor.rollout import RolloutWorker
+from bher.actor.build import make_evaluator, make_explorer
 from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError
 from bher.common.bus.keys import Keys
@@ -26,10 +26,8 @@ from bher.common.bus.messages import (
     weights_bytes_bound,
 )
 from bher.common.bus.weights import WeightsFollower
-from bher.common.config.settings import TrainConfig, rows_for
-from bher.common.envs.batch import env_batch
+from bher.common.config.settings import TrainConfig
 from bher.common.nets.policy import Policy
-from bher.common.rundir import derived_seed
 from bher.common.types import EnvSpec, Episodes
 
 log = logging.getLogger("bher.actor")
@@ -115,12 +113,15 @@ class ActorServer:
             raise ValueError(f"heads {bad or heads} not in [0, {cfg.agent.heads})")
         self.cfg, self.keys, self.session, self.heads = cfg, keys, session, heads
         self.ident, self.sync, self.request_timeout_s = ident, sync, request_timeout_s
-        self.policy = Policy(spec, cfg.agent)
-        self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
-        self.rows = rows_for(heads, cfg)  # the head of each env (HER-style: one head, 8 envs)
-        envs = env_batch(cfg.env, len(self.rows), packages=cfg.env_packages)
-        seed = derived_seed(cfg.seed, "actor", min(heads))
-        self.worker = RolloutWorker(envs, self.policy, self.rows, seed=seed)
+        # the head of each env (HER-style: one head, 8 envs), each row its head's streams
+        self.worker = make_explorer(cfg, spec, heads)
+        self.rows = self.worker.heads.tolist()
+        self.policy = self.worker.policy
+        try:
+            self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
+        except BaseException:
+            self.worker.close()
+            raise
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
         # (seq, episodes, weights version, warm-up?), each resent until acknowledged
         self.unacked: deque[tuple[int, Episodes, int, bool]] = deque()
@@ -159,10 +160,9 @@ class ActorServer:
         episodes of its rows, inserted as warm-up before any policy episode (they need no
         weights, so they overlap the learner's start)."""
         rounds = self.cfg.warmup_rounds()
-        for _ in range(rounds):
+        for episodes in self.worker.warmup(rounds):
             if self.warmup_done or stop.is_set():
                 return
-            episodes = self.worker.generate(explore=True, random_actions=True)
             self.unacked.append((self.seq, episodes, -1, True))
             self.seq += 1
             self._insert(stop)
@@ -214,17 +214,13 @@ class EvaluatorServer:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
                  *, ident: str = "0") -> None:
         self.cfg = cfg
-        self.policy = Policy(spec, cfg.agent)
-        self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
-                                      keep_epoch_weights=True)
-        rows = rows_for(list(range(cfg.agent.heads)), cfg)
         # env_workers spreads the evaluation's simulators over this process and workers: its
         # 80 episodes an epoch (goal-reaching presets) are more env steps than training's
-        envs = env_batch(cfg.env, len(rows), cfg.env_workers_for(len(rows)),
-                         cfg.env_packages)
-        self.worker = RolloutWorker(envs, self.policy, rows,
-                                    seed=derived_seed(cfg.seed, "evaluate"))
+        self.worker = make_evaluator(cfg, spec, cfg.env_workers_for(cfg.cycle_episodes()))
+        self.policy = self.worker.policy
         try:
+            self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
+                                          keep_epoch_weights=True)
             self.pub = bus.publisher(session, keys.metrics("evaluator"))
             self._queries = bus.Inbox(session, maxsize=64)
             self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
@@ -251,7 +247,8 @@ class EvaluatorServer:
                     pending.append(self.current)
                 payload = encode_evaluations(dict(self.results), pending)
             try:
-                bus.reply(item[1], payload)
+                if not bus.refuse_oversized(item[1]):  # the payload is ignored, but bounded
+                    bus.reply(item[1], payload)
             except Exception as exc:  # a vanished querier must not stop this thread
                 log.warning("could not answer an evaluations query: %s", exc)
 

@@ -100,7 +100,7 @@ def bus_round(shm: bool, persist: bool, spec: EnvSpec,
 
 def memory_updates(spec: EnvSpec, env, args: argparse.Namespace) -> float:
     cfg = resolve(build_config("FetchReach", overrides={"batch_size": B}), T)
-    core = ReplayCore(cfg, spec, env.compute_reward, np.random.default_rng(0))
+    core = ReplayCore(cfg, spec, env.compute_reward, 0)
     rng = np.random.default_rng(0)
     for _ in range(args.inserts + 2):
         core.insert(episodes(spec, rng))

@@ -100,7 +100,7 @@ def main() -> None:
 def run(trainer: SyncTrainer, state: dict, args: argparse.Namespace) -> None:
     agent, replay, cfg = trainer.agent, trainer.replay, trainer.cfg
     agent.load_state_dict(state["agent"])
-    trainer.policy.load_weights(agent.actor_state(), agent.norm_state(), 0)
+    trainer.explorer.policy.load_weights(agent.actor_state(), agent.norm_state(), 0)
     for _ in range(args.rounds):
         replay.insert(trainer.explorer.generate(explore=True))
     agent.set_normalizer(replay.o_stats.state_dict(), replay.g_stats.state_dict())

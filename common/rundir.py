@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.metadata
 import platform
 import random
+import zlib
 
 import numpy as np
 import torch
@@ -30,23 +31,37 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def derived_seed(seed: int, stream: str, index: int = 0) -> int:
-    """The seed of each random stream of a run, all derived here from the run's seed:
-    - "explore": `bher train`'s exploring envs and its replay's generator;
-    - "evaluate": the evaluation envs, in `bher train` and in the evaluator (the same episodes);
-    - "replay": the replay service's generator;
-    - "actor": an actor process's envs, `index` its lowest head (distinct per actor, fixed per
-      head set, so a restarted actor replays the same stream);
-    - "env": row `index` of a rollout worker whose seed is `seed`.
+StreamKey = str | int
+
+
+def _word(part: StreamKey) -> int:
+    # crc32, not hash(): str hashes are salted per process, and every process of a run must
+    # derive the same stream from the same name
+    if isinstance(part, bool) or (isinstance(part, int) and part < 0):
+        raise ValueError(f"stream key parts are names or integers >= 0, not {part!r}")
+    return part if isinstance(part, int) else zlib.crc32(part.encode())
+
+
+def seed_sequence(seed: int, *key: StreamKey) -> np.random.SeedSequence:
+    """The run's random stream named `key`, derived from the run's seed alone: the same in
+    every process and whatever else the run draws. The streams of a run:
+    - ("row", role, head, replica, part): one row of a rollout, role "explore" (training
+      episodes) or "evaluate" (the evaluation's), `replica` counting the rows of one head (the
+      one-head baselines play 8); part "env" (the env's reset seed), "noise" (exploration
+      noise and random actions) or "warmup" (the random_init episodes' actions). A head's
+      episodes are then the same whichever process plays it, beside whichever other heads;
+    - ("replay", "relabel"): the replay's 'future' relabeling (B_h refills, normalizer goals);
+    - ("replay", "sample"): its minibatch draws (priorities, CHER's candidates);
+    - ("learner", "init"): the torch generator the networks are initialized from.
     """
-    if stream == "explore":
-        return seed
-    if stream == "evaluate":
-        return seed + 10_000
-    if stream == "replay":
-        return seed + 1
-    if stream == "actor":
-        return seed * 7919 + 1 + index
-    if stream == "env":
-        return seed * 1000 + index
-    raise ValueError(f"unknown seed stream {stream!r}")
+    return np.random.SeedSequence(entropy=seed, spawn_key=tuple(_word(k) for k in key))
+
+
+def generator(seed: int, *key: StreamKey) -> np.random.Generator:
+    """A numpy Generator on the stream `key` (`seed_sequence`)."""
+    return np.random.default_rng(seed_sequence(seed, *key))
+
+
+def stream_int(seed: int, *key: StreamKey) -> int:
+    """A 31-bit integer seed drawn from the stream `key` (env resets, torch)."""
+    return int(seed_sequence(seed, *key).generate_state(1, np.uint32)[0] >> 1)

@@ -1,15 +1,18 @@
 """Algorithm 2's learner side, written once: per cycle n_batches prioritized minibatches (one per
 head) and updates, then the target networks and a new policy version; per epoch one metrics row.
 
-`bher train` (one process) and `bher-learner` (on the bus) both run `LearnerLoop`. They differ
-only in the replay client they hand it: the in-process `ReplayCore`, or the replay service over
-Zenoh. Pure algorithm: no bus, no files.
+`bher train` (one process) and `bher-learner` (on the bus) both run `LearnerLoop.run`. They
+differ only in the replay client they hand it (the in-process replay, which plays each cycle's
+episodes when its first minibatch is asked for, or the replay service over Zenoh) and in their
+hooks: what publishing a cycle's weights and closing an epoch mean to them. Pure algorithm: no
+bus, no files.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import torch
@@ -64,11 +67,29 @@ class LearnerLoop:
         """The replay's counters with the latest minibatch."""
         return self._info
 
+    def restart_clock(self) -> None:
+        """Count the epoch's time and update rate from here (e.g. after an evaluation)."""
+        self._t0, self._updates0 = time.perf_counter(), self.agent.updates
+
     def start_epoch(self, info: dict[str, float]) -> None:
         """Count the epoch's episodes and time from here (e.g. after warm-up episodes)."""
         self._inserted0 = int(info.get("inserted", 0))
         self._succeeded0 = float(info.get("succeeded", 0.0))
         self._t0, self._updates0 = time.perf_counter(), self.agent.updates
+
+    def run(self, replay: ReplayClient, *, on_cycle: Callable[[bool], None],
+            on_epoch: Callable[[dict[str, float]], None], stop: Callable[[], bool],
+            wall_s: Callable[[], float]) -> None:
+        """Algorithm 2's loop from the current version to cfg.epochs epochs: per cycle the
+        updates (`cycle`), then `on_cycle(closes_epoch)` (publish the cycle's weights); per
+        epoch its metrics row (`end_epoch`, wall time from `wall_s`) to `on_epoch`. `stop`
+        is asked before every cycle."""
+        total = self.cfg.epochs * self.cfg.n_cycles
+        while self.version < total and not stop():
+            closes = self.cycle(replay)
+            on_cycle(closes)
+            if closes:
+                on_epoch(self.end_epoch(wall_s()))
 
     def cycle(self, replay: ReplayClient) -> bool:
         """The rest of the current cycle (Algorithm 2, lines 14-18): updates, targets,
@@ -98,8 +119,9 @@ class LearnerLoop:
             [torch.stack(list(s)) for s in stats]).mean(dim=0).tolist() if stats
             else [math.nan] * len(UpdateStats._fields), strict=True))  # one device sync
 
+        warmup = int(info.get("warmup_inserted", 0))  # random_init episodes: env steps too
         row = {
-            "epoch": self.epoch, "env_steps": inserted * self.horizon,
+            "epoch": self.epoch, "env_steps": (inserted + warmup) * self.horizon,
             "updates": self.agent.updates, "success_rate": math.nan,
             "wall_s": round(wall_s, 3),
             "train_success_rate": (succeeded - self._succeeded0) / episodes if episodes

@@ -10,8 +10,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from bher.common.bus.process import Context, ProcessArgs, run_process
 from bher.common.config.flags import Flag, parse
+from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
                "updates all K heads in one batched step, publishes weights every cycle, owns "
@@ -38,16 +38,17 @@ class LearnerArgs(ProcessArgs):
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
-    from bher.common.config.settings import save_toml
+    from bher.common.config.record import prepare_run_dir
     from bher.common.nets.device import resolve_device
-    from bher.common.rundir import library_versions
     from bher.learner.service import LearnerServer
 
     args = ctx.args
     run_dir = Path(ctx.cfg.out or f"runs/{args.bus.run}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not (args.resume and (run_dir / "config.toml").exists()):
-        save_toml(ctx.cfg, run_dir / "config.toml", {"versions": library_versions()})
+    # a resumed run keeps its record, and so does a run whose launcher wrote the config file
+    # this learner reads (bher run)
+    own = args.config is not None and Path(args.config).resolve() == (
+        run_dir / "config.toml").resolve()
+    prepare_run_dir(ctx.cfg, run_dir, keep=args.resume or own)
     device = resolve_device(ctx.cfg.agent.device)
     server = LearnerServer(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
                            device=str(device), eval_wait_s=args.eval_wait,

@@ -14,6 +14,13 @@ METRIC_COLUMNS = [
 ]
 
 
+def epoch_line(row: dict[str, Any]) -> str:
+    """The line each runner prints when an epoch's row is complete."""
+    return (f"epoch {row['epoch']}: success {row['success_rate']:.3f}  env steps "
+            f"{row['env_steps']}  updates {row['updates']}  {row['env_steps_per_s']:.0f} "
+            f"steps/s  {row['updates_per_s']:.1f} updates/s")
+
+
 class MetricsLog:
     def __init__(self, run_dir: Path, tensorboard: bool = True, append: bool = False) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -17,13 +17,14 @@ import torch
 import zenoh
 
 from bher.common.bus import session as bus
-from bher.common.bus.codec import ProtocolError, encode
+from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     decode_batch,
     decode_control,
     decode_evaluations,
     decode_metrics,
+    decode_norm,
     encode_control,
     encode_metrics,
     encode_sample_request,
@@ -31,10 +32,10 @@ from bher.common.bus.messages import (
 )
 from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
+from bher.learner.build import make_learner
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
-from bher.learner.ddpg import MultiHeadDDPG
-from bher.learner.loop import LearnerLoop, Sample
-from bher.learner.metrics import MetricsLog
+from bher.learner.loop import Sample
+from bher.learner.metrics import MetricsLog, epoch_line
 
 log = logging.getLogger("bher.learner")
 
@@ -70,9 +71,8 @@ class LearnerServer:
         self.eval_wait_s, self.request_timeout_s = eval_wait_s, request_timeout_s
         self.eval_lag = eval_lag
         self.tensorboard = tensorboard
-        torch.manual_seed(cfg.seed)
-        self.agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon), device)
-        self.loop = LearnerLoop(self.agent, cfg, spec.horizon)
+        self.loop = make_learner(cfg, spec, device)
+        self.agent = self.loop.agent
         self.pending: dict[int, dict[str, Any]] = {}  # epoch rows waiting for their evaluation
         self.wall_offset = 0.0
         self.resumed = False
@@ -108,6 +108,8 @@ class LearnerServer:
             name, obj = item
             try:
                 if name in ("policy", "critic"):
+                    if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
+                        continue
                     payload = self._latest.get(name)
                     if payload is None:
                         bus.reply_error(obj, encode("error", {"code": "not_ready",
@@ -151,21 +153,6 @@ class LearnerServer:
         """Completed epochs."""
         return self.loop.epoch
 
-    def _cycle(self, replay: BusReplay) -> None:
-        """The rest of the current cycle, then publish its weights and a cycle event."""
-        closes = self.loop.cycle(replay)
-        self.publish_weights(self.epoch if closes else 0)
-        self.pub_metrics.put(encode_metrics("learner", "cycle", {
-            "epoch": self.epoch + (0 if closes else 1),
-            "cycle": (self.version - 1) % self.cfg.n_cycles + 1, "version": self.version,
-            "updates": self.agent.updates}))
-
-    def _end_epoch(self, start: float) -> None:
-        row = self.loop.end_epoch(time.perf_counter() - start)
-        self.pending[self.epoch] = row
-        self.pub_metrics.put(encode_metrics("learner", "epoch", {
-            k: v for k, v in row.items() if k != "success_rate"}))
-
     def run(self, stop: threading.Event) -> list[float]:
         """Train up to cfg.epochs epochs (continuing a resumed run); returns the success rate
         of each epoch written. Leaves a checkpoint however it ends."""
@@ -177,26 +164,44 @@ class LearnerServer:
         start = time.perf_counter() - self.wall_offset
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
                            self.request_timeout_s, stop_any)
+        if self.version == 0:
+            self._await_warmup(stop_any)
         self.publish_weights()
         if self.resumed:  # evaluations published while this learner was down
             self._fetch_evaluations()
         log.info("learner publishing weights on %s; training %d epochs x %d cycles x %d "
                  "updates%s", self.keys.policy_weights, cfg.epochs, cfg.n_cycles, cfg.n_batches,
                  f" from epoch {self.epoch}, version {self.version}" if self.resumed else "")
-        last_ckpt = self.agent.updates
+        last_ckpt = [self.agent.updates]
+
+        def checkpoint() -> None:
+            self.save_checkpoint(start)
+            last_ckpt[0] = self.agent.updates
+
+        def on_cycle(closes: bool) -> None:
+            self.publish_weights(self.epoch if closes else 0)
+            self.pub_metrics.put(encode_metrics("learner", "cycle", {
+                "epoch": self.epoch + (0 if closes else 1),
+                "cycle": (self.version - 1) % cfg.n_cycles + 1, "version": self.version,
+                "updates": self.agent.updates}))
+            if not closes:
+                self._flush(metrics, written)  # rows whose evaluation is in
+                if self.agent.updates - last_ckpt[0] >= self.checkpoint_every:
+                    checkpoint()
+
+        def on_epoch(row: dict[str, float]) -> None:
+            self.pending[self.epoch] = row
+            self.pub_metrics.put(encode_metrics("learner", "epoch", {
+                k: v for k, v in row.items() if k != "success_rate"}))
+            if self.version < total:
+                self._pace_to_evaluation(metrics, written, stop_any)
+            self._flush(metrics, written)
+            checkpoint()
+
         finished = False
         try:
-            while self.version < total and not stop_any.is_set():
-                self._cycle(replay)
-                if self.version % cfg.n_cycles == 0:
-                    self._end_epoch(start)
-                    if self.version < total:
-                        self._pace_to_evaluation(metrics, written, stop_any)
-                self._flush(metrics, written)  # rows whose evaluation is in
-                if (self.version % cfg.n_cycles == 0
-                        or self.agent.updates - last_ckpt >= self.checkpoint_every):
-                    self.save_checkpoint(start)
-                    last_ckpt = self.agent.updates
+            self.loop.run(replay, on_cycle=on_cycle, on_epoch=on_epoch, stop=stop_any.is_set,
+                          wall_s=lambda: time.perf_counter() - start)
             finished = self.version >= total
             if finished:
                 self._await_evaluations(metrics, written, stop)
@@ -212,6 +217,43 @@ class LearnerServer:
                          self.epoch, self.version)
             metrics.close()
         return written
+
+    def _await_warmup(self, stop: bus.AnyEvent, timeout_s: float = 600.0) -> None:
+        """Before the first weights of a lock-step run: wait for the replay to hold the run's
+        warm-up (random_init) episodes and take its input statistics, so that the first policy
+        episodes act under them, as in Algorithm 2 (and `bher train`), not under the untrained
+        normalizer. An asynchronous run takes them if they are complete, and does not wait
+        (actors of some heads may come later)."""
+        quota = self.cfg.warmup_rounds() * self.cfg.cycle_episodes()
+        if quota == 0:
+            return
+        deadline, said = time.monotonic() + timeout_s, False
+        while not stop.is_set() and time.monotonic() < deadline:
+            try:
+                msg = decode(bus.request(self.session, self.keys.stats, encode(
+                    "stats", {"norm": True}), timeout=2.0), "stats")
+                stored = int(msg.get("warmup_stored", -1))
+                if stored < 0:  # a replay that does not say: go on without
+                    log.warning("the replay does not report its warm-up; the first weights "
+                                "act under the initial normalizer")
+                    return
+                if stored >= quota:
+                    norm = decode_norm(msg["norm"], self.spec)
+                    self.agent.set_normalizer(norm["o"], norm["g"])
+                    log.info("the replay holds the %d warm-up episodes; first weights under "
+                             "their statistics", stored)
+                    return
+                if not msg.get("lockstep"):  # asynchronous: actors need not wait for all heads
+                    return
+            except (bus.NoReply, bus.RemoteError, ProtocolError, KeyError) as exc:
+                log.debug("no warm-up statistics from the replay yet: %s", exc)
+            if not said:
+                log.info("waiting for the actors' warm-up episodes (%d) in the replay", quota)
+                said = True
+            time.sleep(0.1)
+        if not stop.is_set():
+            log.warning("no complete warm-up in the replay after %.0f s; the first weights act "
+                        "under the initial normalizer", timeout_s)
 
     def _fetch_evaluations(self) -> list[int] | None:
         """Ask the evaluator for every result it has and take those this run needs: evaluations
@@ -310,9 +352,7 @@ class LearnerServer:
             row["success_rate"] = math.nan if success is None else success
             metrics.write(row)
             written.append(row["success_rate"])
-            log.info("epoch %d: success %.3f  env steps %d  updates %d  %.0f steps/s  "
-                     "%.1f updates/s", row["epoch"], row["success_rate"], row["env_steps"],
-                     row["updates"], row["env_steps_per_s"], row["updates_per_s"])
+            log.info("%s", epoch_line(row))
 
     def save_checkpoint(self, start: float | None = None) -> Path:
         """The learner's checkpoint (learner/checkpoint.py) with the rows still waiting for an

@@ -13,6 +13,7 @@ import numpy as np
 from bher.common.config.settings import TrainConfig
 from bher.common.envs.registry import goal_layout
 from bher.common.nets.normalizer import Normalizer
+from bher.common.rundir import generator
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay import cher
 from bher.replay.energy import episode_probs, trajectory_energy
@@ -30,9 +31,13 @@ ScoreFn = Callable[[Transitions], np.ndarray]
 
 
 class ReplayCore:
-    def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn,
-                 rng: np.random.Generator) -> None:
-        self.cfg, self.spec, self.reward_fn, self.rng = cfg, spec, reward_fn, rng
+    def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn, seed: int) -> None:
+        """`seed`: the run's seed; the core draws from two streams of it, one for relabeling
+        (refills, the normalizer's goals) and one for minibatches, so that the order in which
+        the two sides ask never changes what the other draws."""
+        self.cfg, self.spec, self.reward_fn = cfg, spec, reward_fn
+        self.rng = generator(seed, "replay", "relabel")
+        self.sample_rng = generator(seed, "replay", "sample")
         self.original = EpisodeBuffer(cfg.replay.buffer_size, spec.horizon, spec.obs_dim,
                                       spec.goal_dim, spec.act_dim)
         self.her = HERBuffer(cfg.her_buffer_size(), spec.obs_dim, spec.goal_dim, spec.act_dim)
@@ -40,21 +45,25 @@ class ReplayCore:
         self.energy = np.zeros(self.original.capacity)  # HEREBP: per stored episode
         self.layout = goal_layout(cfg.env, spec.goal_dim)
         self.sampled = 0  # minibatch draws, for CHER's curriculum
-        self.inserted, self.succeeded = 0, 0.0  # episodes in, and the sum of their successes
+        # policy episodes in, and the sum of their successes; the warm-up's apart
+        self.inserted, self.succeeded = 0, 0.0
+        self.warmup_inserted = 0
         self.refill_due = 0.0  # transitions owed to B_h by the episodes inserted so far
         # Input statistics come from the data, so the replay owns them and hands them out.
         self.o_stats = Normalizer(spec.obs_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
         self.g_stats = Normalizer(spec.goal_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
 
-    def insert(self, episodes: Episodes, *, refill_credit: bool = True) -> None:
+    def insert(self, episodes: Episodes, *, warmup: bool = False) -> None:
         """Store whole episodes in B_o and update the normalizer with them (as baselines: the
         observations and hindsight-relabeled goals of the new episodes). Each episode owes B_h
-        its share of one cycle's refill (`refill_if_due`); warm-up episodes
-        (`refill_credit=False`) owe nothing."""
+        its share of one cycle's refill (`refill_if_due`); warm-up episodes (the authors'
+        random_init) owe nothing and are counted apart from the policy's."""
         slots = self.original.store(episodes)
-        self.inserted += episodes.n_episodes
-        self.succeeded += float(episodes.success.sum())
-        if refill_credit:
+        if warmup:
+            self.warmup_inserted += episodes.n_episodes
+        else:
+            self.inserted += episodes.n_episodes
+            self.succeeded += float(episodes.success.sum())
             self.refill_due += episodes.n_episodes * self.cfg.refill() / self.cfg.cycle_episodes()
         if self.cfg.replay.episode_priority == "energy":
             r = self.cfg.replay
@@ -76,12 +85,17 @@ class ReplayCore:
         self.her.push(tr, score(tr))
         return tr
 
+    @property
+    def refill_owed(self) -> bool:
+        """A cycle's worth of episodes is in since the last refill."""
+        return self.refill_due >= self.cfg.refill() - 1e-6
+
     def refill_if_due(self, score: ScoreFn) -> bool:
         """Algorithm 2, line 13, once a cycle's worth of episodes is in, however they arrived
         (one insert per cycle in `bher train`, one per actor and cycle on the bus)."""
-        n = self.cfg.refill()
-        if self.refill_due < n - 1e-6:
+        if not self.refill_owed:
             return False
+        n = self.cfg.refill()
         self.refill(score, n)
         self.refill_due -= n
         return True
@@ -90,8 +104,8 @@ class ReplayCore:
         """The counters a learner reads with every minibatch."""
         rel, orig = self.her.variance_by_origin()
         return {"inserted": self.inserted, "succeeded": self.succeeded,
-                "her_size": self.her.size, "her_variance_relabeled": rel,
-                "her_variance_original": orig}
+                "warmup_inserted": self.warmup_inserted, "her_size": self.her.size,
+                "her_variance_relabeled": rel, "her_variance_original": orig}
 
     def _episode_p(self) -> np.ndarray | None:
         if self.cfg.replay.episode_priority != "energy":
@@ -105,7 +119,7 @@ class ReplayCore:
         if rc.minibatch == "cher":
             return self._sample_cher(heads, batch_size)
         return self.her.sample(heads, batch_size, rc.priority, rc.temperature, rc.priority_eps,
-                               self.rng, weighted=rc.weight_by_priority)
+                               self.sample_rng, weighted=rc.weight_by_priority)
 
     def _sample_cher(self, heads: int, batch_size: int) -> Batch:
         rc = self.cfg.replay
@@ -114,7 +128,7 @@ class ReplayCore:
         for _ in range(heads):
             tr, ep, t = sample_future_indexed(
                 self.original, rc.cher_candidates * batch_size, rc.replay_k, self.reward_fn,
-                self.rng, self.relabel_all, self._episode_p())
+                self.sample_rng, self.relabel_all, self._episode_p())
             idx = cher.select(tr.g, self.original.g[ep, t], batch_size, lam)
             parts.append(Transitions(*(a[idx] for a in tr)))
         stacked = Transitions(*(np.stack(arrays) for arrays in zip(*parts, strict=True)))
@@ -123,35 +137,29 @@ class ReplayCore:
     # -- checkpoints ---------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        h = self.her
         return {
             "original": self.original.state_dict(),
-            "her": {"o": h.o[: h.size], "g": h.g[: h.size], "u": h.u[: h.size],
-                    "r": h.r[: h.size], "o2": h.o2[: h.size], "relabeled": h.relabeled[: h.size],
-                    "variance": h.variance[: h.size], "size": h.size, "next": h.next},
+            "her": self.her.state_dict(),
             "energy": self.energy[: self.original.size],
             "o_stats": self.o_stats.state_dict(), "g_stats": self.g_stats.state_dict(),
-            "rng": self.rng.bit_generator.state, "sampled": self.sampled,
-            "inserted": self.inserted, "succeeded": self.succeeded,
+            "rng": self.rng.bit_generator.state, "sample_rng": self.sample_rng.bit_generator.state,
+            "sampled": self.sampled, "inserted": self.inserted, "succeeded": self.succeeded,
+            "warmup_inserted": self.warmup_inserted,
             "refill_due": self.refill_due,
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.original.load_state_dict(state["original"])
-        h, s = self.her, state["her"]
-        n = int(s["size"])
-        if n > h.capacity:
-            raise ValueError(f"checkpoint holds {n} HER transitions, this B_h holds {h.capacity}")
-        for name in ("o", "g", "u", "r", "o2", "relabeled", "variance"):
-            getattr(h, name)[:n] = s[name]
-        h.size, h.next = n, int(s["next"])
-        h.changed()
+        self.her.load_state_dict(state["her"])
         self.energy[: self.original.size] = state["energy"]
         self.o_stats.load_state_dict(state["o_stats"])
         self.g_stats.load_state_dict(state["g_stats"])
         self.rng.bit_generator.state = state["rng"]
+        if "sample_rng" in state:  # snapshots from before the two streams: one generator
+            self.sample_rng.bit_generator.state = state["sample_rng"]
         self.sampled = int(state["sampled"])
         # snapshots written before the core kept these counters: the service passes its own
         self.inserted = int(state.get("inserted", self.original.size))
         self.succeeded = float(state.get("succeeded", 0.0))
         self.refill_due = float(state.get("refill_due", 0.0))
+        self.warmup_inserted = int(state.get("warmup_inserted", 0))

@@ -62,8 +62,31 @@ class HERBuffer:
                                            self.relabeled), strict=True))
 
     def changed(self) -> None:
-        """Call after writing the arrays directly (a checkpoint's load)."""
+        """Drop what was derived from the contents (after any change of them)."""
         self._derived.clear()
+
+    _ARRAYS = ("o", "g", "u", "r", "o2", "relabeled", "variance")
+
+    def state_dict(self) -> dict[str, Any]:
+        n = self.size
+        return {**{name: getattr(self, name)[:n] for name in self._ARRAYS},
+                "size": n, "next": self.next}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        n, nxt = int(state["size"]), int(state["next"])
+        if not 0 <= n <= self.capacity or not 0 <= nxt < max(1, self.capacity):
+            raise ValueError(f"checkpoint holds {n} HER transitions (next {nxt}), this B_h "
+                             f"holds {self.capacity}")
+        arrays = {name: np.asarray(state[name]) for name in self._ARRAYS}
+        for name, arr in arrays.items():  # all checked before any is written
+            mine = getattr(self, name)
+            if arr.shape != (n, *mine.shape[1:]):
+                raise ValueError(f"checkpoint's B_h {name} has shape {arr.shape}, expected "
+                                 f"{(n, *mine.shape[1:])}")
+        for name, arr in arrays.items():
+            getattr(self, name)[:n] = arr
+        self.size, self.next = n, nxt
+        self.changed()
 
     def probs(self, mode: str, temperature: float, eps: float) -> np.ndarray:
         return self._distribution(mode, temperature, eps)[0]

@@ -10,8 +10,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from bher.common.bus.process import Context, ProcessArgs, run_process
 from bher.common.config.flags import Flag, Sync, Tolerance, parse
+from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("The BHER replay server: the original buffer B_o, 'future' relabeling, Q-variance "
                "scoring with the learner's critic, the prioritized HER buffer B_h and the "
@@ -31,6 +31,8 @@ class ReplayArgs(ProcessArgs):
     """Keep nothing on disk (an acknowledged episode dies with the process)."""
     checkpoint_every: Annotated[float, tyro.conf.arg(metavar="SECONDS")] = 60.0
     """Seconds between replay checkpoints (the log covers the time between)."""
+    log_segment_bytes: Annotated[int, tyro.conf.arg(metavar="BYTES")] = 64 << 20
+    """Size past which the episode log moves on to a new segment file."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
@@ -45,7 +47,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     server = ReplayServer(ctx.cfg, ctx.spec, env.compute_reward, session, ctx.keys,
                           tolerance=tolerance, ident=args.id,
                           device=str(resolve_device(ctx.cfg.agent.device)),
-                          data_dir=data_dir, checkpoint_s=args.checkpoint_every)
+                          data_dir=data_dir, checkpoint_s=args.checkpoint_every,
+                          segment_bytes=args.log_segment_bytes)
     try:
         server.serve(stop)
     finally:

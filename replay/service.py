@@ -1,26 +1,20 @@
 """The replay server on the bus: a thin shell around ReplayCore, the rate limiter and the scorer.
 
 One thread owns all state. Zenoh callbacks only enqueue; requests that the rate limiter holds
-back are parked and retried after every change, and answered 'busy' after `park_s` so the
-client asks again (its query never times out while it is merely being held back).
-
-Durability (with a data directory): every accepted insert is appended to an episode log and the
-log is fsynced once per batch of inserts *before* they are acknowledged; a checkpoint of B_o,
-B_h, the rate limiter and the dedup table is written every `checkpoint_s` and at shutdown. On
-start the replay loads the checkpoint and replays the log past it, so nothing acknowledged is
-lost, even to SIGKILL.
+back are parked (`admission.Parking`) and retried after every change, and answered 'busy' after
+`park_s` so the client asks again (its query never times out while it is merely being held
+back). Which inserts are stored is `admission`'s; what is kept on disk, with a data directory,
+is `durability`'s: every accepted insert is in the episode log, fsynced before it is
+acknowledged, and a restart restores everything acknowledged, even after SIGKILL.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import threading
 import time
-import zipfile
-import zlib
-from collections import Counter, deque
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -44,26 +38,17 @@ from bher.common.bus.messages import (
 )
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
-from bher.common.config.settings import TrainConfig
-from bher.common.rundir import derived_seed
+from bher.common.config.settings import TrainConfig, rows_for
 from bher.common.types import EnvSpec
-from bher.replay import snapshot
-from bher.replay.core import ReplayCore
-from bher.replay.episode_log import EpisodeLog, LogPosition
+from bher.replay import faults
+from bher.replay.admission import Admission, Parked, Parking
+from bher.replay.build import make_replay
+from bher.replay.durability import SAMPLED_RECORD, Durability
 from bher.replay.rate_limiter import RateLimiter
 from bher.replay.relabel import RewardFn
-from bher.replay.scorer import VarianceScorer
+from bher.replay.staging import RoundStage
 
 log = logging.getLogger("bher.replay")
-
-
-MAX_DEDUP_ENTRIES = 4096
-"""(actor, instance) pairs whose last sequence number is kept for deduplication; a restarted
-actor is a new instance, so the table would otherwise grow with every restart."""
-
-SAMPLED_RECORD = encode("sampled", {})
-"""Episode-log record of one minibatch served: replayed on restart, it restores the rate
-limiter's sample count exactly (the batch's contents are not needed again)."""
 
 
 class ReplayServer:
@@ -71,41 +56,44 @@ class ReplayServer:
                  session: zenoh.Session, keys: Keys, *, tolerance: float, ident: str = "0",
                  park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
                  data_dir: Path | None = None, checkpoint_s: float = 60.0,
-                 max_parked: int = 4096, min_free_bytes: int = 16 << 20) -> None:
+                 max_parked: int = 4096, min_free_bytes: int = 16 << 20,
+                 segment_bytes: int = 64 << 20) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
-        rng = np.random.default_rng(derived_seed(cfg.seed, "replay"))
-        self.core = ReplayCore(cfg, spec, reward_fn, rng)
-        self.scorer = VarianceScorer(spec, cfg.agent, (self.core.o_stats, self.core.g_stats),
-                                     device)
+        self.core, self.scorer = make_replay(cfg, spec, reward_fn, device)
+        # --sync: each round's inserts stored together, in head order (as bher train does)
+        self.stage: RoundStage[tuple[InsertRequest, bytes]] | None = (
+            RoundStage(rows_for(list(range(cfg.agent.heads)), cfg)) if tolerance == 0 else None)
+        self._restoring = False
         self.critic = WeightsFollower(session, keys.critic_weights, "critic",
                                       self.scorer.critic.state_dict(),
                                       self.scorer.norm.state_dict(),
                                       lambda w: self.scorer.load(w.params, w.version))
         self.limiter = RateLimiter(cfg.cycle_episodes(), cfg.n_batches, tolerance)
-        self.park_s, self.stats_every_s = park_s, stats_every_s
+        self.stats_every_s = stats_every_s
         self.errors: Counter[str] = Counter()
         self.counts: Counter[str] = Counter()
         self.wait_s: Counter[str] = Counter()
-        self.last_seq: dict[tuple[str, str], int] = {}  # (actor, instance): last acknowledged
-        self.inserts_by_actor: Counter[str] = Counter()
         # random_init episodes: stored outside the rate limiter's count, up to this run's share
-        self.warmup_quota = cfg.warmup_rounds() * cfg.cycle_episodes()
-        self.warmup_inserted = 0
+        self.admission = Admission(cfg.warmup_rounds() * cfg.cycle_episodes())
+        self.inserts_by_actor: Counter[str] = Counter()
         # cycles between the weights that played an episode and the critic that scored it
         self.lag_last = self.lag_sum = self.lag_max = 0
         self.samples_by_learner: Counter[str] = Counter()
-        self.parked: deque[tuple[str, zenoh.Query, Any, float]] = deque()
-        self.max_parked = max_parked
+        self.parking = Parking(max_parked, park_s)
         self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
         self.stopped = threading.Event()
         self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
-        self.log: EpisodeLog | None = None
+        self.store: Durability | None = None
         self.restored = {"checkpoint_episodes": 0, "log_episodes": 0, "log_samples": 0}
-        self.min_free_bytes = min_free_bytes
-        self._disk_full = False
         if data_dir is not None:
-            self.log = EpisodeLog(Path(data_dir) / "log")
-            self._restore()
+            faults.arm()  # test-only: unset in production
+            self.store = Durability(Path(data_dir), min_free_bytes=min_free_bytes,
+                                    segment_bytes=segment_bytes)
+            try:
+                self._restore()
+            except BaseException:
+                self.store.close()
+                raise
         # every key refuses, before copying it, a message bigger than a valid one can be
         small = bus.SMALL_MESSAGE_BYTES
         self.inbox = bus.Inbox(session)
@@ -127,34 +115,56 @@ class ReplayServer:
         if query is not None:
             bus.reply_error(query, error_reply(exc.code, str(exc)))
 
-    def _apply_insert(self, req: InsertRequest) -> None:
-        """Store an accepted insert (also when replaying the log after a restart)."""
+    def _apply_insert(self, req: InsertRequest, raw: bytes = b"") -> None:
+        """Count an accepted insert and store it (also when replaying the log after a
+        restart); under --sync it is stored once its round is complete."""
         n = req.episodes.n_episodes
-        # warm-up episodes owe B_h no refill and the learner no cycle (bher train's random_init)
-        self.core.insert(req.episodes, refill_credit=not req.warmup)
-        if req.warmup:
-            self.warmup_inserted += n
-        else:
+        if not req.warmup:
             self.limiter.insert(n)
         self.inserts_by_actor[req.actor] += n
-        key = (req.actor, req.instance)
-        self.last_seq.pop(key, None)  # most recently inserting last: the oldest go first
-        self.last_seq[key] = req.seq
-        while len(self.last_seq) > MAX_DEDUP_ENTRIES:
-            self.last_seq.pop(next(iter(self.last_seq)))
-        self.core.refill_if_due(self.scorer)
+        self.admission.stored(req)
+        if self.stage is None:
+            # warm-up episodes owe B_h no refill and the learner no cycle (random_init)
+            self.core.insert(req.episodes, warmup=req.warmup)
+            self.core.refill_if_due(self.scorer)
+        else:
+            self.stage.add(req.heads, req.episodes, req.warmup, (req, raw))
+            self._store_rounds()
+
+    def _store_rounds(self) -> None:
+        """--sync: store every complete round; refill B_h once the critic of the round's
+        version is in (Algorithm 2 scores cycle c's refill with the critic after c - 1 cycles,
+        published with the weights the round was played with)."""
+        assert self.stage is not None
+        while True:
+            if self.core.refill_owed:
+                if self._awaits_critic() and not self._restoring:
+                    return  # retried when the critic arrives
+                self.core.refill_if_due(self.scorer)
+            rnd = self.stage.pop_round()
+            if rnd is None:
+                return
+            self.core.insert(rnd.episodes, warmup=rnd.warmup)
+
+    def _awaits_critic(self) -> bool:
+        return (self.stage is not None and self.core.refill_owed
+                and self.scorer.version < self.core.inserted // self.cfg.cycle_episodes() - 1)
+
+    def _round_pending(self) -> bool:
+        """--sync: inserts that are not stored yet, or a refill that waits for its critic."""
+        return self.stage is not None and (
+            len(self.stage) > 0 or self.core.refill_owed)
 
     def _try_insert(self, query: zenoh.Query, item: tuple[InsertRequest, bytes],
                     since: float) -> bool:
         req, raw = item
-        if req.seq <= self.last_seq.get((req.actor, req.instance), -1):  # a resend
+        if self.admission.is_duplicate(req):  # a resend
             self.counts["duplicate_inserts"] += 1
             self._acks.append((query, encode("insert_ok", {
                 "stored": 0, "duplicate": True, "seq": req.seq,
                 "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
             return True
-        if req.warmup and self.warmup_inserted + req.episodes.n_episodes > self.warmup_quota:
-            # the run's warm-up is complete (e.g. a restarted actor plays it again): not stored
+        if self.admission.beyond_warmup(req):  # the run's warm-up is complete: not stored
             self.counts["warmup_beyond_quota"] += 1
             self._acks.append((query, encode("insert_ok", {
                 "stored": 0, "duplicate": False, "seq": req.seq,
@@ -162,15 +172,15 @@ class ReplayServer:
             return True
         if not req.warmup and not self.limiter.can_insert(req.episodes.n_episodes):
             return False
-        if self.log is not None and not self._disk_room(len(raw)):
+        if self.store is not None and not self.store.has_room(len(raw)):
             self.errors["disk_full"] += 1
             bus.reply_error(query, error_reply(
                 "disk_full", f"the replay's data directory {self.data_dir} is full: the insert "
                 "was not stored; send it again once there is room"))
             return True
-        if self.log is not None:
-            self.log.append(raw)  # durable before the acknowledgement goes out
-        self._apply_insert(req)
+        if self.store is not None:
+            self.store.append_insert(raw)  # durable before the acknowledgement goes out
+        self._apply_insert(req, raw)
         if not req.warmup:  # random actions: no policy to lag
             self.lag_last = max(0, self.scorer.version - req.version)  # a resumed learner: lower
             self.lag_sum += self.lag_last
@@ -183,44 +193,29 @@ class ReplayServer:
             "total_episodes": self.limiter.inserted, "waited_s": waited})))
         return True
 
-    def _disk_room(self, n_bytes: int) -> bool:
-        """Room on the data directory's disk for n_bytes more of log, with a reserve: inserts
-        are refused (not crashed on) while the disk is full, and taken again after."""
-        st = os.statvfs(self.data_dir)  # type: ignore[arg-type]
-        ok = st.f_bavail * st.f_frsize >= n_bytes + self.min_free_bytes
-        if ok == self._disk_full:  # a change: say it once
-            self._disk_full = not ok
-            (log.error if not ok else log.info)(
-                "data directory %s: %s", self.data_dir,
-                "disk full, refusing inserts (samples are still served)" if not ok
-                else "room again, taking inserts")
-        return ok
-
     def _flush_acks(self) -> None:
         """Group commit: one fsync for every insert handled since the last flush, then acks."""
         if not self._acks:
             return
-        if self.log is not None:
-            self.log.sync()
+        if self.store is not None:
+            self.store.sync()
         for query, payload in self._acks:
             bus.reply(query, payload)
         self._acks.clear()
 
     def _park(self, kind: str, query: zenoh.Query, req: Any, since: float) -> None:
-        if len(self.parked) >= self.max_parked:  # bounded: a flood cannot grow memory
+        if not self.parking.park(Parked(kind, query, req, since)):
             self.counts[f"busy_{kind}"] += 1
             bus.reply(query, encode("busy", {"waited_s": 0.0}))
-        else:
-            self.parked.append((kind, query, req, since))
 
     def _reply_after_sync(self, query: zenoh.Query, payload: bytes) -> None:
-        if self.log is not None:
+        if self.store is not None:
             self._acks.append((query, payload))  # after the fsync of this batch (_flush_acks)
         else:
             bus.reply(query, payload)
 
     def _try_sample(self, query: zenoh.Query, req: SampleRequest, since: float) -> bool:
-        if not self.limiter.can_sample() or self.core.her.size == 0:
+        if not self.limiter.can_sample() or self.core.her.size == 0 or self._round_pending():
             return False
         batch = self.core.sample(req.heads, req.batch_size)
         self.limiter.sample()
@@ -230,8 +225,8 @@ class ReplayServer:
                         ", ".join(map(repr, self.samples_by_learner)))
         if req.learner in self.samples_by_learner or len(self.samples_by_learner) < 64:
             self.samples_by_learner[req.learner] += 1  # bounded: ids come from the wire
-        if self.log is not None:  # the limiter's sample count survives a crash too
-            self.log.append(SAMPLED_RECORD)
+        if self.store is not None:  # the limiter's sample count survives a crash too
+            self.store.append_sampled()
         waited = time.monotonic() - since
         self.wait_s["sample"] += waited
         info = {**self.core.info(), "waited_s": waited, "sampled": self.limiter.sampled,
@@ -240,20 +235,26 @@ class ReplayServer:
         self._reply_after_sync(query, encode_batch(batch, norm, info))
         return True
 
-    def stats(self, digest: bool = False) -> dict[str, Any]:
+    def stats(self, digest: bool = False, norm: bool = False) -> dict[str, Any]:
         rel, orig = self.core.her.variance_by_origin()
         extra: dict[str, Any] = {"original_digest": self.digest()} if digest else {}
+        if norm:  # the learner's first weights act under the warm-up's statistics
+            extra["norm"] = encode_norm(self.core.o_stats.state_dict(),
+                                        self.core.g_stats.state_dict())
         return {**extra,
             "restored_checkpoint_episodes": self.restored["checkpoint_episodes"],
             "restored_log_episodes": self.restored["log_episodes"],
             "restored_log_samples": self.restored["log_samples"],
-            "log_bytes": self.log.size_bytes() if self.log is not None else 0,
+            **(self.store.stats() if self.store is not None else
+               {"log_bytes": 0, "log_damage": 0, "log_damaged_bytes": 0}),
             "inserted_episodes": self.limiter.inserted, "sampled_batches": self.limiter.sampled,
-            "warmup_episodes": self.warmup_inserted,
+            "warmup_episodes": self.admission.warmup_inserted,
+            "warmup_stored": self.core.warmup_inserted,
+            "warmup_quota": self.admission.warmup_quota, "lockstep": self.stage is not None,
             "original_episodes": self.core.original.size,
             "original_transitions": self.core.original.n_transitions,
             "her_size": self.core.her.size, "critic_version": self.scorer.version,
-            "parked": len(self.parked), "busy_inserts": self.counts["busy_insert"],
+            "parked": len(self.parking), "busy_inserts": self.counts["busy_insert"],
             "busy_samples": self.counts["busy_sample"], "inbox_dropped": self.inbox.dropped,
             "errors": dict(self.errors),
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
@@ -273,10 +274,11 @@ class ReplayServer:
         if name == "stats":
             raw = bus.query_payload(item)
             try:
-                want_digest = bool(raw) and bool(decode(raw, "stats").get("digest"))
+                asked = decode(raw, "stats") if raw else {}
             except ProtocolError as exc:
                 return self._fault(item, exc, "stats request")
-            bus.reply(item, encode("stats", self.stats(want_digest)))
+            bus.reply(item, encode("stats", self.stats(bool(asked.get("digest")),
+                                                       bool(asked.get("norm")))))
         elif name == "insert":
             raw = bus.query_payload(item)
             try:
@@ -302,6 +304,8 @@ class ReplayServer:
                 self.critic.offer(item)
             except ProtocolError as exc:
                 return self._fault(None, exc, "critic weights")
+            if self.stage is not None:
+                self._store_rounds()  # a refill may have waited for this critic
         elif name == "control":
             try:
                 if decode_control(item) == "stop":
@@ -312,20 +316,13 @@ class ReplayServer:
 
     def _retry_parked(self) -> None:
         """Serve what the limiter now allows; answer 'busy' to what waited too long."""
-        progress = True
-        while progress and self.parked:
-            progress = False
-            for _ in range(len(self.parked)):
-                kind, query, req, since = self.parked.popleft()
-                served = (self._try_insert(query, req, since) if kind == "insert"
-                          else self._try_sample(query, req, since))
-                if served:
-                    progress = True
-                elif time.monotonic() - since > self.park_s:
-                    self.counts[f"busy_{kind}"] += 1
-                    bus.reply(query, encode("busy", {"waited_s": time.monotonic() - since}))
-                else:
-                    self.parked.append((kind, query, req, since))
+        def serve(p: Parked) -> bool:
+            return (self._try_insert(p.query, p.req, p.since) if p.kind == "insert"
+                    else self._try_sample(p.query, p.req, p.since))
+
+        for p in self.parking.retry(serve):
+            self.counts[f"busy_{p.kind}"] += 1
+            bus.reply(p.query, encode("busy", {"waited_s": time.monotonic() - p.since}))
 
     def fetch_critic(self) -> None:
         """Late start: ask the learner's queryable for the current critic (if it is up)."""
@@ -340,6 +337,7 @@ class ReplayServer:
         self.fetch_critic()
         next_stats = time.monotonic() + self.stats_every_s
         next_checkpoint = time.monotonic() + self.checkpoint_s
+        next_fetch = time.monotonic() + 2.0
         while not (stop.is_set() or self.stopped.is_set()):
             item = self.inbox.get(timeout=0.05)
             handled = 0
@@ -347,15 +345,22 @@ class ReplayServer:
                 self._safe_handle(item)
                 handled += 1
                 item = self.inbox.get(0.0) if handled < 64 else None
-            if self.parked:
+            if self._awaits_critic() and time.monotonic() >= next_fetch:
+                # a lock-step refill waits for a critic whose publication this replay missed
+                # (it started, or restarted, after it): ask the learner for its latest
+                self.fetch_critic()
+                self._store_rounds()
+                next_fetch = time.monotonic() + 2.0
+            if len(self.parking):
                 self._retry_parked()
             self._flush_acks()
-            if self.log is not None and time.monotonic() >= next_checkpoint:
+            if self.store is not None and time.monotonic() >= next_checkpoint:
                 self.checkpoint()
                 next_checkpoint = time.monotonic() + self.checkpoint_s
             if time.monotonic() >= next_stats:
                 self.metrics_pub.put(encode_metrics("replay", "stats", {
-                    k: v for k, v in self.stats().items() if isinstance(v, int | float)}))
+                    k: v for k, v in self.stats().items()
+                    if isinstance(v, int | float) and not isinstance(v, bool)}))
                 next_stats = time.monotonic() + self.stats_every_s
 
     def _safe_handle(self, item: tuple[str, Any]) -> None:
@@ -381,81 +386,88 @@ class ReplayServer:
 
     def checkpoint(self) -> None:
         """Snapshot everything; the log restarts in a new segment and older ones go."""
-        if self.log is None:
+        if self.store is None:
             return
         t0 = time.monotonic()
         self._flush_acks()
-        self.log.sync()
-        self.log._rotate()
-        pos = self.log.position()
-        state = {"core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
-                 "last_seq": [[a, i, s] for (a, i), s in self.last_seq.items()],
-                 "inserts_by_actor": dict(self.inserts_by_actor),
-                 "warmup_inserted": self.warmup_inserted,
-                 "log_segment": pos.segment,
-                 "log_offset": pos.offset}
-        try:
-            size = snapshot.save(Path(self.data_dir) / "replay.npz", state)  # type: ignore[arg-type]
-        except OSError as exc:  # e.g. a full disk: the log still holds every acknowledged insert
-            log.error("checkpoint failed (%s); the episode log keeps everything, retrying at the "
-                      "next checkpoint", exc)
-            Path(self.data_dir, "replay.npz.tmp").unlink(missing_ok=True)
-            return
-        self.log.drop_before(pos)
-        log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
-                 size / 1e6, time.monotonic() - t0)
+        size = self.store.checkpoint(lambda: {
+            "core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
+            **self.admission.state_dict(), "inserts_by_actor": dict(self.inserts_by_actor),
+            # --sync: acknowledged inserts of an incomplete round, stored on restore
+            "staged": {str(i): np.frombuffer(raw, np.uint8) for i, (_, raw) in
+                       enumerate(self.stage.items() if self.stage is not None else [])}})
+        if size is not None:
+            log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
+                     size / 1e6, time.monotonic() - t0)
+
+    def _restage(self, staged: dict[str, Any]) -> None:
+        """The checkpoint's inserts of an incomplete lock-step round: counted already, so they
+        are held (or, for a replay that is not lock-step now, stored) without counting."""
+        if staged and self.stage is None:
+            log.warning("the checkpoint holds %d inserts of an incomplete lock-step round; "
+                        "this replay is not lock-step: storing them now", len(staged))
+        for i in sorted(staged, key=int):
+            raw = bytes(staged[i])
+            try:
+                req = decode_insert(raw, self.spec, self.cfg.agent.heads,
+                                    self.cfg.cycle_episodes())
+            except ProtocolError as exc:
+                raise self.store.unreadable(exc) from None  # type: ignore[union-attr]
+            if self.stage is None:
+                self.core.insert(req.episodes, warmup=req.warmup)
+            else:
+                self.stage.add(req.heads, req.episodes, req.warmup, (req, raw))
 
     def _restore(self) -> None:
-        assert self.log is not None and self.data_dir is not None
-        path = Path(self.data_dir) / "replay.npz"
-        pos = LogPosition(0, 0)
-        if path.exists():
-            try:
-                state = snapshot.load(path)
+        assert self.store is not None
+        state, pos = self.store.load_checkpoint()
+        if state is not None:
+            try:  # any field missing or out of shape: one clear error, no traceback
                 self.core.load_state_dict(state["core"])
                 self.limiter.load_state_dict(state["limiter"])
-            except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile,
-                    zlib.error) as exc:
-                raise ValueError(f"cannot restore the replay from {path}: "
-                                 f"{type(exc).__name__}: {exc} (damaged, or a checkpoint of "
-                                 "another configuration? move the data directory away to "
-                                 "start afresh)") from None
-            self.last_seq = {(a, i): int(s) for a, i, s in state["last_seq"]}
-            self.inserts_by_actor = Counter(state["inserts_by_actor"])
-            self.warmup_inserted = int(state.get("warmup_inserted", 0))  # absent before warm-up
-            if "inserted" not in state["core"]:  # a snapshot from before the core counted
-                self.core.inserted = self.limiter.inserted
-                self.core.refill_due = float(state.get("refill_due", 0.0))
-            pos = LogPosition(int(state["log_segment"]), int(state["log_offset"]))
+                self.admission.load_state_dict(state)
+                self.inserts_by_actor = Counter({str(a): int(n) for a, n in
+                                                 state["inserts_by_actor"].items()})
+                if "inserted" not in state["core"]:  # a snapshot from before the core counted
+                    self.core.inserted = self.limiter.inserted
+                    self.core.refill_due = float(state.get("refill_due", 0.0))
+            except (KeyError, ValueError, TypeError, AttributeError) as exc:
+                raise self.store.unreadable(exc) from None
             self.restored["checkpoint_episodes"] = self.core.original.size
-        segments = self.log.segments()
-        if not path.exists() and segments and segments[0] > 0:
-            log.error("%s is missing but the episode log starts at segment %d: the inserts of "
-                      "the earlier segments, which only that checkpoint held, are lost; "
-                      "restoring what the log has", path, segments[0])
+            self._restage(state.get("staged", {}))
         replayed = 0
-        for payload in self.log.read_from(pos):
+        self._restoring = True  # refills due in the log are made with the critic there is
+        if self.stage is not None:
+            self._store_rounds()
+        for where, payload in self.store.records_from(pos):
             if payload == SAMPLED_RECORD:
                 self.limiter.sample()
                 self.restored["log_samples"] += 1
                 continue
-            req = decode_insert(payload, self.spec, self.cfg.agent.heads,
-                                self.cfg.cycle_episodes())
-            self._apply_insert(req)
+            try:
+                req = decode_insert(payload, self.spec, self.cfg.agent.heads,
+                                    self.cfg.cycle_episodes())
+            except ProtocolError as exc:  # its CRC holds: written so, not damaged
+                raise ValueError(
+                    f"episode log {self.store.describe(where)}: a record that is not an insert "
+                    f"this replay takes ({exc.code}: {exc}); written by another program or "
+                    "for another configuration? move the data directory away to start "
+                    "afresh") from None
+            self._apply_insert(req, payload)
             replayed += req.episodes.n_episodes
+        self._restoring = False
         self.restored["log_episodes"] = replayed
-        if path.exists() or replayed:
+        if state is not None or replayed:
             log.info("restored %d episodes from the checkpoint and %d from the log (%d inserted "
                      "in all)", self.restored["checkpoint_episodes"], replayed,
                      self.limiter.inserted)
 
     def close(self) -> None:
         self._flush_acks()
-        for _, query, _, _ in self.parked:
-            bus.reply(query, encode("busy", {"waited_s": 0.0}))
-        self.parked.clear()
-        if self.log is not None:
+        for p in self.parking.drain():
+            bus.reply(p.query, encode("busy", {"waited_s": 0.0}))
+        if self.store is not None:
             self.checkpoint()
-            self.log.close()
+            self.store.close()
         self.inbox.close()
         bus.undeclare_all([self.metrics_pub, self.token])

@@ -1,12 +1,13 @@
 """Replay checkpoints as one .npz file (numpy arrays and a JSON header; never pickle).
 
-Nested dicts are flattened to "a/b/c" keys; scalars, lists and dicts that are not arrays go to
-the JSON header. Written with `atomic_write` (temporary file, fsync, rename).
+Nested dicts are flattened to "a/b/c" keys; scalars, lists, empty dicts and the rng state go
+to the JSON header (an empty dict stays in it: a replay stopped before its first insert writes
+empty counters and must find them again). Written with `atomic_write` (temporary file, fsync,
+rename), straight into the file: no copy of B_o in memory.
 """
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ def _flatten(tree: dict[str, Any], prefix: str, arrays: dict[str, np.ndarray],
         name = f"{prefix}{key}"
         if isinstance(value, np.ndarray):
             arrays[name] = value
-        elif isinstance(value, dict) and key != "rng":
+        elif isinstance(value, dict) and value and not key.endswith("rng"):  # rng: JSON
             _flatten(value, f"{name}/", arrays, meta)
         else:
             meta[name] = value
@@ -35,11 +36,8 @@ def save(path: Path, state: dict[str, Any]) -> int:
     meta: dict[str, Any] = {}
     _flatten(state, "", arrays, meta)
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    data = buf.getvalue()
-    atomic_write(path, data)
-    return len(data)
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    return path.stat().st_size
 
 
 def load(path: Path) -> dict[str, Any]:

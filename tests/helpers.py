@@ -5,7 +5,30 @@ from __future__ import annotations
 import subprocess
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
+
+
+class LoggedProcs:
+    """Processes a test starts, each writing LOG_DIR/<name>.log; subclasses start them."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def log(self, name: str) -> str:
+        return (self.log_dir / f"{name}.log").read_text(errors="replace")
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {n} (rc {p.poll()}) ---\n{self.log(n)[-1500:]}"
+                         for n, p in self.procs.items())
+
+    def wait_log(self, name: str, text: str, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while text not in self.log(name):
+            if self.procs[name].poll() is not None or time.monotonic() > end:
+                raise AssertionError(f"{name}: no {text!r}\n{self.logs()}")
+            time.sleep(0.1)
 
 
 def wait_for(pred: Callable[[], Any], timeout: float, what: str) -> Any:

@@ -197,3 +197,23 @@ def test_learner_survives_metrics_it_cannot_use(services) -> None:
     assert learner._evals == {1: 0.25}
     assert decode(bus.request(s, KEYS.policy_weights, None, timeout=5.0))["type"] == "weights"
     learner._evals.clear()  # the fixture is shared with the fuzz test
+
+
+def test_weights_and_evaluations_queries_beyond_64_kib_are_too_large(services) -> None:
+    """protocol §2.2: the learner's weights queryables and the evaluator's `evaluations` take at
+    most 64 KiB; a bigger query is answered too_large (once answered as any other), and a
+    small one is still served."""
+    from bher.actor.service import EvaluatorServer
+
+    replay, learner, s, spec, thread = services
+    evaluator = EvaluatorServer(replay.cfg, spec, s, KEYS)
+    try:
+        big = bytes(10 << 20)
+        for key in (KEYS.policy_weights, KEYS.critic_weights, KEYS.evaluations):
+            with pytest.raises(bus.RemoteError) as info:
+                bus.request(s, key, big, timeout=5.0)
+            assert info.value.code == "too_large", key
+            small = bus.request(s, key, None, timeout=5.0)
+            assert decode(small)["type"] in ("weights", "evaluations"), key
+    finally:
+        evaluator.close()

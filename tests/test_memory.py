@@ -7,13 +7,14 @@ from bher.common.config import memory
 from bher.common.config.settings import build_config
 from bher.common.types import EnvSpec
 from bher.learner.ddpg import MultiHeadDDPG
+from bher.replay import snapshot
 from bher.replay.core import ReplayCore
 
 
 def test_formula_matches_allocations() -> None:
     spec = EnvSpec(obs_dim=10, goal_dim=3, act_dim=4, max_u=1.0, horizon=50)
     cfg = resolve(build_config("FetchReach", overrides={"replay": {"buffer_size": 100_000}}), 50)
-    core = ReplayCore(cfg, spec, lambda a, g: np.zeros(a.shape[:-1]), np.random.default_rng(0))
+    core = ReplayCore(cfg, spec, lambda a, g: np.zeros(a.shape[:-1]), 0)
     b = core.original
     real_o = b.o.nbytes + b.ag.nbytes + b.g.nbytes + b.u.nbytes + core.energy.nbytes
     assert memory.original_buffer_bytes(cfg, spec) == real_o
@@ -25,3 +26,29 @@ def test_formula_matches_allocations() -> None:
     n_params = sum(p.numel() for p in agent.actor.parameters()) + sum(
         p.numel() for p in agent.critic.parameters())
     assert memory.learner_bytes(cfg, spec) == 4 * 4 * n_params
+
+
+def test_a_checkpoint_is_written_without_a_copy_of_the_buffers_in_memory(tmp_path) -> None:
+    """B_o full once cost about twice its formula in RSS while a checkpoint was written (the
+    whole .npz was built in memory first); now it goes straight into the file."""
+    import subprocess
+    import sys
+
+    # VmHWM: this process's peak RSS (ru_maxrss would carry pytest's own over the exec)
+    script = f"""
+import numpy as np
+from pathlib import Path
+from bher.replay import snapshot
+def peak():
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
+arrays = {{n: np.ones((2000, 51, 40), np.float32) for n in ("o", "ag")}}  # 32.6 MB, resident
+before = peak()
+snapshot.save(Path({str(tmp_path / "replay.npz")!r}), {{"core": {{"original": arrays}}, "n": 1}})
+print((peak() - before) / 1024)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    # numpy's zip writer buffers 16 MiB an array; a copy of the arrays would be 31 MiB more
+    assert float(out) < 24.0, f"the checkpoint raised the peak RSS by {out.strip()} MiB"
+    state = snapshot.load(tmp_path / "replay.npz")
+    assert state["core"]["original"]["o"].shape == (2000, 51, 40) and state["n"] == 1

@@ -21,11 +21,10 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from helpers import stop_processes
+from helpers import LoggedProcs, stop_processes
 
 from bher.learner.metrics import read_metrics
 
@@ -158,12 +157,8 @@ def network():
         assert PREFIX + "-" not in left, f"namespaces left behind: {left}"
 
 
-class Hosts:
+class Hosts(LoggedProcs):
     """Processes started in namespaces, with logs; all stopped in the end, pass or fail."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, ns: str, args: list[str], **env: str) -> None:
         environ = {k: v for k, v in os.environ.items() if not k.startswith("BHER_")}
@@ -173,20 +168,6 @@ class Hosts:
                 ["ip", "netns", "exec", ns, sys.executable, *args], stdout=fh,
                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ,
                 cwd=self.log_dir)
-
-    def log(self, name: str) -> str:
-        return (self.log_dir / f"{name}.log").read_text(errors="replace")
-
-    def logs(self) -> str:
-        return "\n".join(f"--- {n} (rc {p.poll()}) ---\n{self.log(n)[-1500:]}"
-                         for n, p in self.procs.items())
-
-    def wait_log(self, name: str, text: str, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while text not in self.log(name):
-            if self.procs[name].poll() is not None or time.monotonic() > end:
-                raise AssertionError(f"{name}: no {text!r}\n{self.logs()}")
-            time.sleep(0.1)
 
     def wait(self, name: str, timeout: float) -> int:
         try:

@@ -139,8 +139,8 @@ def test_policy_rows_use_their_own_heads() -> None:
     all_heads = policy.actor(x.expand(4, -1, -1)).detach().numpy()  # [K, n, act]
     for row, k in enumerate(heads):
         np.testing.assert_allclose(u[row], all_heads[k, row], rtol=1e-5, atol=1e-6)
-    rng = np.random.default_rng(0)
-    noisy = policy.act(o, g, heads, explore=True, rng=rng)
+    noisy = policy.act(o, g, heads, explore=True,
+                       rngs=[np.random.default_rng(i) for i in range(4)])
     assert noisy.shape == (4, 2) and np.all(np.abs(noisy) <= 1.0)
     assert not np.allclose(noisy, u)
 

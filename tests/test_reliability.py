@@ -212,8 +212,10 @@ def _run_tree(out: Path) -> list[int]:
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["bher run", "launcher"])
 def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: str) -> None:
-    """Children notice that the process above them is gone and stop cleanly, checkpointing."""
+    """Children notice that the process above them is gone and stop cleanly, checkpointing,
+    and the Zenoh shared-memory segments of the run are removed once they all have exited."""
     out = tmp_path / "run"
+    before = zenoh_segments()
     proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "200", "--out", str(out), "--no-progress"],
                             stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
@@ -234,6 +236,14 @@ def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: 
         for pid in _run_tree(out):
             subprocess.run(["kill", "-9", str(pid)])
     assert (out / "checkpoint.pt").exists() and (out / "replay" / "replay.npz").exists()
+
+    def orphans() -> list:
+        return [p for p in zenoh_segments() - before if is_orphan(p)]
+
+    try:  # the last process out removes them; a few seconds after the run tree is gone
+        wait_for(lambda: not orphans(), 20, "the run's shared-memory segments to go")
+    except AssertionError:
+        raise AssertionError(f"shared-memory segments left: {orphans()}") from None
 
 
 def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() -> None:

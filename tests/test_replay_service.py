@@ -13,8 +13,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from helpers import wait_for
 
-from bher.common.app.trainer import resolve
 from bher.common.bus import session as bus
 from bher.common.bus.codec import decode, encode
 from bher.common.bus.keys import Keys
@@ -24,7 +24,7 @@ from bher.common.bus.messages import (
     encode_sample_request,
     insert_bytes_bound,
 )
-from bher.common.config.settings import build_config
+from bher.common.config.settings import build_config, resolve
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.replay.service import ReplayServer
@@ -43,12 +43,28 @@ def replay(client) -> Iterator[tuple[ReplayServer, object, EnvSpec]]:
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
+    s = client()
+    _publish_critic(s, Keys("t"), spec, cfg, 0, server)
     try:
-        yield server, client(), spec
+        yield server, s, spec
     finally:
         stop.set()
         thread.join(timeout=5)
         server.close()
+
+
+def _publish_critic(session, keys: Keys, spec: EnvSpec, cfg, version: int = 0,
+                    server: ReplayServer | None = None) -> None:
+    """What the learner publishes after `version` cycles: lock-step refills wait for the
+    critic of their cycle's weights. With `server`, wait until it has taken it."""
+    from bher.common.bus.messages import encode_weights
+    from bher.common.nets.policy import make_critic, make_norm
+
+    session.put(keys.critic_weights, encode_weights(
+        "critic", version, 0, make_critic(spec, cfg.agent).state_dict(),
+        make_norm(spec, cfg.agent).state_dict(), "test-learner"))
+    if server is not None:
+        wait_for(lambda: server.scorer.version == version, 10, f"critic {version}")
 
 
 def _episodes(spec: EnvSpec, e: int, seed: int = 0) -> Episodes:
@@ -84,15 +100,18 @@ def test_insert_sample_and_lock_step_backpressure(replay) -> None:
         assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
         assert norm["o"]["count"] > 0 and info["her_size"] > 0
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # learner may not run ahead
-    assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
+    # cycle 2, played with weights 1: its refill is scored by critic 1
+    _publish_critic(s, keys, spec, server.cfg, 1, server)
+    assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 1))[
         "stored"] == 2
     # a resend of an acknowledged insert is acknowledged again but not stored twice
-    dup = _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))
+    dup = _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 1))
     assert dup["duplicate"] is True and dup["stored"] == 0
     # a restarted actor (new instance) starts again at seq 0, and is stored
     assert _ask(s, keys.sample, sample_req)["type"] == "batch"
     assert _ask(s, keys.sample, sample_req)["type"] == "batch"
-    fresh = _ask(s, keys.insert("a"), encode_insert("a", "i2", 0, [0, 1], _episodes(spec, 2, 2), 0))
+    _publish_critic(s, keys, spec, server.cfg, 2, server)
+    fresh = _ask(s, keys.insert("a"), encode_insert("a", "i2", 0, [0, 1], _episodes(spec, 2, 2), 2))
     assert fresh["stored"] == 2
     st = _stats(s)
     assert st["inserted_episodes"] == 6 and st["original_episodes"] == 6
@@ -159,7 +178,7 @@ def test_bad_messages_get_error_replies_are_counted_and_change_nothing(replay) -
     time.sleep(0.3)
     st = _stats(s)
     assert st["inserted_episodes"] == 0 and st["original_episodes"] == 0
-    assert st["her_size"] == 0 and st["critic_version"] == -1
+    assert st["her_size"] == 0 and st["critic_version"] == 0  # the fixture's critic only
     assert st["errors_total"] == len(_bad_inserts(spec)) + 2 + 3 + 1
     # and the replay still serves good requests
     ack = _ask(s, keys.insert("a"), encode_insert("a", "i1", 0, [0, 1], _episodes(spec, 2), 0))
@@ -217,9 +236,9 @@ def test_full_disk_refuses_inserts_keeps_sampling_and_recovers(small_disk, clien
 
 
 def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypatch) -> None:
-    import bher.replay.service as service
+    import bher.replay.admission as admission
 
-    monkeypatch.setattr(service, "MAX_DEDUP_ENTRIES", 3)
+    monkeypatch.setattr(admission, "MAX_DEDUP_ENTRIES", 3)
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
     cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K}}), T)
@@ -233,7 +252,7 @@ def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypat
             ack = _ask(s, Keys("t").insert("a"), encode_insert("a", f"inst{i}", 0, [0, 1],
                                                           _episodes(spec, 2, i), 0))
             assert ack["type"] == "insert_ok" and not ack["duplicate"]
-        assert list(server.last_seq) == [("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
+        assert list(server.admission.last_seq) == [("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
         again = _ask(s, Keys("t").insert("a"), encode_insert("a", "inst4", 0, [0, 1],
                                                         _episodes(spec, 2, 4), 0))
         assert again["duplicate"]  # the latest instances are still deduplicated
@@ -262,6 +281,7 @@ def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share
         stop = threading.Event()
         thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
         thread.start()
+        _publish_critic(client(), keys, spec, cfg, 0, server)
 
         def close() -> None:
             stop.set()
@@ -314,3 +334,99 @@ def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share
         assert late["stored"] == 0
     finally:
         close()
+
+
+def test_ids_outside_the_key_alphabet_are_refused_and_store_nothing(replay) -> None:
+    """An actor id is a key chunk (protocol §1.2): `*` on the wildcard key itself once stored
+    an insert under the id `*`; ids with `# ? $ *` or spaces have no key of their own."""
+    server, s, spec = replay
+    ep = _episodes(spec, 1)
+    for key_actor, actor, instance in [("*", "*", "i1"), ("**", "**", "i1"),
+                                       ("a", "a", "in stance"), ("a", "a", "i#1"),
+                                       ("a", "a", "*")]:
+        key = f"{Keys('t').root}/replay/insert/{key_actor}"
+        with pytest.raises(bus.RemoteError) as info:
+            bus.request(s, key, encode_insert(actor, instance, 0, [0], ep, 0), timeout=5.0)
+        assert info.value.code == "bad_field", (key_actor, instance, str(info.value))
+    for bad in ("a#b", "a?b", "a$b", "a b", "-a", "x" * 65):
+        with pytest.raises(bus.RemoteError) as info:  # on a valid key, naming another id
+            bus.request(s, Keys("t").insert("a"), encode_insert(bad, "i1", 0, [0], ep, 0),
+                        timeout=5.0)
+        assert info.value.code == "bad_field"
+    st = _stats(s)
+    assert st["original_episodes"] == 0 and st["inserts_by_actor"] == {}
+    assert _ask(s, Keys("t").insert("a.b_c-1"), encode_insert("a.b_c-1", "0f3a", 0, [0], ep,
+                                                              0))["stored"] == 1
+
+
+def _serve_in_thread(server: ReplayServer):
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+
+    def close() -> None:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
+    return close
+
+
+def _point_server(client, data_dir: Path, **kw) -> ReplayServer:
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+                                                             "n_batches": 2}), T)
+    return ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
+                        park_s=0.3, data_dir=data_dir, **kw)
+
+
+def test_a_replay_stopped_before_its_first_insert_starts_again(client, tmp_path) -> None:
+    """Its checkpoint holds empty counters (no actor yet); the restart once failed on them
+    with KeyError: 'inserts_by_actor'."""
+    data = tmp_path / "data"
+    _point_server(client, data).close()  # stopped at once: a checkpoint of nothing
+    assert (data / "replay.npz").exists()
+    server = _point_server(client, data)
+    close = _serve_in_thread(server)
+    s = client()
+    try:
+        st = _stats(s)
+        assert st["inserted_episodes"] == 0 and st["inserts_by_actor"] == {}
+        ep = _episodes(server.spec, 2)
+        assert _ask(s, Keys("t").insert("a"), encode_insert("a", "i", 0, [0, 1], ep, 0))[
+            "stored"] == 2
+    finally:
+        close()
+    server = _point_server(client, data)  # and again, with the counters filled
+    try:
+        assert server.inserts_by_actor == {"a": 2} and server.limiter.inserted == 2
+        assert server.admission.last_seq == {("a", "i"): 0}
+    finally:
+        server.close()
+
+
+def test_a_checkpoint_missing_a_field_is_a_clear_error_not_a_traceback(client,
+                                                                        tmp_path) -> None:
+    from bher.replay import snapshot
+
+    data = tmp_path / "data"
+    _point_server(client, data).close()
+    state = snapshot.load(data / "replay.npz")
+    del state["last_seq"]
+    snapshot.save(data / "replay.npz", state)
+    with pytest.raises(ValueError, match="cannot restore the replay from .*replay.npz"):
+        _point_server(client, data)
+
+
+def test_a_log_record_that_is_not_an_insert_stops_the_restart_naming_its_file(
+        client, tmp_path) -> None:
+    """A record with a valid CRC that is no insert was written by something else than this
+    replay: the restart refuses it (exit 2 in bher-replay), naming the segment and offset."""
+    from bher.replay.episode_log import EpisodeLog
+
+    data = tmp_path / "data"
+    log = EpisodeLog(data / "log")
+    log.append(encode("stats", {}))
+    log.close()
+    with pytest.raises(ValueError, match=r"seg-00000000\.log.* byte 0.*not an insert"):
+        _point_server(client, data)

@@ -30,16 +30,18 @@ def _torch_greedy(policy: Policy, o: np.ndarray, g: np.ndarray, heads: np.ndarra
 
 
 def _reference_act(policy: Policy, o: np.ndarray, g: np.ndarray, heads: np.ndarray,
-                   explore: bool, rng: np.random.Generator) -> np.ndarray:
-    """Policy.act as it was before the numpy path (torch greedy, the same draws)."""
+                   explore: bool, rngs: list[np.random.Generator], slots: Any = None
+                   ) -> np.ndarray:
+    """Policy.act in torch, row by row: row i's noise, random action and mask from rngs[i]."""
     u = _torch_greedy(policy, o, g, heads)
     if explore:
-        max_u = policy.spec.max_u
-        u = u + policy.cfg.noise_eps * max_u * rng.standard_normal(u.shape)
-        u = np.clip(u, -max_u, max_u)
-        random_u = rng.uniform(-max_u, max_u, u.shape)
-        take = rng.random((u.shape[0], 1)) < policy.cfg.random_eps
-        u = np.where(take, random_u, u)
+        max_u, out = policy.spec.max_u, []
+        for ui, rng in zip(u, rngs, strict=True):
+            noisy = np.clip(ui + policy.cfg.noise_eps * max_u * rng.standard_normal(ui.shape),
+                            -max_u, max_u)
+            random_u = rng.uniform(-max_u, max_u, ui.shape)
+            out.append(random_u if rng.random() < policy.cfg.random_eps else noisy)
+        u = np.stack(out)
     return u.astype(np.float32)
 
 
@@ -101,21 +103,51 @@ def test_greedy_follows_load_weights() -> None:
                                _torch_greedy(other, o, g, np.arange(8)), rtol=0, atol=1e-5)
 
 
-def test_act_draws_as_before() -> None:
-    """Noise, random actions and their mask drawn in the same order and shapes: a seed gives
-    the same actions, and the generator is left in the same state."""
+def test_act_draws_each_row_from_its_own_generator() -> None:
+    """Noise, random actions and the mask of row i come from rngs[i] alone, in that order: the
+    actions equal the row-by-row reference and each generator is left in the same state."""
     policy = _random_policy(4)
     o, g = np.random.rand(8, 10).astype(np.float32), np.random.rand(8, 3).astype(np.float32)
     heads = np.array([0, 1, 2, 3, 4, 5, 6, 7])
     for explore in (True, False):
-        rng, ref_rng = np.random.default_rng(5), np.random.default_rng(5)
+        rngs = [np.random.default_rng(i) for i in range(8)]
+        ref_rngs = [np.random.default_rng(i) for i in range(8)]
         for _ in range(20):
-            u = policy.act(o, g, heads, explore, rng)
-            ref = _reference_act(policy, o, g, heads, explore, ref_rng)
+            u = policy.act(o, g, heads, explore, rngs)
+            ref = _reference_act(policy, o, g, heads, explore, ref_rngs)
             assert u.dtype == np.float32 and u.shape == ref.shape
             np.testing.assert_allclose(u, ref, rtol=0, atol=1e-5)
             assert np.all(np.abs(u) <= SPEC.max_u)
-        assert rng.bit_generator.state == ref_rng.bit_generator.state
+        assert [r.bit_generator.state for r in rngs] == [r.bit_generator.state
+                                                         for r in ref_rngs]
+    # a row's actions do not depend on the other rows' generators
+    a = policy.act(o, g, heads, True, [np.random.default_rng(i) for i in range(8)])
+    b = policy.act(o, g, heads, True, [np.random.default_rng(i if i == 3 else 100 + i)
+                                       for i in range(8)])
+    np.testing.assert_array_equal(a[3], b[3])
+    assert not np.array_equal(a[4], b[4])
+    with pytest.raises(ValueError, match="generators"):
+        policy.act(o, g, heads, True, rngs[:3])
+
+
+def test_a_row_acts_alike_whatever_rows_share_its_process() -> None:
+    """With its slot in the full layout, a row's greedy action is the same bits computed with
+    all 8 rows, with its neighbours, alone, or scattered (the trunk's matmul result depends
+    on the number of rows it runs with: the slots keep that number the run's)."""
+    from bher.common.nets.policy import RowSlots
+
+    policy = _random_policy(8, shared_layers=2)
+    o, g = np.random.rand(8, 10).astype(np.float32), np.random.rand(8, 3).astype(np.float32)
+    heads = np.arange(8)
+    full = policy.greedy(o, g, heads)
+    for rows in ([0, 1, 2, 3], [4, 5, 6, 7], [2, 3], [5], [1, 6, 7]):
+        idx = np.array(rows)
+        part = policy.greedy(o[idx], g[idx], heads[idx], RowSlots(idx, 8))
+        np.testing.assert_array_equal(part, full[idx])
+    with pytest.raises(ValueError, match="slots"):
+        policy.greedy(o[:2], g[:2], heads[:2], RowSlots(np.array([3, 3]), 8))
+    with pytest.raises(ValueError, match="slots"):
+        policy.greedy(o[:2], g[:2], heads[:2], RowSlots(np.array([7, 8]), 8))
 
 
 @pytest.mark.parametrize("name", ["Point2DLargeEnv", "SawyerReach"])
@@ -132,7 +164,7 @@ def test_rollout_episodes_as_before(name: str, monkeypatch: pytest.MonkeyPatch) 
         out = [worker.generate(explore=True), worker.generate(explore=False),
                worker.generate(explore=True, random_actions=True)]
         worker.close()
-        return out, worker.rng.bit_generator.state
+        return out, [r.bit_generator.state for r in worker.noise + worker.warmup_rngs]
 
     new, new_state = run(reference=False)
     ref, ref_state = run(reference=True)

@@ -31,7 +31,31 @@ def test_variant_settings() -> None:
     with pytest.raises(ConfigError, match="her"):
         build_config("FetchReach", overrides={"variant": "dqn"})
     assert set(VARIANTS) >= {"bher", "her", "herebp", "cher", "bher-uniform",
-                             "bher-high-variance", "bher-no-original"}
+                             "bher-high-variance", "bher-no-original", "her-8x"}
+
+
+def test_her_8x_matches_bhers_updates_per_environment_step() -> None:
+    """her-8x is her with 8x the preset's updates per cycle: as many gradient steps on as many
+    samples per environment step as BHER's 8 heads, and a HER buffer as large."""
+    for env in ("FetchReach", "HandReach"):  # n_batches 5 and 40 in the presets
+        bher = build_config(env)
+        her = build_config(env, overrides={"variant": "her"})
+        her8 = build_config(env, overrides={"variant": "her-8x"})
+        assert her8.variant == "her-8x" and her8.agent.heads == 1
+        assert her8.n_batches == 8 * her.n_batches == 8 * bher.n_batches
+        assert her8.n_batches * her8.batch_size == bher.n_batches * bher.batch_size * \
+            bher.agent.heads
+        assert her8.cycle_episodes() == bher.cycle_episodes() == 8
+        assert her8.her_buffer_size() == bher.her_buffer_size()
+        # all else is her's
+        for field in ("agent", "replay", "random_init", "batch_size", "n_cycles"):
+            assert getattr(her8, field) == getattr(her, field), field
+    # the command line (and a file) still win over the factor
+    assert build_config("FetchReach", overrides={"variant": "her-8x", "n_batches": 3}) \
+        .n_batches == 3
+    # an environment without a preset value scales TrainConfig's default
+    assert build_config("FetchPush-v4", overrides={"variant": "her-8x"}).n_batches == \
+        8 * build_config("FetchPush-v4", overrides={"variant": "her"}).n_batches
 
 
 def test_herebp_energy_of_a_known_trajectory() -> None:
@@ -72,8 +96,7 @@ def test_herebp_rotational_energy_and_layouts() -> None:
 def test_herebp_draws_energetic_episodes_more_often() -> None:
     spec = EnvSpec(3, 3, 2, 1.0, 4)
     cfg = resolve(build_config("FetchReach", overrides={"variant": "herebp"}), 4)
-    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32),
-                      np.random.default_rng(0))
+    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
     ag = np.zeros((2, 5, 3), np.float32)
     ag[1, :, 2] = np.linspace(0, 0.4, 5)  # episode 1 lifts its goal; episode 0 stays put
     o = np.concatenate([np.arange(2, dtype=np.float32)[:, None, None].repeat(5, 1),
@@ -109,13 +132,13 @@ def test_no_original_relabels_everything_and_high_variance_samples_high() -> Non
                   u=np.zeros((e, 5, 2), np.float32), success=np.zeros(e, np.float32))
     for variant, want in (("bher-no-original", 1.0), ("bher", 0.8)):
         cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": variant}), 5)
-        core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), rng)
+        core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
         core.insert(ep)
         tr = core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64), n=4000)
         assert tr.relabeled.mean() == pytest.approx(want, abs=0.03)
     cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": "bher-high-variance"}),
                   5)
-    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), rng)
+    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
     core.insert(ep)
     core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64))
     drawn = np.abs(core.sample(2, 256).transitions.o[..., 0])

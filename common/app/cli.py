@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
+from bher.common.app.experiment import SlurmOptions
 from bher.common.app.openmp import default_openmp_spin
 from bher.common.config.flags import (
     Config,
@@ -49,8 +51,7 @@ def precision_note(precision: str, device_type: str, batch_size: int,
         return None
     return ("note: this CPU has bfloat16 matrix units (AMX); --agent.precision bfloat16 runs "
             "the update's and the scoring's matmuls in bfloat16, much faster on it "
-            "(docs/benchmarks.md); float32 is the paper's (over 20 HandReach epochs and three "
-            "seeds the two learned alike within the seeds' spread: docs/results.md)")
+            "(docs/benchmarks.md); float32 is the paper's (the two compared: docs/results.md)")
 
 
 def _train(argv: list[str]) -> int:
@@ -110,6 +111,9 @@ def _run_in_child(raw: list[str]) -> int:
     from bher.common.bus.shm import prune_orphans
 
     env = {**os.environ, "BHER_RUN_CHILD": "1", PARENT_ENV: str(os.getpid())}
+    # the launcher's descendants become ours if it dies (kill -9): then we can wait for them
+    # to exit, and only then are their segments orphans
+    subreaper = _become_subreaper()
     child = subprocess.Popen([sys.executable, "-m", "bher.common.app.cli", *raw], env=env)
 
     def forward(signum: int, _frame: object) -> None:
@@ -118,8 +122,34 @@ def _run_in_child(raw: list[str]) -> int:
     signal.signal(signal.SIGINT, forward)
     signal.signal(signal.SIGTERM, forward)
     code = child.wait()
+    if subreaper and code < 0:  # killed: what it started may still be stopping (else it waited)
+        _reap_descendants(timeout=30.0)
     prune_orphans()
     return code
+
+
+def _become_subreaper() -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    pr_set_child_subreaper = 36
+    return ctypes.CDLL(None, use_errno=True).prctl(pr_set_child_subreaper, 1, 0, 0, 0) == 0
+
+
+def _reap_descendants(timeout: float) -> None:
+    """Wait (bounded) until no process of the run is left under us."""
+    import os
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return  # none left
+        if pid == 0:
+            time.sleep(0.1)
 
 
 def _run(argv: list[str]) -> int:
@@ -133,6 +163,16 @@ def _run(argv: list[str]) -> int:
     from bher.common.bus.parent import watch_parent
 
     watch_parent(signal.SIGINT)  # `bher run` killed: stop as on Ctrl-C, children included
+    import atexit
+
+    from bher.common.bus.parent import PARENT_ENV
+    from bher.common.bus.shm import prune_after_exit
+
+    def prune_if_orphaned() -> None:
+        if str(os.getppid()) != os.environ.get(PARENT_ENV):  # `bher run` is gone: no one
+            prune_after_exit()  # else outlives us to remove our segments
+
+    atexit.register(prune_if_orphaned)
     cfg = args.cfg
     if args.actors < 1:
         raise ConfigError("--actors must be >= 1")
@@ -178,6 +218,18 @@ class ExperimentArgs:
     """Run each variant at each temperature, e.g. 1 3 5 7 9 (Appendix B); none: the preset's."""
     jobs: int = 1
     """Runs at a time (at most the cores)."""
+    runner: Literal["train", "run"] = "train"
+    """What runs each cell: train (`bher train`, Algorithm 2 in one process) or run (`bher run`,
+    the distributed service; its flags such as --actors, --sync or --tolerance follow)."""
+    launcher: Literal["local", "slurm"] = "local"
+    """Where the cells run: local (on this machine, --jobs at a time) or slurm (each cell not
+    DONE a task of one Slurm job array, submitted through submitit with the --slurm.* options;
+    rerun the same command to resubmit what did not finish)."""
+    dry_run: Annotated[bool, Flag] = False
+    """Print what would run (with --launcher slurm: the job array's parameters and each task's
+    command) and run nothing."""
+    slurm: SlurmOptions = dataclasses.field(default_factory=SlurmOptions)
+    """With --launcher slurm: each array task's resources."""
 
 
 def _experiment(argv: list[str]) -> int:
@@ -188,14 +240,29 @@ def _experiment(argv: list[str]) -> int:
 
     args, extra = tyro.cli(
         ExperimentArgs, args=argv, prog="bher experiment", return_unknown_args=True,
-        description="Run `bher train` for every environment, variant, seed (and temperature), "
+        description="Run `bher train` (or `bher run`: --runner run) for every environment, "
+        "variant, seed (and temperature), "
         "JOBS at a time with one torch thread each, into OUT/<env>/<variant>/seed<k>/. Runs "
         "already finished (a DONE marker) are kept, so an interrupted grid resumes. Other "
         "configuration flags (those of bher train, e.g. --epochs, --n-test-rollouts) apply to "
-        "every run. Variants: " + ", ".join(VARIANTS) + ".")
+        "every run. With --launcher slurm every cell not DONE is a task of one Slurm job "
+        "array (submitit; --slurm.partition, --slurm.time, --slurm.cpus-per-task, "
+        "--slurm.gpus-per-node, ...), resumable alike; --dry-run prints what would run. "
+        "Variants: " + ", ".join(VARIANTS) + ".")
     if extra:  # unknown or malformed flags fail here, before any run
-        parse(TrainArgs, extra, "bher experiment", "")
-    from bher.common.app.experiment import grid, run_grid
+        if args.runner == "run":
+            parse(RunArgs, extra, "bher experiment", "")
+        else:
+            parse(TrainArgs, extra, "bher experiment", "")
+    from bher.common.app.experiment import (
+        DONE,
+        check_slurm_options,
+        command,
+        describe_array,
+        grid,
+        run_grid,
+        run_slurm,
+    )
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
@@ -208,10 +275,32 @@ def _experiment(argv: list[str]) -> int:
         from bher.common.envs.registry import make_env
 
         make_env(env, packages=cfg.env_packages).close()
-    jobs = min(args.jobs, os.cpu_count() or 1)
     runs = grid(args.envs, variants, args.seeds, Path(args.out),
                 list(args.temperatures) or None, args.first_seed)
-    counts = run_grid(runs, jobs, extra)
+    if args.launcher == "slurm":
+        check_slurm_options(args.slurm)
+        folder = Path(args.slurm.folder or Path(args.out) / "slurm")
+        if args.dry_run:
+            print(describe_array(runs, extra, args.runner, args.slurm, folder))
+            return 0
+        counts = run_slurm(runs, extra, args.runner, args.slurm, folder)
+        if not args.slurm.wait:
+            print(f"bher experiment: {counts['submitted']} submitted, {counts['kept']} kept; "
+                  f"when the array has ended, rerun this command to resubmit what did not "
+                  f"finish, and plot with: bher plot {args.out}")
+            return 0
+    else:
+        jobs = min(args.jobs, os.cpu_count() or 1)
+        if args.dry_run:
+            import shlex
+
+            todo = [r for r in runs if not (r.out / DONE).exists()]
+            print(f"bher experiment: {len(runs)} runs, {len(runs) - len(todo)} already done; "
+                  f"would run {len(todo)}, {jobs} at a time:")
+            for r in todo:
+                print("  " + shlex.join(command(r, extra, args.runner)))
+            return 0
+        counts = run_grid(runs, jobs, extra, args.runner)
     print(f"bher experiment: {counts['done']} done, {counts['kept']} kept, "
           f"{counts['failed']} failed; plot with: bher plot {args.out}")
     return 1 if counts["failed"] else 0
@@ -223,33 +312,81 @@ class PlotArgs:
                     tyro.conf.arg(help="run or grid directories (searched recursively)")]
     out: Annotated[str | None, tyro.conf.arg(metavar="FILE.png")] = None
     """PNG file (default: success.png or variance.png in the first directory)."""
+    tables: Annotated[str | None, tyro.conf.arg(metavar="FILE.md")] = None
+    """Markdown file for the tables (default: the figure's path with .md); they are also
+    printed."""
     variance: Annotated[bool, Flag] = False
-    """Draw Fig. 2 instead."""
+    """Draw Fig. 2 instead, and tabulate in how many epochs hindsight transitions had the lower
+    Q variance."""
+    threshold: float = 0.9
+    """Success rate whose first epoch is a run's second score."""
+    compare: tuple[str, ...] = ()
+    """Pairs to compare, X:Y (on every environment with both) or X:Y@ENV, labels as in the
+    tables (e.g. bher:her-8x bher-T9:bher-T1@Reacher); none: the paper's comparisons among the
+    groups present (Fig. 4, Fig. 5, Appendix C, Fig. 6)."""
+    epochs: int = 0
+    """Draw and score only each run's first EPOCHS epochs (its budget then EPOCHS), to compare
+    grids of different lengths alike; 0: all."""
+    no_stats: Annotated[bool, Flag] = False
+    """Draw the figure only: no tables (the statistics take a while on a large grid)."""
+    reps: int = 2000
+    """Bootstrap resamples of every confidence interval."""
+    seed: int = 0
+    """numpy seed of the bootstraps (the same seed, the same tables)."""
+
+
+PLOT = ("Success rate per epoch, one line per variant (the mean over seeds, with its 95% "
+        "stratified bootstrap confidence band), one panel per environment, and the statistics "
+        "of Agarwal et al. 2021 computed with rliable: per run the mean success over all "
+        "epochs (area under the learning curve) and the epoch to --threshold (a run that never "
+        "gets there counted at its budget + 1); per variant their IQM and mean with 95% "
+        "stratified bootstrap CIs; for each comparison the paper makes among the variants "
+        "present (or --compare) the probability of improvement with its CI. The tables are "
+        "markdown, printed and written to --tables. With --variance: the Q variance of "
+        "hindsight and of original transitions in the HER buffer per epoch (paper Fig. 2).")
 
 
 def _plot(argv: list[str]) -> int:
-    args = tyro.cli(
-        PlotArgs, args=argv, prog="bher plot",
-        description="Success rate per epoch (mean line, +-1 std band over seeds), one line per "
-        "variant, one panel per environment; prints a markdown table of final success and the "
-        "epoch at which 0.9 was first reached. With --variance: the Q variance of hindsight "
-        "and of original transitions in the HER buffer per epoch (paper Fig. 2).")
-    from bher.common.app.plotting import find_runs, plot_runs, table
+    args = tyro.cli(PlotArgs, args=argv, prog="bher plot", description=PLOT)
+    from bher.common.app.plotting import find_runs, plot_runs, premise_table, statistics
 
     if not args.dirs:
         print("bher plot: give one or more run or grid directories (bher plot --help)",
               file=sys.stderr)
         return 2
+    if args.reps < 1:
+        raise ConfigError("--reps must be >= 1")
+    if not 0.0 < args.threshold <= 1.0:
+        raise ConfigError("--threshold must be in (0, 1]")
+    if args.epochs < 0:
+        raise ConfigError("--epochs must be >= 0")
     runs = find_runs([Path(d) for d in args.dirs])
+    if args.epochs:
+        for r in runs:
+            r.rows = r.rows[: args.epochs]
     if not runs:
         print(f"bher plot: no run directories (config.toml + metrics.csv) under {args.dirs}",
               file=sys.stderr)
         return 2
     out = Path(args.out or Path(args.dirs[0]) / ("variance.png" if args.variance
                                                  else "success.png"))
-    plot_runs(runs, out, variance=args.variance)
-    print(table(runs))
-    print(f"\nfigure: {out}")
+    if args.no_stats:
+        text = ""
+    elif args.variance:
+        text = premise_table(runs)
+    else:
+        try:
+            text = statistics(runs, args.threshold, args.reps, args.seed, list(args.compare))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    plot_runs(runs, out, variance=args.variance, reps=args.reps, seed=args.seed)
+    if not text:
+        print(f"figure: {out}")
+        return 0
+    tables = Path(args.tables) if args.tables else out.with_suffix(".md")
+    tables.write_text(text + "\n")
+    print(text)
+    print(f"\nfigure: {out}\ntables: {tables}")
     return 0
 
 
@@ -257,7 +394,7 @@ COMMANDS = {
     "train": ("run Algorithm 2 synchronously in this process", _train),
     "run": ("the embedded default: replay, learner, actors and evaluator as processes", _run),
     "experiment": ("run a grid of environments x variants x seeds (resumable)", _experiment),
-    "plot": ("paper-style figures and a table from run directories", _plot),
+    "plot": ("figures with CI bands and statistics tables (rliable) from run directories", _plot),
 }
 
 

@@ -59,7 +59,7 @@ def set_process_name(name: str) -> None:
 
 
 def _run_child(module: str, args: list[str], log: str, server_pid: int,
-               close_fds: list[int]) -> int:
+               close_fds: list[int], env: dict[str, str]) -> int:
     """In the forked child: become what `python -m module args` with output to `log` would be
     and run it; returns its exit code, which the caller raises as SystemExit so that this
     interpreter ends as any would (atexit handlers, non-daemon threads joined, stdio flushed)."""
@@ -76,6 +76,7 @@ def _run_child(module: str, args: list[str], log: str, server_pid: int,
         os.dup2(out, 2)
         for fd in {out, null, *close_fds} - {0, 1, 2}:
             os.close(fd)
+        os.environ.update(env)  # what this child's request adds to the server's environment
         os.environ[PARENT_ENV] = str(server_pid)  # watch_parent: stop when the server dies
         # its command line stays the server's (which names the run); its name says what it is
         set_process_name("bher-" + module.removeprefix("bher.").split(".")[0])
@@ -140,6 +141,10 @@ def serve(argv: list[str]) -> int:
                     raise TypeError("args must be a list")
                 module, args, log = str(req["module"]), [str(a) for a in req["args"]], \
                     str(req["log"])
+                env = req.get("env", {})
+                if not isinstance(env, dict) or not all(
+                        isinstance(k, str) and isinstance(v, str) for k, v in env.items()):
+                    raise TypeError("env must map names to strings")
             except (ValueError, KeyError, TypeError) as exc:
                 _reply(replies, {"error": f"bad request: {exc}"})
                 continue
@@ -148,7 +153,8 @@ def serve(argv: list[str]) -> int:
             server_pid = os.getpid()  # before the fork: getppid() after it races our death
             pid = os.fork()
             if pid == 0:  # the child: nothing on the way out of this loop catches SystemExit
-                raise SystemExit(_run_child(module, args, log, server_pid, [requests, replies]))
+                raise SystemExit(_run_child(module, args, log, server_pid, [requests, replies],
+                                            env))
             children.add(pid)
             _reply(replies, {"pid": pid})
 
@@ -222,12 +228,15 @@ class ForkServer:
             if time.monotonic() >= deadline:
                 raise ForkServerError(f"no '{key}' from the fork server in {timeout:.0f} s")
 
-    def spawn(self, module: str, args: list[str], log_path: Path) -> ServedProcess:
-        """Fork `python -m module args`, its stdout and stderr appended to log_path."""
+    def spawn(self, module: str, args: list[str], log_path: Path,
+              env: dict[str, str] | None = None) -> ServedProcess:
+        """Fork `python -m module args`, its stdout and stderr appended to log_path, with
+        `env` added to the server's environment."""
         if not self._ready:
             self._await("ready", READY_TIMEOUT_S)
             self._ready = True
-        request = {"module": module, "args": list(args), "log": str(log_path)}
+        request = {"module": module, "args": list(args), "log": str(log_path),
+                   "env": dict(env or {})}
         try:
             self._in.write((json.dumps(request) + "\n").encode())
             self._in.flush()

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import psutil
 from tqdm import tqdm
 
 from bher.common.app.forkserver import ForkServer, ForkServerError, ServedProcess
@@ -26,7 +27,8 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_metrics, encode_control
 from bher.common.bus.parent import PARENT_ENV
 from bher.common.bus.shm import prune_orphans
-from bher.common.config.settings import TrainConfig, save_toml
+from bher.common.config.record import prepare_run_dir
+from bher.common.config.settings import TrainConfig
 
 log = logging.getLogger("bher.run")
 
@@ -72,60 +74,34 @@ class RunOutcome:
     learner_epoch_at_eval: dict[int, int] = field(default_factory=dict)  # the lag, per eval
 
 
-ProcTable = dict[int, tuple[int, float]]
-"""pid: (parent pid, CPU seconds of the process and of its children it has waited for)."""
-
-
-def _stat_fields(pid: int | str) -> list[str]:
-    """/proc/<pid>/stat's fields after the command's "(name)" (state, ppid, ...; utime is [11]);
-    OSError if the process is gone."""
-    with open(f"/proc/{pid}/stat") as fh:
-        return fh.read().rsplit(")", 1)[1].split()
-
-
-def proc_table() -> ProcTable:
-    """Every process's parent and CPU seconds, from Linux /proc (empty elsewhere)."""
-    table: ProcTable = {}
-    tick = os.sysconf("SC_CLK_TCK")
-    try:
-        entries = os.listdir("/proc")
-    except OSError:
-        return table
-    for entry in entries:
-        if not entry.isdigit():
-            continue
-        try:
-            f = _stat_fields(entry)
-            # utime, stime, then cutime, cstime: the children it has reaped
-            table[int(entry)] = (int(f[1]), sum(int(x) for x in f[11:15]) / tick)
-        except (OSError, ValueError, IndexError):
-            continue  # gone meanwhile
-    return table
+def _times(proc: psutil.Process, own: bool = False) -> float:
+    t = proc.cpu_times()
+    # with its reaped children's unless `own`: an exited env worker's seconds still count
+    return t.user + t.system + (0.0 if own else t.children_user + t.children_system)
 
 
 def own_cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of one process alone (not of its children); None if gone."""
     try:
-        return sum(int(x) for x in _stat_fields(pid)[11:13]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
+        return _times(psutil.Process(pid), own=True)
+    except psutil.Error:
         return None
 
 
-def cpu_seconds(pid: int, table: ProcTable | None = None) -> float | None:
+def cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of a running process and of its descendants, live (an
-    evaluator's env workers, say) or reaped; None where unknown. `table`: a `proc_table()`
-    read once for several calls."""
-    table = proc_table() if table is None else table
-    if pid not in table:
+    evaluator's env workers, say) or reaped; None where unknown."""
+    try:
+        proc = psutil.Process(pid)
+        total = _times(proc)
+        family = proc.children(recursive=True)
+    except psutil.Error:
         return None
-    children: dict[int, list[int]] = {}
-    for p, (parent, _) in table.items():
-        children.setdefault(parent, []).append(p)
-    total, todo = 0.0, [pid]
-    while todo:
-        p = todo.pop()
-        total += table[p][1]
-        todo.extend(children.get(p, ()))
+    for child in family:
+        try:
+            total += _times(child)
+        except psutil.Error:
+            continue  # gone meanwhile: its parent has its seconds once it reaps it
     return total
 
 
@@ -140,11 +116,10 @@ class CpuShare:
     def sample(self, children: list[Child]) -> None:
         now = time.monotonic()
         share: dict[str, float] = {}
-        table = proc_table()
         for c in children:
             if c.proc is None or c.proc.poll() is not None:
                 continue
-            cpu = cpu_seconds(c.proc.pid, table)
+            cpu = cpu_seconds(c.proc.pid)
             if cpu is None:
                 continue
             pid, before, when = self._seen.get(c.name, (c.proc.pid, 0.0, now))
@@ -185,17 +160,14 @@ class Launcher:
                  until_success: float | None = None, preload: bool = True) -> None:
         from bher.common.config.settings import resolve
         from bher.common.envs.registry import spec_for
-        from bher.common.rundir import library_versions
 
         # an unknown name fails here, with the known ones; registry entries need no simulator
         horizon = spec_for(cfg.env, packages=cfg.env_packages).horizon
         self.cfg = resolve(cfg, horizon)
         self.run_dir = cfg.run_dir()
         self.cfg.out = str(self.run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.config_path = prepare_run_dir(self.cfg, self.run_dir)
         (self.run_dir / "logs").mkdir(exist_ok=True)
-        self.config_path = self.run_dir / "config.toml"
-        save_toml(self.cfg, self.config_path, {"versions": library_versions()})
         self.keys = Keys(run_name(self.run_dir))
         self.actors, self.sync, self.tolerance = actors, sync, tolerance
         self.shm, self.progress = shm, progress

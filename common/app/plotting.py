@@ -2,13 +2,13 @@
 
 A run directory holds config.toml and metrics.csv. Runs are grouped by environment and label
 (the grid's variant directory name, else the configured variant); each group is drawn as the
-mean success rate per epoch with a +-1 std band over its seeds.
+mean success rate per epoch over its seeds with a 95% stratified bootstrap confidence band, and
+tabulated with the statistics of `bher.common.app.stats` (rliable).
 """
 
 from __future__ import annotations
 
 import tomllib
-import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 
 @dataclass
@@ -29,10 +30,13 @@ class RunData:
 
 
 def find_runs(dirs: list[Path]) -> list[RunData]:
+    """The runs under `dirs`, labelled by their variant directory. Where one (env, label) comes
+    from more than one grid (OUT of OUT/<env>/<label>/seed<k>), each grid's runs are labelled
+    GRID/label, so that they are not pooled."""
     from bher.common.envs.registry import canonical_name
     from bher.learner.metrics import read_metrics
 
-    out = []
+    out: list[RunData] = []
     for d in dirs:
         for metrics in sorted(Path(d).rglob("metrics.csv")):
             run = metrics.parent
@@ -46,17 +50,40 @@ def find_runs(dirs: list[Path]) -> list[RunData]:
             rows = read_metrics(metrics)
             if rows:
                 out.append(RunData(run, canonical_name(cfg["env"]), label, rows))
+    grids: dict[tuple[str, str], set[Path]] = defaultdict(set)
+    for r in out:
+        grids[(r.env, r.label)].add(_grid_of(r.path))
+    for r in out:
+        if len(grids[(r.env, r.label)]) > 1:
+            r.label = f"{_grid_of(r.path).name}/{r.label}"
     return out
 
 
-def _curves(runs: list[RunData], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    n = max(len(r.rows) for r in runs)
-    data = np.full((len(runs), n), np.nan)
-    for i, r in enumerate(runs):
-        data[i, : len(r.rows)] = [row[column] for row in r.rows]
-    with warnings.catch_warnings():  # epochs where every seed is NaN stay NaN, silently
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.arange(1, n + 1), np.nanmean(data, axis=0), np.nanstd(data, axis=0)
+def _grid_of(run: Path) -> Path:
+    return run.parents[2] if len(run.parents) > 2 else run.parent
+
+
+def _band(runs: list[RunData], column: str, reps: int,
+          seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Epochs, mean over runs and its 95% stratified bootstrap CI (rliable) per epoch of
+    `column`; where runs differ in length, each stretch of epochs over the runs that have it.
+    Runs with a missing value (NaN) in the column are left out; None if none is left."""
+    from bher.common.app.stats import curve_band
+
+    values = [np.array([row[column] for row in r.rows], dtype=float) for r in runs]
+    values = [v for v in values if v.size and np.all(np.isfinite(v))]
+    if not values:
+        return None
+    n = max(v.size for v in values)
+    mean, low, high = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    start = 0
+    for end in sorted({v.size for v in values}):
+        if end <= start:
+            continue
+        data = np.stack([v[start:end] for v in values if v.size >= end])
+        mean[start:end], low[start:end], high[start:end] = curve_band(data, reps, seed)
+        start = end
+    return np.arange(1, n + 1), mean, low, high
 
 
 def _groups(runs: list[RunData]) -> dict[str, dict[str, list[RunData]]]:
@@ -66,54 +93,99 @@ def _groups(runs: list[RunData]) -> dict[str, dict[str, list[RunData]]]:
     return groups
 
 
-def plot_runs(runs: list[RunData], out: Path, variance: bool = False) -> Path:
+BAND = "shaded: 95% CI of the mean\n(stratified bootstrap, rliable)"
+
+
+def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int = 2000,
+              seed: int = 0) -> Path:
+    """One panel per environment, one line per label: the mean over seeds per epoch with a
+    shaded 95% CI band."""
     groups = _groups(runs)
     envs = sorted(groups)
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         for label in sorted(groups[env]):
             members = groups[env][label]
-            if variance:
-                for column, style in (("her_variance_relabeled", "-"),
-                                      ("her_variance_original", "--")):
-                    x, mean, std = _curves(members, column)
-                    kind = "hindsight" if "relabeled" in column else "original"
-                    ax.plot(x, mean, style, label=f"{label}: {kind}")
-                    ax.fill_between(x, mean - std, mean + std, alpha=0.15)
-            else:
-                x, mean, std = _curves(members, "success_rate")
-                ax.plot(x, mean, label=f"{label} (n={len(members)})")
-                ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1),
-                                alpha=0.2)
+            columns = (("her_variance_relabeled", "-", "hindsight"),
+                       ("her_variance_original", "--", "original")) if variance \
+                else (("success_rate", "-", ""),)
+            for column, style, kind in columns:
+                band = _band(members, column, reps, seed)
+                if band is None:
+                    continue
+                x, mean, low, high = band
+                name = f"{label}: {kind}" if kind else label
+                (line,) = ax.plot(x, mean, style, label=f"{name} (n={len(members)})")
+                ax.fill_between(x, low, high, alpha=0.2, color=line.get_color())
         ax.set_title(env)
         ax.set_xlabel("epoch")
-        ax.set_ylabel("Q variance across heads in B_h" if variance else "success rate")
+        ax.set_ylabel("Q variance across heads in B_h" if variance else "success rate (mean)")
         if not variance:
             ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        handles, names = ax.get_legend_handles_labels()
+        handles.append(Patch(color="grey", alpha=0.3))
+        names.append(BAND)
+        ax.legend(handles, names, fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
 
 
-def table(runs: list[RunData], threshold: float = 0.9) -> str:
-    """Markdown: final success mean +- std, and the first epoch reaching `threshold`."""
-    lines = ["| env | variant | seeds | final success | epoch to 0.9 (reached) |",
-             "|---|---|---|---|---|"]
+def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, seed: int = 0,
+               compare: list[str] | None = None) -> str:
+    """Markdown: the per-group scores (IQM and mean with CIs) and the paper's comparisons (or
+    the `compare` pairs, X:Y or ENV/X:Y) as probabilities of improvement with CIs."""
+    from bher.common.app import stats
+    from bher.common.config.settings import build_config
+
     groups = _groups(runs)
+    by_key: dict[tuple[str, str], stats.GroupStats] = {}
     for env in sorted(groups):
         for label in sorted(groups[env]):
             members = groups[env][label]
-            finals = np.array([r.rows[-1]["success_rate"] for r in members])
-            firsts = [next((int(row["epoch"]) for row in r.rows
-                            if row["success_rate"] >= threshold), None) for r in members]
-            hit = [f for f in firsts if f is not None]
-            reach = (f"{np.mean(hit):.1f} ± {np.std(hit):.1f} ({len(hit)}/{len(members)})"
-                     if hit else f"— (0/{len(members)})")
-            lines.append(f"| {env} | {label} | {len(members)} | "
-                         f"{np.nanmean(finals):.3f} ± {np.nanstd(finals):.3f} | {reach} |")
+            by_key[(env, label)] = stats.group_stats(
+                env, label, [[row["success_rate"] for row in r.rows] for r in members],
+                threshold, reps, seed)
+    labels = {env: sorted(groups[env]) for env in groups}
+    if compare:
+        pairs = []
+        for text in compare:
+            wanted = stats.parse_pair(text, sorted(groups))
+            found = [p for p in wanted if (p.env, p.x) in by_key and (p.env, p.y) in by_key]
+            if not found:
+                raise ValueError(f"--compare {text}: no environment has runs of both sides "
+                                 f"(labels: {', '.join(sorted({k[1] for k in by_key}))})")
+            pairs += found
+    else:
+        pairs = stats.paper_pairs(labels, lambda env: build_config(env).replay.temperature)
+    compared = [stats.pair_stats(p, by_key, reps, seed) for p in pairs]
+    parts = [stats.legend(threshold, reps, seed), "",
+             stats.summary_table(list(by_key.values()), threshold)]
+    if compared:
+        parts += ["", stats.comparison_table(compared, threshold)]
+    return "\n".join(parts)
+
+
+def premise_table(runs: list[RunData]) -> str:
+    """Markdown for Fig. 2: per group, the epochs whose hindsight transitions in B_h had the
+    lower mean Q variance across heads, and the median ratio original / hindsight."""
+    lines = ["| env | variant | runs | epochs with hindsight variance < original | "
+             "median ratio original / hindsight |", "|---|---|---|---|---|"]
+    groups = _groups(runs)
+    for env in sorted(groups):
+        for label in sorted(groups[env]):
+            rel = np.array([row["her_variance_relabeled"] for r in groups[env][label]
+                            for row in r.rows], dtype=float)
+            orig = np.array([row["her_variance_original"] for r in groups[env][label]
+                             for row in r.rows], dtype=float)
+            ok = np.isfinite(rel) & np.isfinite(orig) & (rel > 0)
+            if not ok.any():
+                continue
+            lines.append(f"| {env} | {label} | {len(groups[env][label])} | "
+                         f"{int((rel[ok] < orig[ok]).sum())} of {int(ok.sum())} | "
+                         f"{np.median(orig[ok] / rel[ok]):.2f} |")
     return "\n".join(lines)
 
 

@@ -1,8 +1,14 @@
-"""Algorithm 2 in one process: rollouts by every head, B_o -> B_h by Algorithm 1, one
-prioritized minibatch per head and a batched update, evaluation after every epoch.
+"""Algorithm 2 in one process: the parts the services are built from (the same builders),
+wired without a bus.
 
-`train(cfg)` writes a run directory: config.toml (the resolved configuration and library
-versions), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
+The learner's loop asks its replay for minibatches; here the replay is `LocalReplay`, which
+plays a cycle's episodes with every head (lines 4-12), stores them and refills B_h (line 13)
+when the cycle's first minibatch is asked for, as the replay service waits for the actors'
+episodes. Publishing a cycle's weights is loading them into the explorer's policy; closing an
+epoch is evaluating every head noise-free (line 19) and writing the row.
+
+`train(cfg)` writes a run directory: config.toml (the resolved configuration, library versions
+and the code's commit), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
 """
 
 from __future__ import annotations
@@ -10,29 +16,29 @@ from __future__ import annotations
 import contextlib
 import copy
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
+from bher.actor.build import make_evaluator, make_explorer
 from bher.actor.rollout import RolloutWorker
-from bher.common.config.settings import TrainConfig, resolve, rows_for, save_toml
-from bher.common.envs.base import GoalEnv, env_spec
-from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs, env_batch
+from bher.common.config.record import prepare_run_dir
+from bher.common.config.settings import TrainConfig, resolve
+from bher.common.envs.base import GoalEnv
+from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs
+from bher.common.envs.registry import spec_for
 from bher.common.nets.device import resolve_device
-from bher.common.nets.policy import Policy
-from bher.common.rundir import derived_seed, library_versions, seed_everything
-from bher.common.types import Transitions
+from bher.learner.build import make_learner
 from bher.learner.checkpoint import save_checkpoint
 from bher.learner.ddpg import MultiHeadDDPG
-from bher.learner.loop import LearnerLoop, Sample
-from bher.learner.metrics import MetricsLog
+from bher.learner.loop import Sample
+from bher.learner.metrics import MetricsLog, epoch_line
+from bher.replay.build import make_replay
 from bher.replay.core import ReplayCore
-from bher.replay.scorer import score
 
 
 @dataclass
@@ -43,19 +49,24 @@ class RunResult:
 
 
 class LocalReplay:
-    """The learner's replay client in one process: the `ReplayCore` itself, no copies."""
+    """The learner's replay client in one process: the `ReplayCore` itself, no copies. A
+    cycle's first minibatch first plays the cycle (`play_cycle`): in lock-step, as `--sync`."""
 
-    def __init__(self, core: ReplayCore) -> None:
-        self.core = core
+    def __init__(self, core: ReplayCore, n_batches: int, play_cycle: Callable[[], None]) -> None:
+        self.core, self.n_batches, self.play_cycle = core, n_batches, play_cycle
+        self.served = 0
 
     def sample(self, heads: int, batch_size: int) -> Sample:
+        if self.served % self.n_batches == 0:
+            self.play_cycle()
+        self.served += 1
         return Sample(self.core.sample(heads, batch_size), self.core.o_stats.state_dict(),
                       self.core.g_stats.state_dict(), self.core.info())
 
 
 class SyncTrainer:
-    """The parts of one synchronous run, assembled; `run()` executes Algorithm 2: the rollouts
-    and the replay here, the learner's cycle and epoch row in `LearnerLoop`."""
+    """The parts of one synchronous run, built as the services build theirs and wired in one
+    process; `run()` executes Algorithm 2 through the learner's loop."""
 
     def __init__(self, cfg: TrainConfig, progress: bool = True, verbose: bool = True,
                  tensorboard: bool = True) -> None:
@@ -63,28 +74,24 @@ class SyncTrainer:
         self.progress, self.verbose, self.tensorboard = progress, verbose, tensorboard
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
-        seed_everything(cfg.seed)
-        # one row per episode of a cycle: every head plays cycle_episodes / K of them
-        heads = rows_for(list(range(cfg.agent.heads)), cfg)
-        self._env_workers = cfg.env_workers_for(len(heads))
-        envs, eval_envs = _make_envs(cfg, len(heads), self._env_workers)
+        self.spec = spec_for(cfg.env, packages=cfg.env_packages)
+        self.cfg = cfg = resolve(cfg, self.spec.horizon)
+        heads = list(range(cfg.agent.heads))
+        self._env_workers = cfg.env_workers_for(cfg.cycle_episodes())
+        device = resolve_device(cfg.agent.device)
+        self.learner = make_learner(cfg, self.spec, device)
+        self.agent = self.learner.agent
+        self.explorer = make_explorer(cfg, self.spec, heads, self._env_workers)
         try:
-            reward_env = _reward_env(envs)
-            self.spec = env_spec(reward_env)
-            self.cfg = cfg = resolve(cfg, self.spec.horizon)
-            device = resolve_device(cfg.agent.device)
-            self.agent = MultiHeadDDPG(self.spec, cfg.agent, cfg.gamma(self.spec.horizon), device)
-            self.learner = LearnerLoop(self.agent, cfg, self.spec.horizon)
-            self.policy = Policy(self.spec, cfg.agent)
-            self.explorer = RolloutWorker(envs, self.policy, heads,
-                                          seed=derived_seed(cfg.seed, "explore"))
-            self.evaluator = RolloutWorker(eval_envs, self.policy, heads,
-                                           seed=derived_seed(cfg.seed, "evaluate"))
-            self.rng = np.random.default_rng(derived_seed(cfg.seed, "explore"))
-            self.replay = ReplayCore(cfg, self.spec, reward_env.compute_reward, self.rng)
+            self.evaluator = make_evaluator(cfg, self.spec, self._env_workers)
+        except BaseException:
+            self.explorer.close()
+            raise
+        try:
+            reward_fn = _reward_env(self.explorer.envs).compute_reward
+            self.replay, self.scorer = make_replay(cfg, self.spec, reward_fn, device)
         except BaseException:  # stop any env worker processes
-            for batch in (envs, eval_envs):
-                batch.close()
+            self.close()
             raise
         self.run_dir = cfg.run_dir()
 
@@ -100,33 +107,77 @@ class SyncTrainer:
         finally:
             torch.set_num_threads(threads)
 
-    def _sync_policy(self) -> None:
-        self.policy.load_weights(self.agent.actor_state(), self.agent.norm_state(),
-                                 self.learner.version)
+    def _publish(self, worker: RolloutWorker) -> None:
+        """What the learner's publication is on the bus: its weights into a policy."""
+        worker.policy.load_weights(self.agent.actor_state(), self.agent.norm_state(),
+                                   self.learner.version)
 
-    def _score(self, tr: Transitions) -> np.ndarray:
-        return score(self.agent.critic, self.agent.norm, tr, self.agent.device,
-                     self.cfg.agent.precision)
+    def _play_cycle(self) -> None:
+        """Algorithm 2, lines 4-13: every head plays one exploratory episode (per row) into
+        B_o; Algorithm 1 moves relabeled, variance-scored transitions into B_h, scored by the
+        critic of the weights the episodes were played with."""
+        with self._acting():
+            episodes = self.explorer.generate(explore=True)
+        self.replay.insert(episodes)
+        self.scorer.load(self.agent.critic_state(), self.learner.version)
+        self.replay.refill_if_due(self.scorer)
 
     def run(self, until_success: float | None = None) -> RunResult:
         """Train for cfg.epochs epochs, or stop after the first epoch whose evaluation success
         reaches `until_success`."""
         cfg = self.cfg
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        save_toml(cfg, self.run_dir / "config.toml", {"versions": library_versions()})
+        prepare_run_dir(cfg, self.run_dir)
         metrics = MetricsLog(self.run_dir, tensorboard=self.tensorboard)
         start = time.perf_counter()
         rates: list[float] = []
+        replay = LocalReplay(self.replay, cfg.n_batches, self._play_cycle)
+        bar: tqdm | None = None
+        done = [False]
+
+        def new_bar() -> tqdm:
+            return tqdm(total=cfg.n_cycles, desc=f"epoch {self.learner.epoch + 1}/{cfg.epochs}",
+                        unit="cycle", disable=not self.progress, leave=True,
+                        dynamic_ncols=True)
+
+        def on_cycle(closes: bool) -> None:
+            self._publish(self.explorer)
+            if bar is not None:
+                bar.update()
+
+        def on_epoch(row: dict[str, float]) -> None:
+            nonlocal bar
+            # Line 19: every head, noise-free; success at the last step.
+            self._publish(self.evaluator)
+            with self._acting():
+                row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
+            if bar is not None:
+                bar.close()
+            if self.verbose:
+                tqdm.write(epoch_line(row))
+            metrics.write(row)
+            rates.append(row["success_rate"])
+            done[0] = until_success is not None and row["success_rate"] >= until_success
+            self.learner.restart_clock()  # the evaluation's time is not the next epoch's
+            if not done[0] and self.learner.epoch < cfg.epochs:
+                bar = new_bar()
+
         try:
-            self._random_init()
-            for epoch in range(cfg.epochs):
-                row = self._epoch(epoch, start)
-                metrics.write(row)
-                rates.append(row["success_rate"])
-                if until_success is not None and row["success_rate"] >= until_success:
-                    break
+            # The authors' random_init: episodes of random actions into B_o before training,
+            # whose statistics the first policy episodes act under.
+            for episodes in self.explorer.warmup(cfg.warmup_rounds()):
+                self.replay.insert(episodes, warmup=True)
+            self.agent.set_normalizer(self.replay.o_stats.state_dict(),
+                                      self.replay.g_stats.state_dict())
+            self._publish(self.explorer)
+            self.learner.restart_clock()
+            bar = new_bar()
+            self.learner.run(replay, on_cycle=on_cycle, on_epoch=on_epoch,
+                             stop=lambda: done[0],
+                             wall_s=lambda: time.perf_counter() - start)
         finally:
             try:
+                if bar is not None:
+                    bar.close()
                 self.close()
             finally:
                 metrics.close()
@@ -138,65 +189,8 @@ class SyncTrainer:
         self.explorer.close()
         self.evaluator.close()
 
-    def _random_init(self) -> None:
-        """The authors' random_init: episodes of random actions into B_o before training (as
-        many rounds of one episode per row as fit in cfg.random_init, at least one)."""
-        for _ in range(self.cfg.warmup_rounds()):
-            with self._acting():
-                episodes = self.explorer.generate(explore=True, random_actions=True)
-            self.replay.insert(episodes, refill_credit=False)
-        self.agent.set_normalizer(self.replay.o_stats.state_dict(),
-                                  self.replay.g_stats.state_dict())
-
-    def _epoch(self, epoch: int, start: float) -> dict[str, float]:
-        cfg, agent, replay = self.cfg, self.agent, LocalReplay(self.replay)
-        bar = tqdm(range(cfg.n_cycles), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="cycle",
-                   disable=not self.progress, leave=True, dynamic_ncols=True)
-        steps0, updates0, t0 = self.explorer.steps, agent.updates, time.perf_counter()
-        self.learner.start_epoch(self.replay.info())  # the last evaluation's time not counted
-        for _ in bar:
-            # Lines 4-12: every head plays one exploratory episode into B_o.
-            self._sync_policy()
-            with self._acting():
-                episodes = self.explorer.generate(explore=True)
-            self.replay.insert(episodes)
-            # Line 13: Algorithm 1 moves relabeled, variance-scored transitions into B_h,
-            # scored under the statistics that now include the new episodes.
-            agent.set_normalizer(self.replay.o_stats.state_dict(), self.replay.g_stats.state_dict())
-            self.replay.refill_if_due(self._score)
-            # Lines 14-18: each head its own prioritized minibatch, updates, targets.
-            self.learner.cycle(replay)
-            dt = time.perf_counter() - t0
-            bar.set_postfix(steps_s=f"{(self.explorer.steps - steps0) / dt:.0f}",
-                            upd_s=f"{(agent.updates - updates0) / dt:.1f}")
-        row = self.learner.end_epoch(time.perf_counter() - start)
-        # Line 19: every head, noise-free; success at the last step.
-        self._sync_policy()
-        with self._acting():
-            row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
-        if self.verbose:
-            tqdm.write(f"epoch {epoch + 1}: success {row['success_rate']:.3f}  env steps "
-                       f"{row['env_steps']}  updates {row['updates']}  "
-                       f"{row['env_steps_per_s']:.0f} steps/s  "
-                       f"{row['updates_per_s']:.1f} updates/s")
-        return row
-
     def save_checkpoint(self, path: Path, wall_s: float = 0.0) -> None:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
-
-
-def _make_envs(cfg: TrainConfig, rows: int, workers: int) -> tuple[EnvBatch, EnvBatch]:
-    """The exploring and the evaluating rows' environments, each over `workers` processes
-    (`env_batch`: the first share of the rows in this one)."""
-    batches: list[EnvBatch] = []
-    try:
-        for _ in range(2):
-            batches.append(env_batch(cfg.env, rows, workers, cfg.env_packages))
-    except BaseException:
-        for batch in batches:
-            batch.close()
-        raise
-    return batches[0], batches[1]
 
 
 def _reward_env(batch: EnvBatch) -> GoalEnv:

@@ -22,9 +22,17 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 ROLES = ("replay", "learner", "actor", "evaluator", "run")
 
 
-def check_name(value: str, what: str) -> str:
+NAME_RULE = ("1-64 characters of A-Z a-z 0-9 _ . -, the first a letter or digit "
+             f"({_NAME.pattern})")
+
+
+def is_name(value: object) -> bool:
     """Run names and ids become key chunks: no '/', '*', '$', '?', '#' or spaces."""
-    if not isinstance(value, str) or not _NAME.fullmatch(value):
+    return isinstance(value, str) and _NAME.fullmatch(value) is not None
+
+
+def check_name(value: str, what: str) -> str:
+    if not is_name(value):
         raise ValueError(f"{what} {value!r} must match {_NAME.pattern} (letters, digits, _ . -)")
     return value
 

@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     import torch
 
 from bher.common.bus.codec import ProtocolError, array, decode, encode, field
+from bher.common.bus.keys import NAME_RULE, is_name
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 
 MAX_BATCH = 65_536
@@ -45,8 +46,9 @@ def decode_insert(payload: bytes | dict[str, Any], spec: EnvSpec, n_heads: int,
     """`heads` names the head that played each episode; at most one cycle's episodes."""
     msg = decode(payload, "insert")
     actor, instance = field(msg, "actor", str), field(msg, "instance", str)
-    if not 1 <= len(actor) <= 64 or not 1 <= len(instance) <= 64:
-        raise ProtocolError("bad_field", "actor and instance must be 1..64 characters")
+    for what, value in (("actor", actor), ("instance", instance)):
+        if not is_name(value):  # a key chunk: no wildcard, no id without a key of its own
+            raise ProtocolError("bad_field", f"{what} {value[:70]!r} must be {NAME_RULE}")
     seq, version = field(msg, "seq", int), field(msg, "version", int)
     if seq < 0:
         raise ProtocolError("bad_field", f"seq must be >= 0, got {seq}")

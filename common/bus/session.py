@@ -19,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from bher.common.bus.codec import MAX_MESSAGE_BYTES, ProtocolError, decode
+from bher.common.bus.codec import MAX_MESSAGE_BYTES, ProtocolError, decode, error_reply
 
 log = logging.getLogger("bher.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -257,6 +257,16 @@ class OversizedQuery:
 
     def __init__(self, query: zenoh.Query, nbytes: int) -> None:
         self.query, self.nbytes = query, nbytes
+
+
+def refuse_oversized(query: object) -> bool:
+    """Answer `too_large` if `query` is an OversizedQuery (True then): a handler that ignores
+    payloads must still refuse one bigger than its key's bound (protocol §2.2)."""
+    if not isinstance(query, OversizedQuery):
+        return False
+    reply_error(query, error_reply("too_large", f"message of {query.nbytes} bytes exceeds the "
+                                   "limit of this key"))
+    return True
 
 
 def query_payload(query: zenoh.Query | OversizedQuery) -> bytes:

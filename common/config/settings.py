@@ -12,7 +12,7 @@ import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, get_type_hints
+from typing import Annotated, Any, Literal, get_args, get_origin, get_type_hints
 
 import tomli_w
 import tyro
@@ -21,11 +21,22 @@ from bher.common.config.errors import ConfigError
 from bher.common.config.variants import variant_settings
 from bher.common.envs.registry import canonical_name, preset_for
 
-PRIORITY_MODES = ("low-variance", "high-variance", "uniform")
-UPDATE_MODES = ("batched", "sequential", "summed")
-EPISODE_PRIORITIES = ("uniform", "energy")
-MINIBATCH_SELECTIONS = ("priority", "cher")
-PRECISIONS = ("float32", "bfloat16")
+RECORD_SECTIONS = ("versions", "code")
+"""Sections of a run's config.toml that record the run and configure nothing."""
+
+Priority = Literal["low-variance", "high-variance", "uniform"]
+UpdateMode = Literal["batched", "sequential", "summed"]
+EpisodePriority = Literal["uniform", "energy"]
+MinibatchSelection = Literal["priority", "cher"]
+Precision = Literal["float32", "bfloat16"]
+Trunk = Literal["authors", "relu"]
+Init = Literal["xavier", "torch"]
+Device = Literal["auto", "cpu", "cuda"]
+PRIORITY_MODES: tuple[str, ...] = get_args(Priority)
+UPDATE_MODES: tuple[str, ...] = get_args(UpdateMode)
+EPISODE_PRIORITIES: tuple[str, ...] = get_args(EpisodePriority)
+MINIBATCH_SELECTIONS: tuple[str, ...] = get_args(MinibatchSelection)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 
 @dataclass
@@ -38,13 +49,13 @@ class AgentConfig:
     """Width of every hidden layer (authors: 256)."""
     shared_layers: int = 2
     """Hidden layers in the trunk shared by all heads; each head adds one more and its output."""
-    trunk: str = "authors"
+    trunk: Trunk = "authors"
     """Trunk activations: authors (no ReLU after the last shared layer: the critic's trunk
     ends linear, the actor's in a tanh) or relu (a ReLU after every trunk layer)."""
-    init: str = "xavier"
+    init: Init = "xavier"
     """Weight init: xavier (Xavier-uniform weights, zero biases, the authors') or torch
     (nn.Linear's default)."""
-    update: str = "batched"
+    update: UpdateMode = "batched"
     """Optimizer step: batched (one Adam per head over trunk + head, so the trunk takes K
     steps per update, computed in one batched pass), sequential (the authors' loop: head k's
     critic step then its actor step, k = 0..K-1; the reference) or summed (the K losses
@@ -72,14 +83,14 @@ class AgentConfig:
     """Gaussian exploration noise, as a fraction of max_u."""
     random_eps: float = 0.3
     """Probability of a uniformly random action during exploration."""
-    device: Annotated[str, tyro.conf.arg(aliases=("--device",))] = "auto"
+    device: Annotated[Device, tyro.conf.arg(aliases=("--device",))] = "auto"
     """Torch device of the learner: auto (cuda when present), cpu or cuda."""
-    precision: str = "float32"
+    precision: Precision = "float32"
     """Matmuls of the learner's update and of the Q-variance scoring: float32, or bfloat16
     (torch.autocast: the trunk's and hidden layers' matmuls in bfloat16 with float32
     accumulation; output layers, parameters, Adam state and losses in float32), several
-    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32. On
-    HandReach (20 epochs, three seeds) the two learned alike within the seeds' spread."""
+    times the float32 rate on CPUs with AMX and on recent GPUs. Acting stays float32 (what
+    was measured of the two: docs/results.md)."""
 
 
 @dataclass
@@ -90,7 +101,7 @@ class ReplayConfig:
     """Capacity of the original buffer B_o in transitions (whole episodes, FIFO)."""
     replay_k: int = 4
     """HER 'future' ratio: a sampled transition is relabeled with probability 1 - 1/(1 + k)."""
-    priority: Annotated[str, tyro.conf.arg(aliases=("--priority",))] = "low-variance"
+    priority: Annotated[Priority, tyro.conf.arg(aliases=("--priority",))] = "low-variance"
     """Sampling from B_h: low-variance (paper eq. 2), high-variance or uniform."""
     temperature: Annotated[float, tyro.conf.arg(aliases=("--temperature",))] = 9.0
     """T of eq. 2, the sharpness of the priority distribution (paper Table 1)."""
@@ -104,13 +115,13 @@ class ReplayConfig:
     """Weight each sample's losses by its priority, normalized to mean 1 in its minibatch."""
     relabel_all: bool = False
     """Relabel every transition drawn from B_o (the 'BHER w/o original data' ablation)."""
-    episode_priority: str = "uniform"
+    episode_priority: EpisodePriority = "uniform"
     """How episodes are drawn from B_o: uniform, or energy (HEREBP, Zhao & Tresp 2018)."""
     energy_dt: float = 0.04
     """HEREBP: seconds per environment step, for velocities (Fetch: 0.04)."""
     energy_clip: float = 0.5
     """HEREBP: each step's energy increase is clipped to [0, energy_clip]."""
-    minibatch: str = "priority"
+    minibatch: MinibatchSelection = "priority"
     """How a head's minibatch is chosen: priority (from B_h, eq. 2 or its ablations) or cher
     (curriculum selection of Fang et al. 2019 from relabeled candidates of B_o)."""
     cher_candidates: int = 3
@@ -126,8 +137,8 @@ class TrainConfig:
     """One training run of Algorithm 2."""
 
     variant: str = "bher"
-    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original, her, herebp, cher
-    (see bher.common.config.variants)."""
+    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original, her, herebp, cher,
+    her-8x (her with 8x the updates per cycle; see bher.common.config.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
     HandReach, HandManipulatePenRotate), Meta-World's reach-v3 / door-open-v3, or any
@@ -221,6 +232,11 @@ def _merge(obj: Any, values: dict[str, Any], where: str) -> None:
 
 
 def _coerce(value: Any, kind: Any, name: str) -> Any:
+    if get_origin(kind) is Literal:  # a choice: one of its values, as written
+        choices = get_args(kind)
+        if value not in choices:
+            raise ConfigError(f"{name}: {value!r} is not one of {', '.join(choices)}")
+        return value
     try:
         if kind is bool:
             if isinstance(value, str):
@@ -307,15 +323,17 @@ def build_config(
     if file is not None:
         try:
             from_file = tomllib.loads(Path(file).read_text())
-            from_file.pop("versions", None)  # written into run directories for the record
+            for record in RECORD_SECTIONS:  # written into run directories for the record
+                from_file.pop(record, None)
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"cannot read config file {file}: {exc}") from exc
     overrides = overrides or {}
     name = overrides.get("env") or env or from_file.get("env") or TrainConfig.env
     variant = overrides.get("variant") or from_file.get("variant") or TrainConfig.variant
     cfg = TrainConfig()
-    _merge(cfg, preset_for(name), "preset.")
-    _merge(cfg, variant_settings(variant), "variant.")
+    preset = preset_for(name)
+    _merge(cfg, preset, "preset.")
+    _merge(cfg, variant_settings(variant, preset, TrainConfig.n_batches), "variant.")
     _merge(cfg, from_file, "")
     _merge(cfg, overrides, "")
     cfg.env = name
@@ -341,7 +359,8 @@ def save_toml(cfg: TrainConfig, path: Path, extra: dict[str, Any] | None = None)
 
 def load_toml(path: Path) -> TrainConfig:
     data = tomllib.loads(path.read_text())
-    data.pop("versions", None)
+    for record in RECORD_SECTIONS:
+        data.pop(record, None)
     return from_dict(data)
 
 

@@ -14,6 +14,12 @@ under the TOML file and the command line).
   8 heads), the preset's batch size and updates per cycle.
 - `herebp`: Energy-Based Hindsight Experience Prioritization (Zhao & Tresp 2018): `her`, with
   episodes drawn from B_o in proportion to their trajectory energy (bher.replay.energy).
+- `her-8x`: `her` with 8 times the preset's updates per cycle (n_batches), the compute-matched
+  baseline: BHER updates each of its K = 8 heads on its own minibatch in every update, so per
+  environment step it takes 8 times HER's gradient steps on 8 times the samples; `her-8x`
+  takes as many steps on as many samples (and its HER buffer, batch_size * n_batches, is as
+  large as BHER's), with one head. A gain of `bher` over `her-8x` is more than its extra
+  updates.
 - `cher`: Curriculum-guided HER (Fang et al. 2019): `her`, with each minibatch selected greedily
   from a larger relabeled candidate set by goal diversity plus a proximity term whose weight
   grows with training (bher.replay.cher).
@@ -23,9 +29,13 @@ Temperatures {1, 3, 5, 7, 9} (paper Appendix B) are `--temperature T` on any bhe
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 from bher.common.config.errors import ConfigError
+
+HER_8X_FACTOR = 8
+"""`her-8x`'s updates per cycle, in units of the preset's (BHER's K)."""
 
 _HER: dict[str, Any] = {
     # baselines' HER network: every hidden layer ReLU; no random-action warm-up episodes
@@ -41,12 +51,23 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "bher-high-variance": {"replay": {"priority": "high-variance"}},
     "bher-no-original": {"replay": {"relabel_all": True}},
     "her": _HER,
+    "her-8x": {**_HER},  # and n_batches scaled by HER_8X_FACTOR: variant_settings
     "herebp": {**_HER, "replay": {**_HER["replay"], "episode_priority": "energy"}},
     "cher": {**_HER, "replay": {**_HER["replay"], "minibatch": "cher"}},
 }
 
+_UPDATE_FACTORS = {"her-8x": HER_8X_FACTOR}
+"""Variants whose updates per cycle are a multiple of the preset's (not a fixed number)."""
 
-def variant_settings(name: str) -> dict[str, Any]:
+
+def variant_settings(name: str, preset: Mapping[str, Any] | None = None,
+                     n_batches: int = 5) -> dict[str, Any]:
+    """The settings of variant `name` over an env preset; `n_batches` is the updates per cycle
+    without a preset value (TrainConfig's default), which a factor scales."""
     if name not in VARIANTS:
         raise ConfigError(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
-    return {"variant": name, **VARIANTS[name]}
+    settings: dict[str, Any] = {"variant": name, **VARIANTS[name]}
+    if name in _UPDATE_FACTORS:
+        base = int((preset or {}).get("n_batches", n_batches))
+        settings["n_batches"] = _UPDATE_FACTORS[name] * base
+    return settings

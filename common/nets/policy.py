@@ -12,7 +12,9 @@ loaded into them; their state dicts are the wire format).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from itertools import pairwise
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -46,24 +48,56 @@ def _buffer(*shape: int) -> tuple[torch.Tensor, np.ndarray]:
     return t, t.numpy()  # one memory, two views
 
 
-class _Rows:
-    """One row layout (the head of each row): how its heads are evaluated, and work buffers."""
+class RowSlots(NamedTuple):
+    """Where a process's rows sit in the run's full row layout (every head's rows, in head
+    order): `index[i]` is row i's position among `total`. The shared trunk runs on a buffer of
+    all `total` rows with this process's rows at their positions, because a matmul's result for
+    one row depends on how many rows it is computed with (the kernel changes with the shape):
+    so a head's actions are the same bits whichever rows share its process."""
 
-    def __init__(self, net: _ActingNet, heads: np.ndarray) -> None:
+    index: np.ndarray
+    total: int
+
+    @staticmethod
+    def identity(n: int) -> RowSlots:
+        return RowSlots(np.arange(n, dtype=np.int64), n)
+
+
+class _Rows:
+    """One row layout (the head of each row, its slot): how its heads are evaluated, and work
+    buffers."""
+
+    def __init__(self, net: _ActingNet, heads: np.ndarray, slots: RowSlots) -> None:
         n = len(heads)
         if n == 0 or heads.min() < 0 or heads.max() >= net.heads:
             raise ValueError(f"row heads {heads.tolist()} not in [0, {net.heads})")
-        self.xt, self.x = _buffer(n, net.mean.shape[0])
-        self.trunk = [_buffer(n, w.shape[1]) for w, _, _ in net.trunk]
+        idx = slots.index
+        if len(idx) != n or len(np.unique(idx)) != n or idx.min() < 0 or idx.max() >= slots.total:
+            raise ValueError(f"row slots {idx.tolist()} are not {n} distinct positions in "
+                             f"[0, {slots.total})")
+        # the rows' own part of the full-layout buffers: a view when they are contiguous
+        lo = int(idx[0])
+        self.sel: slice | np.ndarray = (slice(lo, lo + n) if np.array_equal(
+            idx, np.arange(lo, lo + n)) else idx)
+        self.xt, self.x = _buffer(slots.total, net.mean.shape[0])  # pad rows stay 0
+        self.trunk = [_buffer(slots.total, w.shape[1]) for w, _, _ in net.trunk]
         self.ht, self.h = _buffer(n, 1, net.hid_w.shape[2])
         self.yt, self.y = _buffer(n, 1, net.out_w.shape[2])
-        z = self.trunk[-1][0] if self.trunk else self.xt  # the trunk's output, [n, width]
+        full = self.trunk[-1][0] if self.trunk else self.xt  # the trunk's output, [total, w]
+        if isinstance(self.sel, slice):
+            z = full[self.sel]
+            self.gather: tuple[torch.Tensor, torch.Tensor] | None = None
+        else:  # scattered rows: gathered into a buffer of their own after the trunk
+            z = torch.empty(n, full.shape[1])
+            self.gather = (full, torch.as_tensor(idx))
+        self.zc = z
         self.z = z.unsqueeze(1)
         starts = [0, *(i for i in range(1, n) if heads[i] != heads[i - 1]), n]
         runs = [(int(heads[a]), slice(a, b)) for a, b in pairwise(starts)]
         # A row per head (the usual layout): one batched matmul per layer over per-row weight
-        # stacks, since calls are what a step pays for most. Several rows of one head (HER-style
-        # layouts): one matmul per run, so that each head's weights are read once, not per row.
+        # stacks, since calls are what a step pays for most (each row its own [1, in] matmul,
+        # the same bits however many rows). Several rows of one head (HER-style layouts): one
+        # matmul per run, so that each head's weights are read once, not per row.
         self.batched = len(runs) == n
         if self.batched:
             same = np.array_equal(heads, np.arange(net.heads))  # then the stacks need no copy
@@ -109,28 +143,40 @@ class _ActingNet:
         self.max_u = float(actor.max_u)
         self._rows: tuple[bytes, _Rows] | None = None
 
-    def rows(self, heads: np.ndarray) -> _Rows:
-        key = np.ascontiguousarray(heads, np.int64).tobytes()
+    def rows(self, heads: np.ndarray, slots: RowSlots | None = None) -> _Rows:
+        slots = slots or RowSlots.identity(len(heads))
+        key = b"".join([np.ascontiguousarray(heads, np.int64).tobytes(), b"/",
+                        np.ascontiguousarray(slots.index, np.int64).tobytes(), b"/",
+                        str(slots.total).encode()])
         if self._rows is None or self._rows[0] != key:
-            self._rows = (key, _Rows(self, np.frombuffer(key, np.int64).copy()))
+            self._rows = (key, _Rows(self, np.asarray(heads, np.int64).copy(),
+                                     RowSlots(np.asarray(slots.index, np.int64).copy(),
+                                              slots.total)))
         return self._rows[1]
 
-    def __call__(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray) -> np.ndarray:
-        r = self.rows(heads)
-        x, od, c, nc = r.x, o.shape[-1], self.clip_obs, self.norm_clip
+    def __call__(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray,
+                 slots: RowSlots | None = None) -> np.ndarray:
+        r = self.rows(heads, slots)
+        od, c, nc, sel = o.shape[-1], self.clip_obs, self.norm_clip, r.sel
+        x = r.x[sel] if isinstance(sel, slice) else np.empty((len(sel), r.x.shape[1]),
+                                                             np.float32)
         x[:, :od], x[:, od:] = o, g  # cast to float32 as torch.as_tensor(.., float32) does
         np.minimum(np.maximum(x, -c, out=x), c, out=x)
         np.subtract(x, self.mean, out=x)
         np.divide(x, self.std, out=x)
         np.minimum(np.maximum(x, -nc, out=x), nc, out=x)
+        if not isinstance(sel, slice):
+            r.x[sel] = x
         z = r.xt
         for (w, b, act), (zt, zn) in zip(self.trunk, r.trunk, strict=True):
-            torch.addmm(b, z, w, out=zt)
+            torch.addmm(b, z, w, out=zt)  # every slot: see RowSlots
             if act == "relu":
                 np.maximum(zn, 0.0, out=zn)
             elif act == "tanh":
                 np.tanh(zn, out=zn)
             z = zt
+        if r.gather is not None:
+            torch.index_select(r.gather[0], 0, r.gather[1], out=r.zc)
         if r.batched:
             torch.baddbmm(r.hid_b, r.z, r.hid_w, out=r.ht)  # [n, 1, in] @ [n, in, out]
         else:
@@ -165,28 +211,37 @@ class Policy:
         self.version = version
         self._net = None
 
-    def greedy(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray) -> np.ndarray:
-        """Noise-free action of head heads[i] for row i: [n, act_dim] float32."""
+    def greedy(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray,
+               slots: RowSlots | None = None) -> np.ndarray:
+        """Noise-free action of head heads[i] for row i: [n, act_dim] float32; `slots`: the
+        rows' places in the run's full layout (default: they are all of it)."""
         net = self._net
         if net is None:
             net = self._net = _ActingNet(self.actor, self.norm)
-        return net(o, g, heads)
+        return net(o, g, heads, slots)
 
     def act(self, o: np.ndarray, g: np.ndarray, heads: np.ndarray, explore: bool,
-            rng: np.random.Generator) -> np.ndarray:
-        """Actions for n rows; with `explore`, Gaussian noise and random actions (baselines).
-
-        The draws, each for the whole batch, are standard normals, uniforms, then the
-        random-action mask: a seed gives the same actions as it always has."""
-        u = self.greedy(o, g, heads)
-        if explore:
-            max_u = self.spec.max_u
-            noisy = rng.standard_normal(u.shape)
-            noisy *= self.cfg.noise_eps * max_u
-            noisy += u  # float64, as u + noise was
-            np.minimum(np.maximum(noisy, -max_u, out=noisy), max_u, out=noisy)
-            random_u = rng.uniform(-max_u, max_u, u.shape)
-            take = rng.random((u.shape[0], 1)) < self.cfg.random_eps
-            np.copyto(noisy, random_u, where=take)
-            return noisy.astype(np.float32)
-        return u
+            rngs: Sequence[np.random.Generator],
+            slots: RowSlots | None = None) -> np.ndarray:
+        """Actions for n rows; with `explore`, Gaussian noise and random actions (baselines),
+        row i's from its own generator rngs[i] (a head's stream, whatever its neighbours):
+        act_dim standard normals, act_dim uniforms, then one uniform for the random-action
+        mask."""
+        u = self.greedy(o, g, heads, slots)
+        if not explore:
+            return u
+        if len(rngs) != len(u):
+            raise ValueError(f"{len(rngs)} generators for {len(u)} rows")
+        max_u, act = self.spec.max_u, u.shape[1]
+        noisy = np.empty(u.shape, np.float64)
+        random_u = np.empty(u.shape, np.float64)
+        take = np.empty((len(u), 1), np.float64)
+        for i, rng in enumerate(rngs):
+            noisy[i] = rng.standard_normal(act)
+            random_u[i] = rng.uniform(-max_u, max_u, act)
+            take[i] = rng.random()
+        noisy *= self.cfg.noise_eps * max_u
+        noisy += u  # float64, as u + noise was
+        np.minimum(np.maximum(noisy, -max_u, out=noisy), max_u, out=noisy)
+        np.copyto(noisy, random_u, where=take < self.cfg.random_eps)
+        return noisy.astype(np.float32)

@@ -1,4 +1,6 @@
-"""What every bus process shares: its command line, logging, signals, and the session.
+"""What every bus process shares: its command line, logging, signals, and the session (the
+process bootstrap, above the transport in `bher.common.bus`: it resolves the configuration and
+the environment's dimensions, and sets torch's threads).
 
 Each entry point (bher-replay, bher-learner, bher-actor) adds its own options and passes a
 `start` function that builds its server from the resolved pieces.

@@ -1,0 +1,19 @@
+"""The learner's parts, built alike by `bher train` and by the learner service."""
+
+from __future__ import annotations
+
+import torch
+
+from bher.common.config.settings import TrainConfig
+from bher.common.rundir import stream_int
+from bher.common.types import EnvSpec
+from bher.learner.ddpg import MultiHeadDDPG
+from bher.learner.loop import LearnerLoop
+
+
+def make_learner(cfg: TrainConfig, spec: EnvSpec,
+                 device: torch.device | str = "cpu") -> LearnerLoop:
+    """The agent, initialized from the run's ("learner", "init") stream, in its loop."""
+    torch.manual_seed(stream_int(cfg.seed, "learner", "init"))
+    agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon), torch.device(device))
+    return LearnerLoop(agent, cfg, spec.horizon)
