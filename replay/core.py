@@ -100,6 +100,23 @@ class ReplayCore:
         self.refill_due -= n
         return True
 
+    def refill_all_due(self, score: ScoreFn) -> bool:
+        """Asynchronous runs: every refill owed since the last one, as one refill drawn now.
+        A refill overwrites B_h's oldest transitions, so of k owed refills of n transitions
+        only the newest min(k n, capacity) could ever be sampled; drawing just those, from B_o
+        as it is now and scored by the newest critic, leaves B_h as fresh as the k refills
+        would have, at 1/k of their cost. The replay service calls it when the learner asks
+        for a minibatch, so that episodes arriving faster than the learner consumes them cost
+        no scoring (the first bottleneck of bench/bench_scale.py). Lock-step runs and
+        `bher train` refill once per cycle (`refill_if_due`), as Algorithm 2."""
+        if not self.refill_owed:
+            return False
+        n = self.cfg.refill()
+        k = int((self.refill_due + 1e-6) // n)
+        self.refill(score, min(k * n, self.her.capacity))
+        self.refill_due -= k * n
+        return True
+
     def info(self) -> dict[str, float]:
         """The counters a learner reads with every minibatch."""
         rel, orig = self.her.variance_by_origin()

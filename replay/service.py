@@ -124,9 +124,9 @@ class ReplayServer:
         self.inserts_by_actor[req.actor] += n
         self.admission.stored(req)
         if self.stage is None:
-            # warm-up episodes owe B_h no refill and the learner no cycle (random_init)
+            # warm-up episodes owe B_h no refill and the learner no cycle (random_init); what
+            # policy episodes owe is drawn when the learner next asks (_try_sample)
             self.core.insert(req.episodes, warmup=req.warmup)
-            self.core.refill_if_due(self.scorer)
         else:
             self.stage.add(req.heads, req.episodes, req.warmup, (req, raw))
             self._store_rounds()
@@ -215,7 +215,11 @@ class ReplayServer:
             bus.reply(query, payload)
 
     def _try_sample(self, query: zenoh.Query, req: SampleRequest, since: float) -> bool:
-        if not self.limiter.can_sample() or self.core.her.size == 0 or self._round_pending():
+        if not self.limiter.can_sample() or self._round_pending():
+            return False
+        if self.stage is None:  # asynchronous: the refills owed since the last, as one
+            self.core.refill_all_due(self.scorer)
+        if self.core.her.size == 0:
             return False
         batch = self.core.sample(req.heads, req.batch_size)
         self.limiter.sample()

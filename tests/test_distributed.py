@@ -90,14 +90,21 @@ def test_cpu_share_counts_a_busy_child_and_not_an_idle_one() -> None:
     idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         children = [Child("busy", [], busy), Child("idle", [], idle)]
-        share = CpuShare()
-        share.sample(children)
         import time
 
+        import psutil
+
+        share, own = CpuShare(), psutil.Process(busy.pid)
+        t0, cpu0 = time.monotonic(), sum(own.cpu_times()[:2])
+        share.sample(children)
         time.sleep(1.5)
         share.sample(children)
-        assert share.share["busy"] > 0.3 and share.share["idle"] < 0.1, share.share
-        assert "busy" in share.line() and cpu_seconds(busy.pid) > 0.3
+        # against the kernel's own count over the same 1.5 s: on a loaded machine the busy
+        # child gets less than a core, and the share must say how much it did get
+        got = (sum(own.cpu_times()[:2]) - cpu0) / (time.monotonic() - t0)
+        assert abs(share.share["busy"] - got) < 0.1 + 0.2 * got, (share.share, got)
+        assert share.share["busy"] > 0.05 and share.share["idle"] < 0.1, share.share
+        assert "busy" in share.line() and cpu_seconds(busy.pid) > 0.05
         # the busy child is restarted: its new process's seconds add to the old ones, once
         old_total = share.total["busy"]
         busy.kill()

@@ -1,0 +1,436 @@
+"""How many actors one replay, one router and one learner serve: simulated actors on the real bus.
+
+Run by hand:  python bench/bench_scale.py [--quick] [--env FetchReach] [--actors 1 2 4 ... 256]
+
+For the whole sweep one `bher-router` process and one `bher-replay` process (the env's preset,
+rate limiter opened wide: `--tolerance 1e9`, episode log fsynced in a temporary directory unless
+--no-persist) run on loopback. Per N:
+- N simulated actors, each its own Zenoh client session, spread over `--procs` processes:
+  no simulator and no torch. Actor i plays head i mod K: it sends valid inserts of the env's
+  shapes (C/K episodes, random finite values, actions within max_u) one at a time, each as soon
+  as the previous one is acknowledged (or at --rate episodes/s), resending on `busy`, and
+  subscribes to the learner's `weights/policy` as a real actor does, decoding each message;
+- a simulated learner in this process: per cycle it draws the preset's N minibatches
+  (`sample`, K x B, each decoded and checked as the learner does) and then publishes real
+  policy and critic weights (the preset's networks, 2.4 MB each for FetchReach) on the real
+  keys, at most --publish-hz cycles a second. It does no gradient step (stated: the learner's
+  compute is not what is measured here).
+Printed per N: episodes/s stored (the replay's count) and acknowledged (the actors'), ack
+latency p50/p99, the learner's sample latency p50/p99, weights publications/s and their
+fan-out (publish to the last of the N subscribers, p50/p99 over publications) with the bytes/s
+delivered, CPU ms per stored episode of the replay and of the router, the replay's RSS, and
+what was refused, dropped or lost: busy replies, error replies, publications that a subscriber
+never got, and acknowledged episodes that the replay does not count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+QUICK_ACTORS = (1, 16, 64, 256)
+FULL_ACTORS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+@dataclass
+class ActorResult:
+    """What one worker process's actors saw in one window."""
+
+    acked: int = 0  # episodes the replay acknowledged as stored
+    inserts: int = 0
+    busy: int = 0
+    errors: int = 0
+    no_reply: int = 0
+    ack_ms: list[float] = field(default_factory=list)
+    receipts: dict[int, list[float]] = field(default_factory=dict)  # version -> wall times
+    weights_bytes: int = 0
+
+
+def _episodes(spec: Any, e: int, rng: np.random.Generator) -> Any:
+    from bher.common.types import Episodes
+
+    t = spec.horizon
+    return Episodes(o=rng.normal(size=(e, t + 1, spec.obs_dim)).astype(np.float32),
+                    ag=rng.normal(size=(e, t + 1, spec.goal_dim)).astype(np.float32),
+                    g=rng.normal(size=(e, t, spec.goal_dim)).astype(np.float32),
+                    u=rng.uniform(-spec.max_u, spec.max_u, (e, t, spec.act_dim)).astype(np.float32),
+                    success=(rng.random(e) < 0.5).astype(np.float32))
+
+
+def _actor(i: int, session: Any, keys: Any, spec: Any, heads: int, per_insert: int,
+           rate: float, go: threading.Event, stop: threading.Event, out: ActorResult,
+           lock: threading.Lock) -> None:
+    from bher.common.bus import session as bus
+    from bher.common.bus.codec import decode
+    from bher.common.bus.messages import encode_insert
+
+    rng = np.random.default_rng(i)
+    pool = [_episodes(spec, per_insert, rng) for _ in range(4)]
+    actor, instance, key = f"s{i}", uuid.uuid4().hex[:12], keys.insert(f"s{i}")
+    row_heads = [i % heads] * per_insert
+    go.wait()
+    t_next, seq = time.perf_counter(), 0
+    while not stop.is_set():
+        payload = encode_insert(actor, instance, seq, row_heads, pool[seq % len(pool)], 0)
+        t0 = time.perf_counter()
+        while not stop.is_set():  # resend the same payload on busy, as request_until_served
+            try:
+                msg = decode(bus.request(session, key, payload, 10.0))
+            except bus.NoReply:
+                with lock:
+                    out.no_reply += 1
+                continue
+            except bus.RemoteError:
+                with lock:
+                    out.errors += 1
+                break
+            if msg.get("type") == "busy":
+                with lock:
+                    out.busy += 1
+                continue
+            with lock:
+                out.acked += int(msg["stored"])
+                out.inserts += 1
+                out.ack_ms.append((time.perf_counter() - t0) * 1e3)
+            break
+        seq += 1
+        if rate > 0:
+            t_next += per_insert / rate
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+
+
+def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
+           rate: float) -> None:
+    """One process of `count` simulated actors; reports an ActorResult through `conn`."""
+    from bher.common.bus import session as bus
+    from bher.common.bus.codec import decode
+    from bher.common.bus.keys import Keys
+    from bher.common.config.settings import build_config
+    from bher.common.envs.registry import spec_for
+
+    cfg, spec, keys = build_config(env), spec_for(env), Keys("bench")
+    heads, per_insert = cfg.agent.heads, cfg.cycle_episodes() // cfg.agent.heads
+    out, lock = ActorResult(), threading.Lock()
+    go, stop = threading.Event(), threading.Event()
+    sessions, subs, threads = [], [], []
+
+    def on_weights(sample: Any) -> None:
+        t = time.time()  # wall clock: the learner stamps its publication in another process
+        payload = sample.payload.to_bytes()
+        msg = decode(payload, "weights")  # what a real actor does before loading them
+        with lock:
+            out.receipts.setdefault(int(msg["version"]), []).append(t)
+            out.weights_bytes += len(payload)
+
+    for i in range(first, first + count):
+        s = _connect(endpoint, time.time() + 60)
+        sessions.append(s)
+        subs.append(s.declare_subscriber(keys.policy_weights, on_weights))
+        threads.append(threading.Thread(target=_actor, daemon=True, args=(
+            i, s, keys, spec, heads, per_insert, rate, go, stop, out, lock)))
+    for t in threads:
+        t.start()
+    conn.send("ready")
+    conn.recv()  # go
+    go.set()
+    last = conn.recv()  # the learner has stopped: the last version it published
+    stop.set()
+    for t in threads:
+        t.join(timeout=15)
+    deadline = time.time() + 10  # until every subscriber has the last publication
+    while time.time() < deadline:
+        with lock:
+            if len(out.receipts.get(last, [])) >= count:
+                break
+        time.sleep(0.05)
+    bus.undeclare_all(subs)
+    for s in sessions:
+        s.close()
+    with lock:
+        conn.send(out)
+
+
+class Learner:
+    """The simulated learner: per cycle the preset's minibatches, then policy and critic."""
+
+    def __init__(self, endpoint: str, env: str, publish_hz: float) -> None:
+        from bher.common.bus import session as bus
+        from bher.common.bus.keys import Keys
+        from bher.common.config.settings import build_config, resolve
+        from bher.common.envs.registry import spec_for
+        from bher.learner.build import make_learner
+
+        self.cfg, self.spec, self.keys = build_config(env), spec_for(env), Keys("bench")
+        resolve(self.cfg, self.spec.horizon)
+        self.session = _connect(endpoint, time.time() + 60)
+        self.agent = make_learner(self.cfg, self.spec).agent
+        self.pub_policy = bus.publisher(self.session, self.keys.policy_weights)
+        self.pub_critic = bus.publisher(self.session, self.keys.critic_weights)
+        self.publish_hz, self.version = publish_hz, 0
+        self.sample_ms: list[float] = []
+        self.published: dict[int, float] = {}  # version -> wall time of its put
+        self.policy_bytes = 0
+        self.stop = threading.Event()
+
+    def publish(self) -> None:
+        from bher.common.bus.messages import encode_weights
+
+        a, norm = self.agent, self.agent.norm_state()
+        policy = encode_weights("policy", self.version, 0, a.actor_state(), norm, "bench")
+        critic = encode_weights("critic", self.version, 0, a.critic_state(), norm, "bench")
+        self.policy_bytes = len(policy)
+        self.published[self.version] = time.time()
+        self.pub_policy.put(policy)
+        self.pub_critic.put(critic)
+        self.version += 1
+
+    def run(self) -> None:
+        from bher.common.bus import session as bus
+        from bher.common.bus.messages import decode_batch, encode_sample_request
+
+        k, b = self.cfg.agent.heads, self.cfg.batch_size
+        req = encode_sample_request("bench", k, b)
+        while not self.stop.is_set():
+            t_cycle = time.perf_counter()
+            for _ in range(self.cfg.n_batches):
+                t0 = time.perf_counter()
+                try:
+                    msg, _ = bus.request_until_served(self.session, self.keys.sample, req, 10.0,
+                                                      self.stop, "replay", _log())
+                except InterruptedError:
+                    return
+                decode_batch(msg, self.spec, k, b)
+                self.sample_ms.append((time.perf_counter() - t0) * 1e3)
+            self.publish()
+            self.stop.wait(max(0.0, 1.0 / self.publish_hz - (time.perf_counter() - t_cycle)))
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def _log() -> Any:
+    import logging
+
+    return logging.getLogger("bench")
+
+
+def _stats(session: Any) -> dict[str, Any]:
+    from bher.common.bus import session as bus
+    from bher.common.bus.codec import decode
+    from bher.common.bus.keys import Keys
+
+    return decode(bus.request(session, Keys("bench").stats, None, 10.0))
+
+
+def _connect(endpoint: str, deadline: float) -> Any:
+    from bher.common.bus import session as bus
+
+    opts = bus.BusOptions(mode="client", connect=[endpoint], multicast=False)
+    while True:
+        try:
+            return bus.open_session(opts)
+        except Exception:  # zenoh.ZError: the router does not listen yet
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _pct(xs: list[float], q: float) -> float:
+    if not xs:
+        return float("nan")
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def _cpu(p: Any) -> float:
+    t = p.cpu_times()
+    return t.user + t.system
+
+
+def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any],
+           monitor: Any) -> dict[str, float]:
+    """One measurement with n actors."""
+    import psutil
+
+    ctx = mp.get_context("spawn")
+    n_procs = min(args.procs, n)
+    workers = []
+    for w in range(n_procs):
+        first = n * w // n_procs
+        count = n * (w + 1) // n_procs - first
+        parent, child = ctx.Pipe()
+        p = ctx.Process(target=worker, args=(child, endpoint, args.env, first, count, args.rate),
+                        daemon=True)
+        p.start()
+        workers.append((p, parent))
+    for _, conn in workers:
+        if conn.recv() != "ready":
+            raise RuntimeError("a worker did not start")
+    learner = Learner(endpoint, args.env, args.publish_hz)
+    learner.publish()  # version 0 before the clock starts, as the learner's start
+    before = _stats(monitor)
+    cpu0 = {name: _cpu(p) for name, p in procs.items()}
+    lo0 = psutil.net_io_counters(pernic=True)["lo"].bytes_sent
+    t0 = time.time()
+    thread = threading.Thread(target=learner.run, daemon=True)
+    thread.start()
+    for _, conn in workers:
+        conn.send("go")
+    time.sleep(args.seconds)
+    learner.stop.set()
+    thread.join(timeout=15)
+    elapsed = time.time() - t0
+    for _, conn in workers:
+        conn.send(learner.version - 1)
+    results: list[ActorResult] = [conn.recv() for _, conn in workers]
+    cpu1 = {name: _cpu(p) for name, p in procs.items()}
+    lo1 = psutil.net_io_counters(pernic=True)["lo"].bytes_sent
+    after = _stats(monitor)
+    for p, _ in workers:
+        p.join(timeout=15)
+    stored = after["inserted_episodes"] - before["inserted_episodes"]
+    acked = sum(r.acked for r in results)
+    ack_ms = [x for r in results for x in r.ack_ms]
+    # fan-out: per publication in the window, publish -> its last subscriber's receipt
+    fan, missed = [], 0
+    for version, t_pub in learner.published.items():
+        if version == 0:
+            continue
+        got = [t for r in results for t in r.receipts.get(version, [])]
+        missed += n - len(got)
+        if got:
+            fan.append((max(got) - t_pub) * 1e3)
+    n_pub = len(learner.published) - 1
+    learner.close()
+    return {
+        "n": n, "stored_s": stored / elapsed, "acked_s": acked / elapsed,
+        "ack_p50": _pct(ack_ms, 0.5), "ack_p99": _pct(ack_ms, 0.99),
+        "sample_p50": _pct(learner.sample_ms, 0.5), "sample_p99": _pct(learner.sample_ms, 0.99),
+        "pub_s": n_pub / elapsed, "fan_p50": _pct(fan, 0.5), "fan_p99": _pct(fan, 0.99),
+        "weights_mb_s": sum(r.weights_bytes for r in results) / elapsed / 1e6,
+        "lo_mb_s": (lo1 - lo0) / elapsed / 1e6,
+        "replay_ms_ep": 1e3 * (cpu1["replay"] - cpu0["replay"]) / max(stored, 1),
+        "router_ms_ep": 1e3 * (cpu1["router"] - cpu0["router"]) / max(stored, 1),
+        "replay_cpu": (cpu1["replay"] - cpu0["replay"]) / elapsed,
+        "router_cpu": (cpu1["router"] - cpu0["router"]) / elapsed,
+        "rss_mb": procs["replay"].memory_info().rss / 2**20,
+        "busy": sum(r.busy for r in results) + (after["busy_samples"] - before["busy_samples"]),
+        "errors": sum(r.errors for r in results) + after["errors_total"] - before["errors_total"],
+        "no_reply": sum(r.no_reply for r in results),
+        "dropped": after["inbox_dropped"] - before["inbox_dropped"],
+        "missed": missed, "lost": acked - stored,
+        "policy_mb": learner.policy_bytes / 1e6,
+    }
+
+
+COLUMNS = [("N", "n", "d"), ("stored ep/s", "stored_s", ".0f"), ("acked ep/s", "acked_s", ".0f"),
+           ("ack p50 ms", "ack_p50", ".1f"), ("ack p99 ms", "ack_p99", ".1f"),
+           ("sample p50 ms", "sample_p50", ".1f"), ("sample p99 ms", "sample_p99", ".1f"),
+           ("pub/s", "pub_s", ".1f"), ("fan-out p50 ms", "fan_p50", ".1f"),
+           ("fan-out p99 ms", "fan_p99", ".1f"), ("weights MB/s", "weights_mb_s", ".0f"),
+           ("lo MB/s", "lo_mb_s", ".0f"), ("replay CPU ms/ep", "replay_ms_ep", ".3f"),
+           ("router CPU ms/ep", "router_ms_ep", ".3f"), ("replay cores", "replay_cpu", ".2f"),
+           ("router cores", "router_cpu", ".2f"), ("replay RSS MB", "rss_mb", ".0f"),
+           ("busy", "busy", "d"), ("errors", "errors", "d"), ("no reply", "no_reply", "d"),
+           ("inbox dropped", "dropped", "d"), ("weights missed", "missed", "d"),
+           ("lost", "lost", "d")]
+
+
+def table(rows: list[dict[str, float]]) -> str:
+    head = "| " + " | ".join(c[0] for c in COLUMNS) + " |"
+    rule = "|" + "---|" * len(COLUMNS)
+    body = ["| " + " | ".join(format(r[key], fmt) for _, key, fmt in COLUMNS) + " |"
+            for r in rows]
+    return "\n".join([head, rule, *body])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--env", default="FetchReach", help="FetchReach or HandReach (any env works)")
+    p.add_argument("--actors", type=int, nargs="+", default=None,
+                   help=f"actor counts (default {' '.join(map(str, FULL_ACTORS))}; --quick: "
+                        f"{' '.join(map(str, QUICK_ACTORS))})")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per N")
+    p.add_argument("--procs", type=int, default=8, help="processes the actors are spread over")
+    p.add_argument("--rate", type=float, default=0.0,
+                   help="episodes/s per actor; 0: each insert as soon as the last is acked")
+    p.add_argument("--publish-hz", type=float, default=10.0,
+                   help="the simulated learner's cycles (and weights publications) per second, "
+                        "at most")
+    p.add_argument("--no-persist", action="store_true", help="replay without its episode log")
+    p.add_argument("--replay-args", default="", help="more bher-replay flags, space-separated")
+    p.add_argument("--quick", action="store_true", help=f"N = {QUICK_ACTORS}, 5 s each")
+    args = p.parse_args()
+    if args.quick:
+        args.actors = args.actors or list(QUICK_ACTORS)
+        args.seconds = min(args.seconds, 5.0)
+    args.actors = args.actors or list(FULL_ACTORS)
+    if any(n < 1 for n in args.actors) or args.procs < 1 or args.seconds <= 0:
+        p.error("--actors, --procs and --seconds must be positive")
+
+    import psutil
+
+    from bher.common.bus import session as bus
+    from bher.common.config.settings import build_config
+
+    build_config(args.env)  # an unknown env fails here, before anything starts
+    endpoint = bus.free_tcp_endpoint()
+    data = tempfile.mkdtemp(prefix="bench-scale-")
+    quiet = ["--log-level", "WARNING"]
+    router = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+                               endpoint])
+    replay = monitor = None
+    rows = []
+    try:
+        monitor = _connect(endpoint, time.time() + 60)  # once the router listens
+        cmd = [sys.executable, "-m", "bher.replay.main", "--connect", endpoint,
+               "--no-multicast", "--run", "bench", "--env", args.env, "--tolerance", "1e9",
+               *quiet]
+        cmd += ["--no-persist"] if args.no_persist else ["--data-dir", data]
+        replay = subprocess.Popen(cmd + args.replay_args.split())
+        procs = {"router": psutil.Process(router.pid), "replay": psutil.Process(replay.pid)}
+        deadline = time.time() + 60
+        while True:  # the replay is up once it answers stats
+            try:
+                _stats(monitor)
+                break
+            except bus.NoReply:
+                if time.time() > deadline or replay.poll() is not None:
+                    raise RuntimeError("bher-replay did not start") from None
+        for n in args.actors:
+            rows.append(window(n, args, endpoint, procs, monitor))
+            r = rows[-1]
+            print(f"N={n:>4}: stored {r['stored_s']:.0f} ep/s, ack p99 {r['ack_p99']:.1f} ms, "
+                  f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms",
+                  flush=True)
+    finally:
+        if monitor is not None:
+            monitor.close()
+        if replay is not None:
+            replay.terminate()
+            replay.wait(timeout=30)
+        router.terminate()
+        router.wait(timeout=30)
+    print(f"\n{args.env}, {rows[0]['policy_mb']:.2f} MB policy weights per publication, "
+          f"{args.seconds:.0f} s per N, actors over {args.procs} processes, rate "
+          f"{'as fast as acked' if args.rate <= 0 else f'{args.rate:g} ep/s each'}, learner "
+          f"at most {args.publish_hz:g} cycles/s, episode log "
+          f"{'off' if args.no_persist else 'fsynced'}, {os.cpu_count()} cores\n")
+    print(table(rows), flush=True)
+    os._exit(0)  # zenoh's runtime can hang the interpreter's exit after many sessions
+
+
+if __name__ == "__main__":
+    main()
