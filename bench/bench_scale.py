@@ -52,6 +52,7 @@ class ActorResult:
     inserts: int = 0
     busy: int = 0
     errors: int = 0
+    codes: dict[str, int] = field(default_factory=dict)  # error replies by code
     no_reply: int = 0
     ack_ms: list[float] = field(default_factory=list)
     receipts: dict[int, list[float]] = field(default_factory=dict)  # version -> wall times
@@ -92,9 +93,10 @@ def _actor(i: int, session: Any, keys: Any, spec: Any, heads: int, per_insert: i
                 with lock:
                     out.no_reply += 1
                 continue
-            except bus.RemoteError:
+            except bus.RemoteError as exc:
                 with lock:
                     out.errors += 1
+                    out.codes[exc.code] = out.codes.get(exc.code, 0) + 1
                 break
             if msg.get("type") == "busy":
                 with lock:
@@ -332,6 +334,8 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         "dropped": after["inbox_dropped"] - before["inbox_dropped"],
         "missed": missed, "lost": acked - stored,
         "policy_mb": learner.policy_bytes / 1e6,
+        "codes": {c: sum(r.codes.get(c, 0) for r in results)
+                  for c in {c for r in results for c in r.codes}},
     }
 
 
@@ -413,7 +417,8 @@ def main() -> None:
             rows.append(window(n, args, endpoint, procs, monitor))
             r = rows[-1]
             print(f"N={n:>4}: stored {r['stored_s']:.0f} ep/s, ack p99 {r['ack_p99']:.1f} ms, "
-                  f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms",
+                  f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms"
+                  + (f", error replies {r['codes']}" if r["codes"] else ""),
                   flush=True)
     finally:
         if monitor is not None:

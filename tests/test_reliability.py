@@ -277,3 +277,20 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
     LearnerServer._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
                                      th.Event())
     assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not fake.pending
+
+
+def test_a_query_nobody_answers_in_time_is_no_reply_not_a_refusal(client) -> None:
+    """Zenoh 1.10 ends a query whose timeout passes with an error reply of its own
+    (b"Timeout"): that is no reply (the actor resends, the learner waits), never RemoteError,
+    which would make the actor drop its episodes and the learner exit as if refused."""
+    server, asker = client(), client()
+    held: list = []
+    queryable = server.declare_queryable("t/held", held.append)  # takes it, never answers
+    try:
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        with pytest.raises(bus.NoReply):
+            bus.request(asker, "t/held", b"x", timeout=1.0)
+        assert held and time.monotonic() - t0 >= 0.9
+    finally:
+        queryable.undeclare()

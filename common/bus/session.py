@@ -89,6 +89,11 @@ RETRYABLE = frozenset({"disk_full"})
 """Error codes that refuse a request for now, not for good: the request is sent again."""
 
 
+ZENOH_TIMEOUT = b"Timeout"
+"""The payload of the error reply that Zenoh 1.10 itself delivers when a query's timeout
+passes without a reply (ours are msgpack maps, never this)."""
+
+
 class NoReply(TimeoutError):
     """Nobody answered (the server is not there, or took longer than the timeout)."""
 
@@ -102,6 +107,8 @@ def request(session: zenoh.Session, key: str, payload: bytes | None,
         if reply.ok is not None:
             return bytes(reply.ok.payload.to_bytes())
         raw = bytes(reply.err.payload.to_bytes())
+        if raw == ZENOH_TIMEOUT:
+            break  # Zenoh's own answer when nobody replied in time: no reply, not a refusal
         try:
             msg = decode(raw, "error")
             raise RemoteError(str(msg.get("code")), str(msg.get("error")))
