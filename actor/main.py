@@ -64,7 +64,11 @@ def parse_args(argv: list[str]) -> ActorArgs:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_process("bher-actor", parse_args, argv, _start, _check)
+    # Episodes go through the socket even with shared memory on: each sending session makes a
+    # 16 MiB pool that the replay maps, and at 256 actors the replay held 3 GB of them and
+    # stored 40 episodes/s instead of 830 (bench/bench_scale.py, docs/scaling.md). Weights
+    # still reach the actors through the learner's pool.
+    return run_process("bher-actor", parse_args, argv, _start, _check, shm_send=False)
 
 
 if __name__ == "__main__":

@@ -113,11 +113,27 @@ def _actor(i: int, session: Any, keys: Any, spec: Any, heads: int, per_insert: i
             time.sleep(max(0.0, t_next - time.perf_counter()))
 
 
+def _version_of(payload: bytes) -> int:
+    """The `version` of a weights message, read without decoding its 2.4 MB of arrays: a real
+    actor's decode runs on its own core, and here it would take the service's."""
+    import msgpack
+
+    up = msgpack.Unpacker(raw=False)
+    up.feed(payload)
+    for _ in range(up.read_map_header()):
+        if up.unpack() == "version":
+            return int(up.unpack())
+        up.skip()
+    raise ValueError("a weights message without a version")
+
+
 def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
-           rate: float) -> None:
+           rate: float, shm: bool | None, config_file: str | None,
+           shm_send: bool | None) -> None:
     """One process of `count` simulated actors; reports an ActorResult through `conn`."""
+    global SHM
+    SHM = shm
     from bher.common.bus import session as bus
-    from bher.common.bus.codec import decode
     from bher.common.bus.keys import Keys
     from bher.common.config.settings import build_config
     from bher.common.envs.registry import spec_for
@@ -131,13 +147,13 @@ def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
     def on_weights(sample: Any) -> None:
         t = time.time()  # wall clock: the learner stamps its publication in another process
         payload = sample.payload.to_bytes()
-        msg = decode(payload, "weights")  # what a real actor does before loading them
+        version = _version_of(payload)
         with lock:
-            out.receipts.setdefault(int(msg["version"]), []).append(t)
+            out.receipts.setdefault(version, []).append(t)
             out.weights_bytes += len(payload)
 
     for i in range(first, first + count):
-        s = _connect(endpoint, time.time() + 60)
+        s = _connect(endpoint, time.time() + 60, config_file, shm_send)
         sessions.append(s)
         subs.append(s.declare_subscriber(keys.policy_weights, on_weights))
         threads.append(threading.Thread(target=_actor, daemon=True, args=(
@@ -167,7 +183,7 @@ def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
 class Learner:
     """The simulated learner: per cycle the preset's minibatches, then policy and critic."""
 
-    def __init__(self, endpoint: str, env: str, publish_hz: float) -> None:
+    def __init__(self, endpoint: str, env: str, publish_hz: float, publish_every: float) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
         from bher.common.config.settings import build_config, resolve
@@ -181,14 +197,23 @@ class Learner:
         self.pub_policy = bus.publisher(self.session, self.keys.policy_weights)
         self.pub_critic = bus.publisher(self.session, self.keys.critic_weights)
         self.publish_hz, self.version = publish_hz, 0
+        self.publish_every, self._published_at = publish_every, -float("inf")
         self.sample_ms: list[float] = []
         self.published: dict[int, float] = {}  # version -> wall time of its put
         self.policy_bytes = 0
         self.stop = threading.Event()
 
+    def cycle_done(self) -> None:
+        """The learner service's rule (--publish-every): at most one publication per interval;
+        an epoch's last weights always go out, and this bench's windows have no epochs."""
+        self.version += 1
+        if time.monotonic() - self._published_at >= self.publish_every:
+            self.publish()
+
     def publish(self) -> None:
         from bher.common.bus.messages import encode_weights
 
+        self._published_at = time.monotonic()
         a, norm = self.agent, self.agent.norm_state()
         policy = encode_weights("policy", self.version, 0, a.actor_state(), norm, "bench")
         critic = encode_weights("critic", self.version, 0, a.critic_state(), norm, "bench")
@@ -196,16 +221,15 @@ class Learner:
         self.published[self.version] = time.time()
         self.pub_policy.put(policy)
         self.pub_critic.put(critic)
-        self.version += 1
 
     def run(self) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.messages import decode_batch, encode_sample_request
 
         k, b = self.cfg.agent.heads, self.cfg.batch_size
-        req = encode_sample_request("bench", k, b)
         while not self.stop.is_set():
             t_cycle = time.perf_counter()
+            req = encode_sample_request("bench", k, b, self.version)
             for _ in range(self.cfg.n_batches):
                 t0 = time.perf_counter()
                 try:
@@ -215,7 +239,7 @@ class Learner:
                     return
                 decode_batch(msg, self.spec, k, b)
                 self.sample_ms.append((time.perf_counter() - t0) * 1e3)
-            self.publish()
+            self.cycle_done()
             self.stop.wait(max(0.0, 1.0 / self.publish_hz - (time.perf_counter() - t_cycle)))
 
     def close(self) -> None:
@@ -236,10 +260,15 @@ def _stats(session: Any) -> dict[str, Any]:
     return decode(bus.request(session, Keys("bench").stats, None, 10.0))
 
 
-def _connect(endpoint: str, deadline: float) -> Any:
+SHM: bool | None = None  # None: Zenoh's default (on); False: --no-shm
+
+
+def _connect(endpoint: str, deadline: float, config_file: str | None = None,
+             shm_send: bool | None = None) -> Any:
     from bher.common.bus import session as bus
 
-    opts = bus.BusOptions(mode="client", connect=[endpoint], multicast=False)
+    opts = bus.BusOptions(mode="client", connect=[endpoint], multicast=False, shm=SHM,
+                          config_file=config_file, shm_send=shm_send)
     while True:
         try:
             return bus.open_session(opts)
@@ -273,14 +302,15 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         first = n * w // n_procs
         count = n * (w + 1) // n_procs - first
         parent, child = ctx.Pipe()
-        p = ctx.Process(target=worker, args=(child, endpoint, args.env, first, count, args.rate),
-                        daemon=True)
+        p = ctx.Process(target=worker, daemon=True,
+                        args=(child, endpoint, args.env, first, count, args.rate, SHM,
+                              args.actor_zenoh_config, None if args.actor_shm_send else False))
         p.start()
         workers.append((p, parent))
     for _, conn in workers:
         if conn.recv() != "ready":
             raise RuntimeError("a worker did not start")
-    learner = Learner(endpoint, args.env, args.publish_hz)
+    learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every)
     learner.publish()  # version 0 before the clock starts, as the learner's start
     before = _stats(monitor)
     cpu0 = {name: _cpu(p) for name, p in procs.items()}
@@ -295,7 +325,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     thread.join(timeout=15)
     elapsed = time.time() - t0
     for _, conn in workers:
-        conn.send(learner.version - 1)
+        conn.send(max(learner.published))
     results: list[ActorResult] = [conn.recv() for _, conn in workers]
     cpu1 = {name: _cpu(p) for name, p in procs.items()}
     lo1 = psutil.net_io_counters(pernic=True)["lo"].bytes_sent
@@ -373,6 +403,14 @@ def main() -> None:
     p.add_argument("--publish-hz", type=float, default=10.0,
                    help="the simulated learner's cycles (and weights publications) per second, "
                         "at most")
+    p.add_argument("--publish-every", type=float, default=0.0, metavar="SECONDS",
+                   help="publish weights at most every SECONDS (the learner's --publish-every)")
+    p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off everywhere")
+    p.add_argument("--actor-shm-send", action="store_true",
+                   help="actors send through shared memory (Zenoh's default; bher-actor does "
+                        "not since the first bench)")
+    p.add_argument("--actor-zenoh-config", default=None, metavar="FILE.json5",
+                   help="the simulated actors' Zenoh configuration file (the options override it)")
     p.add_argument("--no-persist", action="store_true", help="replay without its episode log")
     p.add_argument("--replay-args", default="", help="more bher-replay flags, space-separated")
     p.add_argument("--quick", action="store_true", help=f"N = {QUICK_ACTORS}, 5 s each")
@@ -390,18 +428,21 @@ def main() -> None:
     from bher.common.config.settings import build_config
 
     build_config(args.env)  # an unknown env fails here, before anything starts
+    global SHM
+    SHM = False if args.no_shm else None
+    shm_flag = ["--no-shm"] if args.no_shm else []
     endpoint = bus.free_tcp_endpoint()
     data = tempfile.mkdtemp(prefix="bench-scale-")
     quiet = ["--log-level", "WARNING"]
     router = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
-                               endpoint])
+                               endpoint, *shm_flag])
     replay = monitor = None
     rows = []
     try:
         monitor = _connect(endpoint, time.time() + 60)  # once the router listens
         cmd = [sys.executable, "-m", "bher.replay.main", "--connect", endpoint,
                "--no-multicast", "--run", "bench", "--env", args.env, "--tolerance", "1e9",
-               *quiet]
+               *quiet, *shm_flag]
         cmd += ["--no-persist"] if args.no_persist else ["--data-dir", data]
         replay = subprocess.Popen(cmd + args.replay_args.split())
         procs = {"router": psutil.Process(router.pid), "replay": psutil.Process(replay.pid)}
@@ -431,7 +472,11 @@ def main() -> None:
     print(f"\n{args.env}, {rows[0]['policy_mb']:.2f} MB policy weights per publication, "
           f"{args.seconds:.0f} s per N, actors over {args.procs} processes, rate "
           f"{'as fast as acked' if args.rate <= 0 else f'{args.rate:g} ep/s each'}, learner "
-          f"at most {args.publish_hz:g} cycles/s, episode log "
+          f"at most {args.publish_hz:g} cycles/s, publishing "
+          f"{f'at most every {args.publish_every:g} s' if args.publish_every else 'every cycle'}"
+          f", shared memory {'off' if args.no_shm else 'on'} (actors "
+          f"{'send through it' if args.actor_shm_send else 'send through the socket'}), "
+          "episode log "
           f"{'off' if args.no_persist else 'fsynced'}, {os.cpu_count()} cores\n")
     print(table(rows), flush=True)
     os._exit(0)  # zenoh's runtime can hang the interpreter's exit after many sessions

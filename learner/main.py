@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from bher.common.config.flags import Flag, parse
+from bher.common.config.flags import Flag, PublishEvery, parse
 from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
@@ -32,6 +32,7 @@ class LearnerArgs(ProcessArgs):
     """Start an epoch only once every epoch but the last EPOCHS has its evaluation (while an
     evaluator is alive; at most --eval-wait seconds), so that on shared cores training does not
     take the CPU the evaluator needs; -1: never wait."""
+    publish_every: PublishEvery = 0.0
     checkpoint_every: Annotated[int, tyro.conf.arg(metavar="UPDATES")] = 1000
     """Also checkpoint every this many updates (always at each epoch's end and on
     SIGTERM/SIGINT)."""
@@ -53,7 +54,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     server = LearnerServer(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
                            device=str(device), eval_wait_s=args.eval_wait,
                            tensorboard=not args.no_tensorboard,
-                           checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag)
+                           checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag,
+                           publish_every_s=args.publish_every)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
         server.load_checkpoint(checkpoint)

@@ -10,6 +10,7 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,12 +46,13 @@ class BusReplay:
     while it is busy or away (`stop` ends the wait)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, spec: EnvSpec, ident: str,
-                 timeout_s: float, stop: Any) -> None:
+                 timeout_s: float, stop: Any, version: Callable[[], int] = lambda: -1) -> None:
         self.session, self.keys, self.spec, self.ident = session, keys, spec, ident
-        self.timeout_s, self.stop = timeout_s, stop
+        self.timeout_s, self.stop, self.version = timeout_s, stop, version
 
     def sample(self, heads: int, batch_size: int) -> Sample:
-        req = encode_sample_request(self.ident, heads, batch_size)
+        # the version lets the replay report the policy lag even when weights go out seldom
+        req = encode_sample_request(self.ident, heads, batch_size, self.version())
         try:
             msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
                                               self.timeout_s, self.stop, "replay", log)
@@ -65,11 +67,14 @@ class LearnerServer:
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
                  eval_wait_s: float = 300.0, request_timeout_s: float = 10.0,
                  tensorboard: bool = True, checkpoint_every: int = 1000,
-                 eval_lag: int = 1) -> None:
+                 eval_lag: int = 1, publish_every_s: float = 0.0) -> None:
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
         self.eval_wait_s, self.request_timeout_s = eval_wait_s, request_timeout_s
         self.eval_lag = eval_lag
+        # asynchronous runs may bound the weights traffic: at most one publication this often
+        self.publish_every_s = publish_every_s
+        self._published_at = -float("inf")
         self.tensorboard = tensorboard
         self.loop = make_learner(cfg, spec, device)
         self.agent = self.loop.agent
@@ -138,6 +143,7 @@ class LearnerServer:
         critic = encode_weights("critic", self.version, epoch, a.critic_state(), norm,
                                 self.instance)
         self._latest = {"policy": policy, "critic": critic}
+        self._published_at = time.monotonic()
         self.pub_policy.put(policy)
         self.pub_critic.put(critic)
 
@@ -163,7 +169,11 @@ class LearnerServer:
         written: list[float] = []
         start = time.perf_counter() - self.wall_offset
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
-                           self.request_timeout_s, stop_any)
+                           self.request_timeout_s, stop_any, lambda: self.version)
+        if self.publish_every_s > 0 and self._replay_is_lockstep(stop_any):
+            log.warning("--publish-every %g ignored: the replay runs lock-step, where the "
+                        "actors and the replay wait for every version", self.publish_every_s)
+            self.publish_every_s = 0.0
         if self.version == 0:
             self._await_warmup(stop_any)
         self.publish_weights()
@@ -179,7 +189,8 @@ class LearnerServer:
             last_ckpt[0] = self.agent.updates
 
         def on_cycle(closes: bool) -> None:
-            self.publish_weights(self.epoch if closes else 0)
+            if closes or time.monotonic() - self._published_at >= self.publish_every_s:
+                self.publish_weights(self.epoch if closes else 0)
             self.pub_metrics.put(encode_metrics("learner", "cycle", {
                 "epoch": self.epoch + (0 if closes else 1),
                 "cycle": (self.version - 1) % cfg.n_cycles + 1, "version": self.version,
@@ -254,6 +265,15 @@ class LearnerServer:
         if not stop.is_set():
             log.warning("no complete warm-up in the replay after %.0f s; the first weights act "
                         "under the initial normalizer", timeout_s)
+
+    def _replay_is_lockstep(self, stop: bus.AnyEvent) -> bool:
+        """The replay's own word (stats `lockstep`), waited for as the samples would be."""
+        try:
+            msg, _ = bus.request_until_served(self.session, self.keys.stats, encode("stats", {}),
+                                              self.request_timeout_s, stop, "replay", log)
+        except InterruptedError:
+            return False
+        return bool(msg.get("lockstep"))
 
     def _fetch_evaluations(self) -> list[int] | None:
         """Ask the evaluator for every result it has and take those this run needs: evaluations

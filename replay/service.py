@@ -78,6 +78,7 @@ class ReplayServer:
         self.inserts_by_actor: Counter[str] = Counter()
         # cycles between the weights that played an episode and the critic that scored it
         self.lag_last = self.lag_sum = self.lag_max = 0
+        self.learner_version = -1  # the newest sample request's version (-1: not said)
         self.samples_by_learner: Counter[str] = Counter()
         self.parking = Parking(max_parked, park_s)
         self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
@@ -99,11 +100,13 @@ class ReplayServer:
         self.inbox = bus.Inbox(session)
         self.inbox.queryable("insert", keys.all_inserts,
                              insert_bytes_bound(spec, cfg.cycle_episodes()))
-        self.inbox.queryable("sample", keys.sample, small)
-        self.inbox.queryable("stats", keys.stats, small)
+        # the learner (and an operator) before the actors: inserts can wait, the learner's
+        # minibatch is what the whole run waits for
+        self.inbox.queryable("sample", keys.sample, small, urgent=True)
+        self.inbox.queryable("stats", keys.stats, small, urgent=True)
         self.inbox.subscriber("critic", keys.critic_weights, max_item_bytes=weights_bytes_bound(
-            self.scorer.critic.state_dict(), self.scorer.norm.state_dict()))
-        self.inbox.subscriber("control", keys.control, max_item_bytes=small)
+            self.scorer.critic.state_dict(), self.scorer.norm.state_dict()), urgent=True)
+        self.inbox.subscriber("control", keys.control, max_item_bytes=small, urgent=True)
         self.metrics_pub = bus.publisher(session, keys.metrics("replay"))
         self.token = session.liveliness().declare_token(keys.alive("replay", ident))
 
@@ -182,7 +185,10 @@ class ReplayServer:
             self.store.append_insert(raw)  # durable before the acknowledgement goes out
         self._apply_insert(req, raw)
         if not req.warmup:  # random actions: no policy to lag
-            self.lag_last = max(0, self.scorer.version - req.version)  # a resumed learner: lower
+            # against the learner's own version where its requests say it: with --publish-every
+            # the critic here lags too; a resumed learner restarts lower, hence the floor
+            newest = max(self.scorer.version, self.learner_version)
+            self.lag_last = max(0, newest - req.version)
             self.lag_sum += self.lag_last
             self.lag_max = max(self.lag_max, self.lag_last)
         waited = time.monotonic() - since
@@ -222,6 +228,8 @@ class ReplayServer:
         if self.core.her.size == 0:
             return False
         batch = self.core.sample(req.heads, req.batch_size)
+        if req.version >= 0:
+            self.learner_version = req.version
         self.limiter.sample()
         if req.learner not in self.samples_by_learner and self.samples_by_learner:
             log.warning("learner %r samples too, besides %s: two learners share this replay's "
@@ -348,7 +356,9 @@ class ReplayServer:
             while item is not None:  # a batch of requests, then one fsync for their inserts
                 self._safe_handle(item)
                 handled += 1
-                item = self.inbox.get(0.0) if handled < 64 else None
+                # a minibatch ends the batch: its reply waits for this fsync, not for 63 more
+                # inserts
+                item = self.inbox.get(0.0) if handled < 64 and item[0] != "sample" else None
             if self._awaits_critic() and time.monotonic() >= next_fetch:
                 # a lock-step refill waits for a critic whose publication this replay missed
                 # (it started, or restarted, after it): ask the learner for its latest

@@ -294,3 +294,31 @@ def test_a_query_nobody_answers_in_time_is_no_reply_not_a_refusal(client) -> Non
         assert held and time.monotonic() - t0 >= 0.9
     finally:
         queryable.undeclare()
+
+
+def test_actors_send_their_episodes_through_the_socket_even_with_shared_memory_on(
+        monkeypatch) -> None:
+    """Each session that sends through Zenoh's shared memory makes a 16 MiB pool that every
+    receiver maps: at 256 actors the replay held 3 GB of them and stored 40 episodes/s instead
+    of 830 (docs/scaling.md). The actor process turns it off for its own messages only."""
+    from bher.actor import main as actor_main
+    from bher.common import process
+
+    key = "transport/shared_memory/transport_optimization/enabled"
+    assert bus.make_config(bus.BusOptions(shm_send=False)).get_json(key) == "false"
+    assert bus.make_config(bus.BusOptions()).get_json(key) == "true"  # Zenoh's default
+    opened: list[bus.BusOptions] = []
+
+    def refuse(opts: bus.BusOptions):
+        opened.append(opts)
+        raise RuntimeError("no session in this test")
+
+    monkeypatch.setattr(process.bus, "open_session", refuse)
+    monkeypatch.setattr(process, "watch_parent", lambda: None)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert actor_main.main(["--env", "Point2DLargeEnv", "--head", "0"]) == 2
+    finally:  # run_process installs its own
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert opened and opened[0].shm_send is False and opened[0].shm is None

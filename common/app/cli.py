@@ -18,6 +18,7 @@ from bher.common.config.flags import (
     Flag,
     NoProgress,
     NoShm,
+    PublishEvery,
     Sync,
     Tolerance,
     parse,
@@ -85,6 +86,7 @@ class RunArgs:
     """Actor processes; the K heads are split among them."""
     sync: Sync = False
     tolerance: Tolerance = 1.0
+    publish_every: PublishEvery = 0.0
     no_shm: NoShm = False
     no_progress: NoProgress = False
     no_preload: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
@@ -178,6 +180,9 @@ def _run(argv: list[str]) -> int:
         raise ConfigError("--actors must be >= 1")
     if args.tolerance < 0:
         raise ConfigError("--tolerance must be >= 0")
+    if args.publish_every < 0 or (args.sync and args.publish_every > 0):
+        raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
+                          "for every version's weights)")
     from bher.common.app.launch import Launcher
 
     print(f"bher run: env {cfg.env}, {cfg.agent.heads} heads on {args.actors} actor processes, "
@@ -185,8 +190,8 @@ def _run(argv: list[str]) -> int:
           f"{'lock-step' if args.sync else f'tolerance {args.tolerance:g} cycles'}, "
           f"run dir {cfg.run_dir()}", flush=True)
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
-                        shm=not args.no_shm, progress=not args.no_progress,
-                        preload=not args.no_preload)
+                        publish_every=args.publish_every, shm=not args.no_shm,
+                        progress=not args.no_progress, preload=not args.no_preload)
     try:
         outcome = launcher.run()
     except RuntimeError as exc:

@@ -155,7 +155,8 @@ def run_name(run_dir: Path) -> str:
 
 class Launcher:
     def __init__(self, cfg: TrainConfig, *, actors: int = 2, sync: bool = False,
-                 tolerance: float = 1.0, shm: bool = True, progress: bool = True,
+                 tolerance: float = 1.0, publish_every: float = 0.0, shm: bool = True,
+                 progress: bool = True,
                  child_args: list[str] | None = None,
                  until_success: float | None = None, preload: bool = True) -> None:
         from bher.common.config.settings import resolve
@@ -170,6 +171,7 @@ class Launcher:
         (self.run_dir / "logs").mkdir(exist_ok=True)
         self.keys = Keys(run_name(self.run_dir))
         self.actors, self.sync, self.tolerance = actors, sync, tolerance
+        self.publish_every = publish_every
         self.shm, self.progress = shm, progress
         self.child_args = child_args or []
         self.max_restarts = 3
@@ -197,7 +199,9 @@ class Launcher:
             Child("replay", [*py, "bher.replay.main", *common, *sync,
                              "--tolerance", str(self.tolerance),
                              "--data-dir", str(self.run_dir / "replay")]),
-            Child("learner", [*py, "bher.learner.main", *common]),
+            Child("learner", [*py, "bher.learner.main", *common,
+                              *(["--publish-every", str(self.publish_every)]
+                                if self.publish_every > 0 else [])]),
             Child("evaluator", [*py, "bher.actor.main", *common, "--eval"]),
         ]
         for heads in split_heads(self.cfg.agent.heads, self.actors):

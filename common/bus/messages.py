@@ -88,16 +88,25 @@ class SampleRequest(NamedTuple):
     learner: str
     heads: int
     batch_size: int
+    version: int = -1  # the learner's weights version now; -1: not said
 
 
-def encode_sample_request(learner: str, heads: int, batch_size: int) -> bytes:
-    return encode("sample", {"learner": learner, "heads": heads, "batch_size": batch_size})
+def encode_sample_request(learner: str, heads: int, batch_size: int,
+                          version: int = -1) -> bytes:
+    msg: dict[str, Any] = {"learner": learner, "heads": heads, "batch_size": batch_size}
+    if version >= 0:  # absent otherwise: the request is byte-for-byte what it was
+        msg["version"] = version
+    return encode("sample", msg)
 
 
 def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
     msg = decode(payload, "sample")
-    req = SampleRequest(field(msg, "learner", str), field(msg, "heads", int),
-                        field(msg, "batch_size", int))
+    learner, heads = field(msg, "learner", str), field(msg, "heads", int)
+    batch_size = field(msg, "batch_size", int)
+    version = field(msg, "version", int) if "version" in msg else -1
+    if "version" in msg and version < 0:
+        raise ProtocolError("bad_field", f"version must be >= 0, got {version}")
+    req = SampleRequest(learner, heads, batch_size, version)
     if req.heads != n_heads:
         raise ProtocolError("bad_field", f"heads {req.heads}, this replay serves {n_heads}")
     if not 1 <= req.batch_size <= MAX_BATCH:

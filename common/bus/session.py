@@ -1,6 +1,6 @@
 """Zenoh session helpers: opening sessions and routers, requests with retries, inboxes.
 
-Zenoh callbacks only hand their query or sample to a `queue.Queue`; the component's own thread
+Zenoh callbacks only hand their query or sample to a bounded `Inbox`; the component's own thread
 does the work (blocking or calling Zenoh inside a callback stalls the session). Data goes with
 CongestionControl.BLOCK: the default DROP silently loses large messages.
 """
@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,6 +35,10 @@ class BusOptions:
     config_file: str | None = None
     multicast: bool = True
     shm: bool | None = None  # None: Zenoh's default (on)
+    shm_send: bool | None = None
+    """False: this session's own messages go through the socket even where shared memory is
+    on (it still takes shared memory from others). None: Zenoh's default, where every message
+    over 3 KiB goes through a 16 MiB pool of this session's, which each receiver maps."""
     user: str | None = None
     password: str | None = None
 
@@ -52,6 +56,9 @@ def make_config(opts: BusOptions) -> zenoh.Config:
         cfg.insert_json5("scouting/multicast/enabled", "false")
     if opts.shm is not None:
         cfg.insert_json5("transport/shared_memory/enabled", json.dumps(opts.shm))
+    if opts.shm_send is not None:
+        cfg.insert_json5("transport/shared_memory/transport_optimization/enabled",
+                         json.dumps(opts.shm_send))
     if opts.user is not None:
         auth = {"user": opts.user, "password": opts.password or ""}
         cfg.insert_json5("transport/auth/usrpwd", json.dumps(auth))
@@ -156,55 +163,63 @@ class Inbox:
     Bounded in count and in bytes: a payload larger than `max_item_bytes` is refused before it
     is copied (a query is answered `too_large` by its handler, which sees it with an empty
     payload marker; a publication is dropped), and items that would take the queued payloads
-    past `max_bytes` are dropped (a query then gets no reply and its client asks again)."""
+    past `max_bytes` are dropped (a query then gets no reply and its client asks again).
+
+    Keys declared `urgent` have a lane of their own that `get` empties first, each lane in
+    arrival order: the replay's sample requests then never queue behind hundreds of actors'
+    inserts (bench/bench_scale.py: 380 ms p50 at 256 actors with one lane)."""
 
     def __init__(self, session: zenoh.Session, maxsize: int = 1024,
                  max_bytes: int = 512 << 20, max_item_bytes: int = MAX_MESSAGE_BYTES) -> None:
         self.session = session
-        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize)
+        self.maxsize = maxsize
+        self._lanes: tuple[deque[tuple[str, Any]], deque[tuple[str, Any]]] = (deque(), deque())
+        self._ready = threading.Condition(threading.Lock())
         self.max_bytes, self.max_item_bytes = max_bytes, max_item_bytes
         self.queued_bytes = 0
         self.dropped = 0
         self.oversized = 0
         self._sizes: dict[int, int] = {}  # id(item) -> bytes it holds
-        self._lock = threading.Lock()
         self._entities: list[Any] = []
 
-    def _put(self, item: tuple[str, Any], nbytes: int = 0) -> None:
-        with self._lock:
-            room = self.queued_bytes + nbytes <= self.max_bytes
+    def __len__(self) -> int:
+        return len(self._lanes[0]) + len(self._lanes[1])
+
+    def _put(self, item: tuple[str, Any], nbytes: int = 0, urgent: bool = False) -> None:
+        with self._ready:
+            room = self.queued_bytes + nbytes <= self.max_bytes and len(self) < self.maxsize
             if room:
-                try:
-                    self.queue.put_nowait(item)
-                except queue.Full:
-                    room = False
-                else:
-                    self.queued_bytes += nbytes
-                    self._sizes[id(item)] = nbytes
+                self._lanes[0 if urgent else 1].append(item)
+                self.queued_bytes += nbytes
+                self._sizes[id(item)] = nbytes
+                self._ready.notify()
         if not room:
             self.dropped += 1
             held = item[1].query if isinstance(item[1], OversizedQuery) else item[1]
             if isinstance(held, zenoh.Query):
                 held.drop()
 
-    def queryable(self, name: str, key: str, max_item_bytes: int | None = None) -> None:
-        """`max_item_bytes` (default the inbox's): the most a request on this key can need."""
+    def queryable(self, name: str, key: str, max_item_bytes: int | None = None,
+                  urgent: bool = False) -> None:
+        """`max_item_bytes` (default the inbox's): the most a request on this key can need;
+        `urgent`: its requests go before every other key's."""
         limit = self.max_item_bytes if max_item_bytes is None else max_item_bytes
 
         def on_query(q: zenoh.Query, name: str = name) -> None:
             n = len(q.payload) if q.payload is not None else 0
             if n > limit:  # its handler answers too_large without reading it
                 self.oversized += 1
-                self._put((name, OversizedQuery(q, n)))
+                self._put((name, OversizedQuery(q, n)), urgent=urgent)
             else:
-                self._put((name, q), n)
+                self._put((name, q), n, urgent)
 
         self._entities.append(self.session.declare_queryable(key, on_query))
 
     def subscriber(self, name: str, key: str, with_key: bool = False,
-                   max_item_bytes: int | None = None) -> None:
+                   max_item_bytes: int | None = None, urgent: bool = False) -> None:
         """Enqueue (name, payload), or (name, (key, payload)) with `with_key`: the key names
-        the sender where a wildcard subscription cannot. `max_item_bytes` as for queryables."""
+        the sender where a wildcard subscription cannot. `max_item_bytes` and `urgent` as for
+        queryables."""
         limit = self.max_item_bytes if max_item_bytes is None else max_item_bytes
 
         def on_sample(sample: zenoh.Sample, name: str = name) -> None:
@@ -214,18 +229,22 @@ class Inbox:
                 self.dropped += 1
                 return
             payload = bytes(sample.payload.to_bytes())
-            self._put((name, (str(sample.key_expr), payload) if with_key else payload), n)
+            self._put((name, (str(sample.key_expr), payload) if with_key else payload), n,
+                      urgent)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
     def get(self, timeout: float) -> tuple[str, Any] | None:
-        try:
-            item = self.queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        with self._lock:
+        """The oldest urgent item, else the oldest other one; None after `timeout` s."""
+        with self._ready:
+            if not len(self) and timeout > 0:
+                self._ready.wait_for(lambda: len(self) > 0, timeout)
+            lane = self._lanes[0] or self._lanes[1]
+            if not lane:
+                return None
+            item = lane.popleft()
             self.queued_bytes -= self._sizes.pop(id(item), 0)
-        return item
+            return item
 
     def close(self) -> None:
         for entity in self._entities:

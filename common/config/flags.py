@@ -49,6 +49,10 @@ Sync = Annotated[bool, tyro.conf.FlagCreatePairsOff, tyro.conf.arg(
     "cycle's weights before the next episodes")]
 Tolerance = Annotated[float, tyro.conf.arg(
     help="without --sync: cycles the actors or the learner may run ahead of the other")]
+PublishEvery = Annotated[float, tyro.conf.arg(
+    metavar="SECONDS",
+    help="without --sync: the learner publishes its weights at most every SECONDS (an epoch's "
+    "last weights always), bounding the weights traffic to the actors; 0: after every cycle")]
 Config = Annotated[TrainConfig, tyro.conf.arg(name="")]
 """The run configuration inside a command: its flags carry no `cfg.` prefix."""
 Flag = tyro.conf.FlagCreatePairsOff
