@@ -229,7 +229,10 @@ class Learner:
         k, b = self.cfg.agent.heads, self.cfg.batch_size
         while not self.stop.is_set():
             t_cycle = time.perf_counter()
-            req = encode_sample_request("bench", k, b, self.version)
+            try:
+                req = encode_sample_request("bench", k, b, self.version)
+            except TypeError:  # a checkout from before requests carried the version
+                req = encode_sample_request("bench", k, b)
             for _ in range(self.cfg.n_batches):
                 t0 = time.perf_counter()
                 try:
@@ -267,8 +270,10 @@ def _connect(endpoint: str, deadline: float, config_file: str | None = None,
              shm_send: bool | None = None) -> Any:
     from bher.common.bus import session as bus
 
+    # shm_send only where set: the bench also runs on checkouts from before it (--actor-shm-send)
+    extra = {} if shm_send is None else {"shm_send": shm_send}
     opts = bus.BusOptions(mode="client", connect=[endpoint], multicast=False, shm=SHM,
-                          config_file=config_file, shm_send=shm_send)
+                          config_file=config_file, **extra)
     while True:
         try:
             return bus.open_session(opts)
@@ -362,7 +367,9 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         "errors": sum(r.errors for r in results) + after["errors_total"] - before["errors_total"],
         "no_reply": sum(r.no_reply for r in results),
         "dropped": after["inbox_dropped"] - before["inbox_dropped"],
-        "missed": missed, "lost": acked - stored,
+        # acknowledged but not counted by the replay: lost; counted but never acknowledged (a
+        # reply that did not come back in time, the actor then moved on): not lost
+        "missed": missed, "lost": max(0, acked - stored), "unacked": max(0, stored - acked),
         "policy_mb": learner.policy_bytes / 1e6,
         "codes": {c: sum(r.codes.get(c, 0) for r in results)
                   for c in {c for r in results for c in r.codes}},
@@ -379,7 +386,7 @@ COLUMNS = [("N", "n", "d"), ("stored ep/s", "stored_s", ".0f"), ("acked ep/s", "
            ("router cores", "router_cpu", ".2f"), ("replay RSS MB", "rss_mb", ".0f"),
            ("busy", "busy", "d"), ("errors", "errors", "d"), ("no reply", "no_reply", "d"),
            ("inbox dropped", "dropped", "d"), ("weights missed", "missed", "d"),
-           ("lost", "lost", "d")]
+           ("stored unacked", "unacked", "d"), ("lost", "lost", "d")]
 
 
 def table(rows: list[dict[str, float]]) -> str:
