@@ -6,7 +6,6 @@ checkpoints.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 import uuid
@@ -35,6 +34,7 @@ from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
+from bher.learner.evaluations import EvaluationBook, reconcile_metrics
 from bher.learner.loop import Sample
 from bher.learner.metrics import MetricsLog, epoch_line
 
@@ -78,14 +78,12 @@ class LearnerServer:
         self.tensorboard = tensorboard
         self.loop = make_learner(cfg, spec, device)
         self.agent = self.loop.agent
-        self.pending: dict[int, dict[str, Any]] = {}  # epoch rows waiting for their evaluation
         self.wall_offset = 0.0
         self.resumed = False
         self.checkpoint_every = checkpoint_every
         self.instance = uuid.uuid4().hex[:12]
+        self.book = EvaluationBook(self.instance)  # epoch rows waiting for their evaluation
         self._latest: dict[str, bytes] = {}
-        self._evals: dict[int, float] = {}
-        self._lock = threading.Lock()
         self.stop_requested = threading.Event()
         self.pub_policy = bus.publisher(session, keys.policy_weights)
         self.pub_critic = bus.publisher(session, keys.critic_weights)
@@ -125,8 +123,7 @@ class LearnerServer:
                     _, event, values = decode_metrics(obj, "evaluator")
                     epoch = int(values["epoch"]) if event == "eval" else 0  # checked by decode
                     if 1 <= epoch <= self.cfg.epochs:  # bounded: only this run's epochs
-                        with self._lock:
-                            self._evals[epoch] = float(values["success_rate"])
+                        self.book.record(epoch, float(values["success_rate"]))
                 elif name == "control" and decode_control(obj) == "stop":
                     self.stop_requested.set()
             except Exception as exc:  # no message may stop this thread
@@ -201,7 +198,7 @@ class LearnerServer:
                     checkpoint()
 
         def on_epoch(row: dict[str, float]) -> None:
-            self.pending[self.epoch] = row
+            self.book.close_epoch(self.epoch, row)
             self.pub_metrics.put(encode_metrics("learner", "epoch", {
                 k: v for k, v in row.items() if k != "success_rate"}))
             if self.version < total:
@@ -276,22 +273,17 @@ class LearnerServer:
         return bool(msg.get("lockstep"))
 
     def _fetch_evaluations(self) -> list[int] | None:
-        """Ask the evaluator for every result it has and take those this run needs: evaluations
-        published while this learner was down are otherwise lost. A result counts for an epoch
-        this learner no longer retrains (one in `pending`, closed before the checkpoint), or for
-        one whose weights came from this instance. Returns the evaluator's pending epochs, or
-        None when no evaluator answered."""
+        """Ask the evaluator for every result it has and take those this run needs
+        (`EvaluationBook.take`): evaluations published while this learner was down are
+        otherwise lost. Returns the evaluator's pending epochs, or None when no evaluator
+        answered."""
         try:
             payload = bus.request(self.session, self.keys.evaluations, None, timeout=2.0)
             results, pending = decode_evaluations(payload, self.cfg.epochs)
         except (bus.NoReply, bus.RemoteError, ProtocolError) as exc:
             log.debug("no evaluations from the evaluator: %s", exc)
             return None
-        with self._lock:
-            for epoch, (rate, instance) in results.items():
-                if epoch not in self._evals and (epoch in self.pending
-                                                 or instance == self.instance):
-                    self._evals[epoch] = rate
+        self.book.take(results)
         return pending
 
     def _await_evaluations(self, metrics: MetricsLog, written: list[float],
@@ -299,13 +291,13 @@ class LearnerServer:
         """At the end: write the rows as their evaluations come, for as long as one can still
         come (an evaluator is up and holds those epochs' weights), at most eval_wait_s."""
         deadline = time.monotonic() + self.eval_wait_s
-        while self.pending and not stop.is_set() and time.monotonic() < deadline:
+        while self.book.pending and not stop.is_set() and time.monotonic() < deadline:
             self._flush(metrics, written)
-            if not self.pending:
+            if not self.book.pending:
                 return
             pending = self._fetch_evaluations()
             self._flush(metrics, written)
-            missing = set(self.pending) - set(self._evals)
+            missing = self.book.missing()
             if not missing:
                 continue
             if pending is None and not self._evaluator_alive():
@@ -317,10 +309,10 @@ class LearnerServer:
                 # evaluator busy with the epoch before): once evaluated or held, wait on
                 time.sleep(1.0)
                 again = self._fetch_evaluations()
-                if again is not None and missing & (set(again) | set(self._evals)):
+                if again is not None and (missing & set(again) or missing - self.book.missing()):
                     continue
                 log.warning("the evaluator holds no weights of epochs %s: they stay without "
-                            "a success rate", sorted(missing - set(self._evals)))
+                            "a success rate", sorted(self.book.missing()))
                 return
             time.sleep(0.2)
 
@@ -335,8 +327,7 @@ class LearnerServer:
         deadline = time.monotonic() + self.eval_wait_s
         next_alive_check, said = 0.0, False
         while not stop.is_set() and time.monotonic() < deadline:
-            late = [e for e in self.pending if e <= self.epoch - self.eval_lag
-                    and e not in self._evals]
+            late = self.book.late(self.epoch, self.eval_lag)
             if not late:
                 return
             if time.monotonic() >= next_alive_check:
@@ -361,15 +352,7 @@ class LearnerServer:
     def _flush(self, metrics: MetricsLog, written: list[float], final: bool = False) -> None:
         """Write the epoch rows, in order, whose evaluations are in (with `final`, all of them,
         NaN where none came); waiting for more is `_await_evaluations`'s job."""
-        pending = self.pending
-        while pending:
-            epoch = min(pending)
-            with self._lock:
-                success = self._evals.get(epoch)
-            if success is None and not final:
-                return
-            row = pending.pop(epoch)
-            row["success_rate"] = math.nan if success is None else success
+        for row in self.book.ready_rows(final):
             metrics.write(row)
             written.append(row["success_rate"])
             log.info("%s", epoch_line(row))
@@ -378,30 +361,9 @@ class LearnerServer:
         """The learner's checkpoint (learner/checkpoint.py) with the rows still waiting for an
         evaluation and the evaluations already in."""
         wall = time.perf_counter() - start if start is not None else self.wall_offset
-        with self._lock:
-            evals = dict(self._evals)
+        pending, evals = self.book.state()
         return save_checkpoint(self.run_dir / "checkpoint.pt", self.loop, self.cfg, self.spec,
-                               wall_s=wall, pending=self.pending, evals=evals)
-
-    def _reconcile_metrics(self) -> None:
-        """metrics.csv may be ahead of the checkpoint (rows written after it was saved): keep
-        the rows up to the checkpoint's epoch, which will not be redone, and do not write
-        those again; rows of later epochs are dropped, as those epochs are trained again."""
-        path = self.run_dir / "metrics.csv"
-        if not path.exists():
-            return
-        lines = path.read_text().splitlines(keepends=True)
-        header, rows = lines[:1], lines[1:]
-        kept = [r for r in rows if r.split(",", 1)[0].isdigit()
-                and int(r.split(",", 1)[0]) <= self.epoch]
-        written = {int(r.split(",", 1)[0]) for r in kept}
-        self.pending = {e: row for e, row in self.pending.items() if e not in written}
-        if len(kept) != len(rows):
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text("".join(header + kept))
-            tmp.replace(path)
-            log.info("metrics.csv: dropped %d rows of epochs after the checkpoint",
-                     len(rows) - len(kept))
+                               wall_s=wall, pending=pending, evals=evals)
 
     def load_checkpoint(self, path: Path) -> None:
         state = load_checkpoint_file(path, self.agent.device)
@@ -409,11 +371,11 @@ class LearnerServer:
             raise ValueError(f"checkpoint {path} is for env dims {state['spec']}, "
                              f"not {self.spec._asdict()}")
         self.loop.load_state_dict(state)
-        self.pending = dict(state["pending"])
-        self._evals.update(state["evals"])
         self.wall_offset = float(state["wall_s"])
         torch.set_rng_state(state["torch_rng"])
-        self._reconcile_metrics()
+        # rows metrics.csv already has (written after the checkpoint) are not written again
+        self.book.load(reconcile_metrics(self.run_dir / "metrics.csv", self.epoch,
+                                         dict(state["pending"])), state["evals"])
         self.resumed = True
         log.info("resumed from %s: epoch %d, version %d, %d updates", path, self.epoch,
                  self.version, self.agent.updates)

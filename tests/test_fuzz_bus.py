@@ -171,7 +171,7 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
     # the only critic the replay took is the learner's own first publication (version 0)
     assert st_["critic_version"] == 0 and st_["sampled_batches"] == 0
     assert not replay.stopped.is_set() and not learner.stop_requested.is_set()
-    assert not learner._evals
+    assert not learner.book.results
     if kind in ("insert", "sample", "critic"):
         wait = time.monotonic() + 2
         while replay.stats()["errors_total"] <= errors_before and time.monotonic() < wait:
@@ -192,11 +192,11 @@ def test_learner_survives_metrics_it_cannot_use(services) -> None:
     s.put(KEYS.metrics("evaluator"), encode_metrics("evaluator", "eval",
                                                     {"epoch": 1, "success_rate": 0.25}))
     deadline = time.monotonic() + 5
-    while not learner._evals and time.monotonic() < deadline:
+    while not learner.book.results and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert learner._evals == {1: 0.25}
+    assert learner.book.results == {1: 0.25}
     assert decode(bus.request(s, KEYS.policy_weights, None, timeout=5.0))["type"] == "weights"
-    learner._evals.clear()  # the fixture is shared with the fuzz test
+    learner.book.results.clear()  # the fixture is shared with the fuzz test
 
 
 def test_weights_and_evaluations_queries_beyond_64_kib_are_too_large(services) -> None:

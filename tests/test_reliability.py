@@ -189,18 +189,15 @@ def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) ->
 def test_resume_reconciles_metrics_written_after_the_checkpoint(tmp_path) -> None:
     """Rows written after the checkpoint (epoch 7 here) are not duplicated, and rows of
     epochs that will be trained again (8) are dropped."""
-    from types import SimpleNamespace
-
-    from bher.learner.service import LearnerServer
+    from bher.learner.evaluations import reconcile_metrics
 
     (tmp_path / "metrics.csv").write_text("epoch,env_steps\n" + "".join(
         f"{e},{e * 400}\n" for e in range(1, 9)))
-    fake = SimpleNamespace(run_dir=tmp_path, epoch=7,
-                           pending={6: {"epoch": 6}, 7: {"epoch": 7}})
-    LearnerServer._reconcile_metrics(fake)
+    pending = reconcile_metrics(tmp_path / "metrics.csv", 7,
+                                {6: {"epoch": 6}, 7: {"epoch": 7}, 8: {"epoch": 8}})
     rows = (tmp_path / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows] == ["epoch", "1", "2", "3", "4", "5", "6", "7"]
-    assert fake.pending == {}
+    assert pending == {8: {"epoch": 8}}  # written already: 6 and 7; 8 waits again
 
 
 def _run_tree(out: Path) -> list[int]:
@@ -254,20 +251,23 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
     import threading as th
     from types import SimpleNamespace
 
+    from bher.learner.evaluations import EvaluationBook
     from bher.learner.service import LearnerServer
 
     row = {"epoch": 30, "env_steps": 60800, "updates": 750, "env_steps_per_s": 1.0,
            "updates_per_s": 1.0}
     answers = iter([[], [30], [30], []])  # what the evaluator holds, query by query
-    fake = SimpleNamespace(eval_wait_s=30.0, pending={30: dict(row)}, _evals={},
-                           _lock=th.Lock(), _evaluator_alive=lambda: True)
+    book = EvaluationBook("me")
+    book.close_epoch(30, dict(row))
+    # the bus is what this test stands in for: the evaluator's answers and its liveliness
+    fake = SimpleNamespace(eval_wait_s=30.0, book=book, _evaluator_alive=lambda: True)
     calls = []
 
     def fetch():
         calls.append(1)
         held = next(answers)
         if len(calls) == 4:  # the evaluation of epoch 30 arrives
-            fake._evals[30] = 1.0
+            book.take({30: (1.0, "me")})
         return held
 
     fake._fetch_evaluations = fetch
@@ -276,7 +276,7 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
     written: list[float] = []
     LearnerServer._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
                                      th.Event())
-    assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not fake.pending
+    assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not book.pending
 
 
 def test_a_query_nobody_answers_in_time_is_no_reply_not_a_refusal(client) -> None:
