@@ -97,7 +97,8 @@ def test_insert_round_trip() -> None:
 
 
 def test_sample_batch_metrics_control_round_trips() -> None:
-    assert DECODERS["sample"](m.encode_sample_request("l", K, B)) == ("l", K, B)
+    assert DECODERS["sample"](m.encode_sample_request("l", K, B)) == ("l", K, B, -1)
+    assert DECODERS["sample"](m.encode_sample_request("l", K, B, 7)) == ("l", K, B, 7)
     assert m.decode_sample_request(m.encode_sample_request("l", K, m.MAX_BATCH), K)[2] == 65536
     batch, norm = batch_parts()
     p = m.encode_batch(batch, norm, {"waited_s": 0.5, "tag": "x"})
