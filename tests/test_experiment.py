@@ -106,3 +106,23 @@ def test_slurm_array_through_submitits_local_executor(tmp_path) -> None:
     counts = run_slurm(bad, [*SMALL, "--agent.update", "nope"], "train", opts,
                        tmp_path / "bad" / "slurm", cluster="local")
     assert counts["failed"] == 1 and not (bad[0].out / "DONE").exists()
+
+
+def test_an_interrupted_cell_starts_again_from_an_empty_directory(tmp_path) -> None:
+    """A `bher run` cell killed mid-run leaves its replay's episode log behind; rerun in the
+    same directory, the new run's replay restored it and the fresh learner's epoch 1 counted
+    the old run's 39 600 env steps (seen in a SawyerReach grid). A finished cell is kept."""
+    import sys
+
+    from bher.common.app.experiment import DONE, run_cell
+
+    cell = tmp_path / "Reacher" / "bher" / "seed0"
+    (cell / "replay" / "log").mkdir(parents=True)
+    (cell / "replay" / "log" / "seg-00000000.log").write_bytes(b"old episodes")
+    probe = [sys.executable, "-c", f"import os; print(sorted(os.listdir({str(cell)!r})))"]
+    assert run_cell(probe, str(cell), "run") == 0
+    assert (cell / "run.log").read_text().strip() == "['run.log']"  # nothing else survived
+    assert (cell / DONE).exists()
+    (cell / "kept").write_text("x")
+    assert run_cell([sys.executable, "-c", "raise SystemExit(3)"], str(cell), "run") == 0
+    assert (cell / "kept").exists()  # DONE: not run, not cleared

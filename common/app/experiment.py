@@ -4,7 +4,8 @@ Each run is a `bher train` subprocess with one torch thread, so `--jobs J` runs 
 with `runner="run"` a `bher run` (the distributed service: every process one torch thread, about
 one and a half cores busy per run at the goal-reaching presets). The
 layout is OUT/<env>/<label>/seed<k>/, label the variant (with -T<t> in a temperature grid). A run
-whose directory holds a DONE marker is kept, so an interrupted grid resumes where it stopped.
+whose directory holds a DONE marker is kept, so an interrupted grid resumes where it stopped;
+a cell without one starts again from an empty directory.
 
 With the Slurm launcher (`run_slurm`) the cells not DONE are submitted through submitit as one
 Slurm job array, one array task per cell; each task runs the same command line as a local cell
@@ -13,6 +14,7 @@ and writes the same DONE marker, so a grid resumes alike, whichever launcher ran
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import time
@@ -63,6 +65,15 @@ def command(run: GridRun, extra: list[str], runner: str = "train") -> list[str]:
     return cmd
 
 
+def fresh_cell(path: Path) -> None:
+    """An unfinished cell starts again from nothing: what an interrupted run left in its
+    directory would otherwise come back into the new one (a `bher run`'s replay restores its
+    episode log, and a fresh learner then trained on the interrupted run's episodes too)."""
+    if path.exists() and not (path / DONE).exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+
+
 def run_cell(cmd: list[str], out: str, runner: str) -> int:
     """One cell, as a Slurm array task runs it: the command, its output in OUT/<runner>.log,
     and DONE on success. A cell already DONE (an array task requeued after it finished) is not
@@ -70,7 +81,7 @@ def run_cell(cmd: list[str], out: str, runner: str) -> int:
     path = Path(out)
     if (path / DONE).exists():
         return 0
-    path.mkdir(parents=True, exist_ok=True)
+    fresh_cell(path)
     t0 = time.monotonic()
     with (path / f"{runner}.log").open("w") as log:
         code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
@@ -199,7 +210,7 @@ def run_grid(runs: list[GridRun], jobs: int, extra: list[str],
         while todo or active:
             while todo and len(active) < jobs:
                 run = todo.pop(0)
-                run.out.mkdir(parents=True, exist_ok=True)
+                fresh_cell(run.out)
                 log = (run.out / f"{runner}.log").open("w")
                 proc = subprocess.Popen(command(run, extra, runner), stdout=log,
                                         stderr=subprocess.STDOUT)
