@@ -60,11 +60,18 @@ def _publish_critic(session, keys: Keys, spec: EnvSpec, cfg, version: int = 0,
     from bher.common.bus.messages import encode_weights
     from bher.common.nets.policy import make_critic, make_norm
 
-    session.put(keys.critic_weights, encode_weights(
-        "critic", version, 0, make_critic(spec, cfg.agent).state_dict(),
-        make_norm(spec, cfg.agent).state_dict(), "test-learner"))
+    payload = encode_weights("critic", version, 0, make_critic(spec, cfg.agent).state_dict(),
+                             make_norm(spec, cfg.agent).state_dict(), "test-learner")
+    session.put(keys.critic_weights, payload)
     if server is not None:
-        wait_for(lambda: server.scorer.version == version, 10, f"critic {version}")
+        # a put from a session opened a moment ago can precede the router's knowledge of the
+        # replay's subscription and reach no one: send it again, as a learner does each cycle
+        def taken() -> bool:
+            if server.scorer.version != version:
+                session.put(keys.critic_weights, payload)
+            return server.scorer.version == version
+
+        wait_for(taken, 10, f"critic {version}")
 
 
 def _episodes(spec: EnvSpec, e: int, seed: int = 0) -> Episodes:
