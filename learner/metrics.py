@@ -25,11 +25,14 @@ class MetricsLog:
     def __init__(self, run_dir: Path, tensorboard: bool = True, append: bool = False) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.path = run_dir / "metrics.csv"
-        new = not (append and self.path.exists())
+        # an empty file is new too: a learner killed before its first row left one (its header
+        # still in the buffer), and the resumed learner then appended rows under no header
+        new = not (append and self.path.exists() and self.path.stat().st_size > 0)
         self._fh = self.path.open("w" if new else "a", newline="")
         self._csv = csv.DictWriter(self._fh, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
         if new:
             self._csv.writeheader()
+            self._fh.flush()
         self._tb: Any = None
         if tensorboard:
             try:

@@ -30,3 +30,22 @@ def test_rows_leave_in_epoch_order_once_each_has_its_result() -> None:
     assert book.late(epoch=4, lag=1) == [3] and book.late(epoch=4, lag=2) == []
     (last,) = book.ready_rows(final=True)  # the end: written without a result
     assert last["epoch"] == 3 and math.isnan(last["success_rate"]) and not book.pending
+
+
+def test_metrics_csv_has_its_header_on_disk_before_any_row_and_after_a_crash(tmp_path) -> None:
+    """The compose fault test killed the learner after its first checkpoint and before its
+    first row: metrics.csv was empty (the header still in a buffer), and the resumed learner
+    appended its rows under no header."""
+    import csv
+
+    from bher.learner.metrics import METRIC_COLUMNS, MetricsLog
+
+    log = MetricsLog(tmp_path, tensorboard=False)
+    assert (tmp_path / "metrics.csv").read_text().strip() == ",".join(METRIC_COLUMNS)
+    (tmp_path / "metrics.csv").write_text("")  # what a kill -9 before the flush left
+    resumed = MetricsLog(tmp_path, tensorboard=False, append=True)
+    resumed.write({c: 1 for c in METRIC_COLUMNS})
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").read_text().splitlines()))
+    assert len(rows) == 1 and rows[0]["epoch"] == "1"
+    log.close()
+    resumed.close()
