@@ -50,10 +50,6 @@ class EvaluationBook:
                                                   or instance == self.instance):
                     self.results[epoch] = rate
 
-    def has(self, epoch: int) -> bool:
-        with self._lock:
-            return epoch in self.results
-
     def missing(self) -> set[int]:
         """Epochs whose row waits without a result."""
         with self._lock:

@@ -103,9 +103,11 @@ def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
     msg = decode(payload, "sample")
     learner, heads = field(msg, "learner", str), field(msg, "heads", int)
     batch_size = field(msg, "batch_size", int)
-    version = field(msg, "version", int) if "version" in msg else -1
-    if "version" in msg and version < 0:
-        raise ProtocolError("bad_field", f"version must be >= 0, got {version}")
+    version = -1  # not said: a request from before the field
+    if "version" in msg:
+        version = field(msg, "version", int)
+        if version < 0:
+            raise ProtocolError("bad_field", f"version must be >= 0, got {version}")
     req = SampleRequest(learner, heads, batch_size, version)
     if req.heads != n_heads:
         raise ProtocolError("bad_field", f"heads {req.heads}, this replay serves {n_heads}")
