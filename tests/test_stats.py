@@ -171,3 +171,42 @@ def test_temperature_sweep_pairs_against_the_table_1_temperature() -> None:
     pairs = stats.paper_pairs({"Reacher": ["bher-T1", "bher-T9", "bher-T5"]}, lambda env: 9.0)
     assert [(p.figure, p.x, p.y) for p in pairs] == [("Fig. 6", "bher-T9", "bher-T1"),
                                                       ("Fig. 6", "bher-T9", "bher-T5")]
+
+
+def test_final_success_tables_match_rliable_and_leave_the_two_scores_alone(tmp_path) -> None:
+    write_grid(tmp_path / "grid")
+    args = ["plot", str(tmp_path / "grid"), "--reps", str(REPS), "--seed", str(SEED)]
+    assert main([*args, "--out", str(tmp_path / "a.png")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b.png"), "--final", "2"]) == 0
+    plain, text = (tmp_path / "a.md").read_text(), (tmp_path / "b.md").read_text()
+    assert text.startswith(plain.split("\n", 1)[0])  # the legend, then the same two-score tables
+    assert plain.split("\n", 1)[1].strip() in text
+    finals = text[text.index("| env | variant | runs | final success"):]
+    final = {v: [float(np.mean(c[-2:])) for c in curves] for v, curves in CURVES.items()}
+    assert final["her"] == pytest.approx([1.0, 0.825, 0.975, 0.875])
+    for variant, scores in final.items():
+        np.random.seed(SEED)
+        point, interval = library.get_interval_estimates(
+            {"k": np.asarray(scores)[:, None]},
+            lambda m: np.array([metrics.aggregate_iqm(m), metrics.aggregate_mean(m)]), reps=REPS)
+        cells = row(finals, ["Point2DLargeEnv", variant])
+        assert len(cells) == 5
+        for col, k in ((3, 0), (4, 1)):
+            assert ci(cells[col]) == pytest.approx(
+                [round(point["k"][k], 3), round(interval["k"][0, k], 3),
+                 round(interval["k"][1, k], 3)], abs=0.0005 + 1e-9), (variant, col)
+    np.random.seed(SEED)
+    point, interval = library.get_interval_estimates(
+        {"k": [np.asarray(final["bher"])[:, None], np.asarray(final["her"])[:, None]]},
+        lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=REPS)
+    final_row = row(finals, ["Fig. 4", "Point2DLargeEnv", "bher vs her"])
+    assert len(final_row) == 5
+    assert ci(final_row[3]) == pytest.approx(
+        [round(point["k"][0], 2), round(interval["k"][0, 0], 2), round(interval["k"][1, 0], 2)],
+        abs=0.0051)
+    # bher's last two epochs are 1.0 on every seed, her's below on 3 of 4: P = 7/8
+    assert final_row[3].startswith("0.88 ") and final_row[4] == "bher higher"
+    assert main([*args, "--out", str(tmp_path / "c.png"), "--final", "-1"]) == 2
+    assert stats.final_score([0.2, 0.4, 0.9], 5) == pytest.approx(0.5)
+    with pytest.raises(ValueError):
+        stats.final_score([], 2)

@@ -332,6 +332,10 @@ class PlotArgs:
     epochs: int = 0
     """Draw and score only each run's first EPOCHS epochs (its budget then EPOCHS), to compare
     grids of different lengths alike; 0: all."""
+    final: int = 0
+    """Also score each run's final success, its mean success over its last FINAL epochs (a run
+    that gets there and stays against one that falls back), in tables of their own: IQM and
+    mean with CIs, and P(X > Y) for the same pairs; 0: not."""
     no_stats: Annotated[bool, Flag] = False
     """Draw the figure only: no tables (the statistics take a while on a large grid)."""
     reps: int = 2000
@@ -346,7 +350,8 @@ PLOT = ("Success rate per epoch, one line per variant (the mean over seeds, with
         "epochs (area under the learning curve) and the epoch to --threshold (a run that never "
         "gets there counted at its budget + 1); per variant their IQM and mean with 95% "
         "stratified bootstrap CIs; for each comparison the paper makes among the variants "
-        "present (or --compare) the probability of improvement with its CI. The tables are "
+        "present (or --compare) the probability of improvement with its CI (--final N adds a "
+        "third score, the mean success over the last N epochs). The tables are "
         "markdown, printed and written to --tables. With --variance: the Q variance of "
         "hindsight and of original transitions in the HER buffer per epoch (paper Fig. 2).")
 
@@ -365,6 +370,8 @@ def _plot(argv: list[str]) -> int:
         raise ConfigError("--threshold must be in (0, 1]")
     if args.epochs < 0:
         raise ConfigError("--epochs must be >= 0")
+    if args.final < 0:
+        raise ConfigError("--final must be >= 0")
     runs = find_runs([Path(d) for d in args.dirs])
     if args.epochs:
         for r in runs:
@@ -381,7 +388,8 @@ def _plot(argv: list[str]) -> int:
         text = premise_table(runs)
     else:
         try:
-            text = statistics(runs, args.threshold, args.reps, args.seed, list(args.compare))
+            text = statistics(runs, args.threshold, args.reps, args.seed, list(args.compare),
+                              args.final)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     plot_runs(runs, out, variance=args.variance, reps=args.reps, seed=args.seed)

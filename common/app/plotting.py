@@ -134,9 +134,11 @@ def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int 
 
 
 def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, seed: int = 0,
-               compare: list[str] | None = None) -> str:
+               compare: list[str] | None = None, final: int = 0) -> str:
     """Markdown: the per-group scores (IQM and mean with CIs) and the paper's comparisons (or
-    the `compare` pairs, X:Y or ENV/X:Y) as probabilities of improvement with CIs."""
+    the `compare` pairs, X:Y or ENV/X:Y) as probabilities of improvement with CIs; with
+    `final` > 0 also the final success (mean over the last `final` epochs), in tables of its
+    own."""
     from bher.common.app import stats
     from bher.common.config.settings import build_config
 
@@ -161,10 +163,19 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
     else:
         pairs = stats.paper_pairs(labels, lambda env: build_config(env).replay.temperature)
     compared = [stats.pair_stats(p, by_key, reps, seed) for p in pairs]
-    parts = [stats.legend(threshold, reps, seed), "",
+    parts = [stats.legend(threshold, reps, seed, final), "",
              stats.summary_table(list(by_key.values()), threshold)]
     if compared:
         parts += ["", stats.comparison_table(compared, threshold)]
+    if final:
+        finals = {}
+        for env, label in by_key:
+            curves = [[row["success_rate"] for row in r.rows] for r in groups[env][label]]
+            finals[(env, label)] = stats.final_stats(env, label, curves, final, reps, seed)
+        judged = [(p, stats.final_improvement(finals[(p.env, p.x)].scores,
+                                              finals[(p.env, p.y)].scores, reps, seed))
+                  for p in pairs]
+        parts += ["", stats.final_tables(list(finals.values()), judged, final)]
     return "\n".join(parts)
 
 

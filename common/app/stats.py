@@ -7,6 +7,9 @@ Per run, two scalar scores:
   its learning curve divided by its length (higher is better);
 - `epochs`: the first epoch whose evaluation reached the threshold (0.9), a run that never did
   counted at its budget + 1, the budget being the epochs it evaluated (lower is better).
+On request a third, in tables of its own (so the first two's tables are the same with or
+without it): `final`, the mean success over the run's last N epochs (higher is better), which
+tells a run that gets there and stays from one that gets there and falls back.
 
 Across the seeds of one (environment, label) group: the interquartile mean (IQM) and the mean of
 each score with 95% stratified bootstrap confidence intervals (`rliable.library.
@@ -114,22 +117,40 @@ def aggregate(scores: dict[Score, Sequence[float]], reps: int,
               seed: int) -> tuple[dict[Score, Estimate], dict[Score, Estimate]]:
     """IQM and mean of each score over one group's runs, each with its 95% stratified
     bootstrap CI (rliable.library.get_interval_estimates on the runs x 2 score matrix)."""
-    from rliable import library
-
     matrix = _scores_matrix(scores, {k: 1.0 for k in SCORES})
-
-    def iqm_and_mean(m: np.ndarray) -> np.ndarray:  # [IQM, mean] of each column
-        return np.concatenate([iqm(m, axis=0), np.mean(m, axis=0)])
-
-    with _seeded(seed):
-        point, ci = library.get_interval_estimates({"x": matrix}, iqm_and_mean, reps=reps,
-                                                   confidence_interval_size=CI_SIZE)
-    p, c, k = point["x"], ci["x"], len(SCORES)
+    p, c = _iqm_and_mean(matrix, reps, seed)
+    k = len(SCORES)
     iqms = {name: Estimate(float(p[i]), float(c[0, i]), float(c[1, i]))
             for i, name in enumerate(SCORES)}
     means = {name: Estimate(float(p[k + i]), float(c[0, k + i]), float(c[1, k + i]))
              for i, name in enumerate(SCORES)}
     return iqms, means
+
+
+def _iqm_and_mean(matrix: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """[IQM of each column, mean of each column] of a runs x scores matrix, point and 2 x CI
+    (rliable.library.get_interval_estimates, each column resampled over the runs)."""
+    from rliable import library
+
+    def iqm_and_mean(m: np.ndarray) -> np.ndarray:
+        return np.concatenate([iqm(m, axis=0), np.mean(m, axis=0)])
+
+    with _seeded(seed):
+        point, ci = library.get_interval_estimates({"x": matrix}, iqm_and_mean, reps=reps,
+                                                   confidence_interval_size=CI_SIZE)
+    return point["x"], ci["x"]
+
+
+def _improvement(mx: np.ndarray, my: np.ndarray, reps: int,
+                 seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """P(X > Y) of each column of two runs x scores matrices, point and 2 x CI (rliable's
+    independent stratified bootstrap of the two groups' runs)."""
+    from rliable import library
+
+    with _seeded(seed):
+        point, ci = library.get_interval_estimates({"x,y": [mx, my]}, improvement_probability,
+                                                   reps=reps, confidence_interval_size=CI_SIZE)
+    return point["x,y"], ci["x,y"]
 
 
 LOWER_IS_BETTER: dict[Score, bool] = {"auc": False, "epochs": True}
@@ -139,16 +160,48 @@ def improvement(x: dict[Score, Sequence[float]], y: dict[Score, Sequence[float]]
                 seed: int) -> dict[Score, Estimate]:
     """P(X better than Y) for each score (higher mean success; fewer epochs to the threshold)
     with its CI (rliable's independent stratified bootstrap of the two groups' runs)."""
-    from rliable import library
-
     sign = {k: -1.0 if LOWER_IS_BETTER[k] else 1.0 for k in SCORES}
-    with _seeded(seed):
-        point, ci = library.get_interval_estimates(
-            {"x,y": [_scores_matrix(x, sign), _scores_matrix(y, sign)]},
-            improvement_probability, reps=reps, confidence_interval_size=CI_SIZE)
-    p, c = point["x,y"], ci["x,y"]
+    p, c = _improvement(_scores_matrix(x, sign), _scores_matrix(y, sign), reps, seed)
     return {name: Estimate(float(p[i]), float(c[0, i]), float(c[1, i]))
             for i, name in enumerate(SCORES)}
+
+
+def final_score(success: Sequence[float], last: int) -> float:
+    """The mean success over a run's last `last` epochs (all of them where it has fewer)."""
+    rates = np.asarray(success, dtype=float)
+    if rates.size == 0:
+        raise ValueError("a run with no evaluated epoch has no score")
+    if last < 1:
+        raise ValueError("the final score needs at least 1 epoch")
+    return float(np.nanmean(rates[-last:]))
+
+
+@dataclass(frozen=True)
+class FinalStats:
+    """One group's final success: IQM and mean over its runs, each with its 95% CI."""
+
+    env: str
+    label: str
+    runs: int
+    iqm: Estimate
+    mean: Estimate
+    scores: tuple[float, ...]
+
+
+def final_stats(env: str, label: str, success: Sequence[Sequence[float]], last: int,
+                reps: int, seed: int) -> FinalStats:
+    scores = tuple(final_score(s, last) for s in success)
+    p, c = _iqm_and_mean(np.asarray(scores, dtype=float)[:, None], reps, seed)
+    return FinalStats(env, label, len(scores), Estimate(float(p[0]), float(c[0, 0]),
+                                                        float(c[1, 0])),
+                      Estimate(float(p[1]), float(c[0, 1]), float(c[1, 1])), scores)
+
+
+def final_improvement(x: Sequence[float], y: Sequence[float], reps: int, seed: int) -> Estimate:
+    """P(X's final success > Y's) with its CI."""
+    p, c = _improvement(np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None],
+                        reps, seed)
+    return Estimate(float(p[0]), float(c[0, 0]), float(c[1, 0]))
 
 
 def curve_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray,
@@ -305,7 +358,30 @@ def comparison_table(pairs: Sequence[PairStats], threshold: float) -> str:
     return "\n".join(lines)
 
 
-def legend(threshold: float, reps: int, seed: int) -> str:
+def final_tables(groups: Sequence[FinalStats], pairs: Sequence[tuple[Pair, Estimate]],
+                 last: int) -> str:
+    """Markdown: each group's final success (IQM and mean with CIs), then P(X > Y) of it for
+    each pair with its verdict."""
+    lines = [f"| env | variant | runs | final success (mean over the last {last} epochs): "
+             f"IQM [95% CI] | mean [95% CI] |", "|---|---|---|---|---|"]
+    runs = {}
+    for g in groups:
+        runs[(g.env, g.label)] = g.runs
+        lines.append(f"| {g.env} | {g.label} | {g.runs} | {_ci(g.iqm, '.3f')} | "
+                     f"{_ci(g.mean, '.3f')} |")
+    if pairs:
+        lines += ["", f"| figure | env | X vs Y | P(X > Y), final success (last {last} epochs) "
+                      f"[95% CI] | verdict |", "|---|---|---|---|---|"]
+    for p, e in pairs:
+        few = min(runs[(p.env, p.x)], runs[(p.env, p.y)]) < MIN_RUNS
+        v = "too few runs" if few else verdict(e, f"{p.x} higher", f"{p.y} higher")
+        lines.append(f"| {p.figure} | {p.env} | {p.x} vs {p.y} | {_ci(e, '.2f')} | {v} |")
+    return "\n".join(lines)
+
+
+def legend(threshold: float, reps: int, seed: int, final: int = 0) -> str:
+    last = (f" Final success (its own tables): a run's mean success over its last {final} "
+            f"epochs (all of them where it has fewer).") if final else ""
     return (f"Per run: mean success over its epochs (the area under its learning curve over "
             f"its length) and the first epoch reaching {threshold:g}, a run that never did "
             f"counted at its budget + 1 (the budget is the 'epochs' column). Across runs: "
@@ -313,4 +389,4 @@ def legend(threshold: float, reps: int, seed: int) -> str:
             f"intervals (rliable, percentile, {reps} resamples, numpy seed {seed}). P(X > Y): "
             f"rliable's probability of improvement over the run pairs, ties counted one half; "
             f"a verdict names a side only where the CI excludes 0.5 (and each side has at "
-            f"least {MIN_RUNS} runs).")
+            f"least {MIN_RUNS} runs).{last}")
