@@ -144,12 +144,12 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
 
     groups = _groups(runs)
     by_key: dict[tuple[str, str], stats.GroupStats] = {}
+    curves: dict[tuple[str, str], list[list[float]]] = {}
     for env in sorted(groups):
         for label in sorted(groups[env]):
-            members = groups[env][label]
-            by_key[(env, label)] = stats.group_stats(
-                env, label, [[row["success_rate"] for row in r.rows] for r in members],
-                threshold, reps, seed)
+            key = (env, label)
+            curves[key] = [[row["success_rate"] for row in r.rows] for r in groups[env][label]]
+            by_key[key] = stats.group_stats(env, label, curves[key], threshold, reps, seed)
     labels = {env: sorted(groups[env]) for env in groups}
     if compare:
         pairs = []
@@ -168,10 +168,7 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
     if compared:
         parts += ["", stats.comparison_table(compared, threshold)]
     if final:
-        finals = {}
-        for env, label in by_key:
-            curves = [[row["success_rate"] for row in r.rows] for r in groups[env][label]]
-            finals[(env, label)] = stats.final_stats(env, label, curves, final, reps, seed)
+        finals = {key: stats.final_stats(*key, curves[key], final, reps, seed) for key in by_key}
         judged = [(p, stats.final_improvement(finals[(p.env, p.x)].scores,
                                               finals[(p.env, p.y)].scores, reps, seed))
                   for p in pairs]

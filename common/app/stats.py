@@ -120,11 +120,14 @@ def aggregate(scores: dict[Score, Sequence[float]], reps: int,
     matrix = _scores_matrix(scores, {k: 1.0 for k in SCORES})
     p, c = _iqm_and_mean(matrix, reps, seed)
     k = len(SCORES)
-    iqms = {name: Estimate(float(p[i]), float(c[0, i]), float(c[1, i]))
-            for i, name in enumerate(SCORES)}
-    means = {name: Estimate(float(p[k + i]), float(c[0, k + i]), float(c[1, k + i]))
-             for i, name in enumerate(SCORES)}
+    iqms = {name: _estimate(p, c, i) for i, name in enumerate(SCORES)}
+    means = {name: _estimate(p, c, k + i) for i, name in enumerate(SCORES)}
     return iqms, means
+
+
+def _estimate(point: np.ndarray, ci: np.ndarray, i: int) -> Estimate:
+    """Entry i of a point vector and its 2 x n CI array."""
+    return Estimate(float(point[i]), float(ci[0, i]), float(ci[1, i]))
 
 
 def _iqm_and_mean(matrix: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -162,8 +165,7 @@ def improvement(x: dict[Score, Sequence[float]], y: dict[Score, Sequence[float]]
     with its CI (rliable's independent stratified bootstrap of the two groups' runs)."""
     sign = {k: -1.0 if LOWER_IS_BETTER[k] else 1.0 for k in SCORES}
     p, c = _improvement(_scores_matrix(x, sign), _scores_matrix(y, sign), reps, seed)
-    return {name: Estimate(float(p[i]), float(c[0, i]), float(c[1, i]))
-            for i, name in enumerate(SCORES)}
+    return {name: _estimate(p, c, i) for i, name in enumerate(SCORES)}
 
 
 def final_score(success: Sequence[float], last: int) -> float:
@@ -192,16 +194,14 @@ def final_stats(env: str, label: str, success: Sequence[Sequence[float]], last: 
                 reps: int, seed: int) -> FinalStats:
     scores = tuple(final_score(s, last) for s in success)
     p, c = _iqm_and_mean(np.asarray(scores, dtype=float)[:, None], reps, seed)
-    return FinalStats(env, label, len(scores), Estimate(float(p[0]), float(c[0, 0]),
-                                                        float(c[1, 0])),
-                      Estimate(float(p[1]), float(c[0, 1]), float(c[1, 1])), scores)
+    return FinalStats(env, label, len(scores), _estimate(p, c, 0), _estimate(p, c, 1), scores)
 
 
 def final_improvement(x: Sequence[float], y: Sequence[float], reps: int, seed: int) -> Estimate:
     """P(X's final success > Y's) with its CI."""
     p, c = _improvement(np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None],
                         reps, seed)
-    return Estimate(float(p[0]), float(c[0, 0]), float(c[1, 0]))
+    return _estimate(p, c, 0)
 
 
 def curve_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray,
