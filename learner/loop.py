@@ -55,6 +55,7 @@ class LearnerLoop:
         self._info: dict[str, float] = {}
         # the replay's counters and the clock at the start of the current epoch
         self._inserted0, self._succeeded0 = 0, 0.0
+        self._cells0 = 0
         self._t0, self._updates0 = time.perf_counter(), 0
 
     @property
@@ -75,6 +76,7 @@ class LearnerLoop:
         """Count the epoch's episodes and time from here (e.g. after warm-up episodes)."""
         self._inserted0 = int(info.get("inserted", 0))
         self._succeeded0 = float(info.get("succeeded", 0.0))
+        self._cells0 = int(info.get("goal_cells", 0))
         self._t0, self._updates0 = time.perf_counter(), self.agent.updates
 
     def run(self, replay: ReplayClient, *, on_cycle: Callable[[bool], None],
@@ -132,6 +134,9 @@ class LearnerLoop:
             "her_variance_original": float(info.get("her_variance_original", math.nan)),
             "env_steps_per_s": round(episodes * self.horizon / dt, 1),
             "updates_per_s": round((self.agent.updates - self._updates0) / dt, 2),
+            # Appendix D: goal-space cells the exploration episodes reached, in all and anew
+            "goal_cells": info.get("goal_cells", math.nan),
+            "goal_cells_new": info.get("goal_cells", math.nan) - self._cells0,
         }
         self._stats = []
         self.start_epoch(info)
@@ -142,11 +147,13 @@ class LearnerLoop:
     def state_dict(self) -> dict[str, Any]:
         return {"agent": self.agent.state_dict(), "version": self.version,
                 "batches_done": self.batches_done, "epoch": self.epoch,
-                "inserted": self._inserted0, "succeeded": self._succeeded0}
+                "inserted": self._inserted0, "succeeded": self._succeeded0,
+                "goal_cells": self._cells0}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.agent.load_state_dict(state["agent"])
         self.version, self.batches_done = int(state["version"]), int(state["batches_done"])
         # checkpoints before the counters were shared kept env steps only
         inserted = state.get("inserted", int(state.get("env_steps", 0)) // self.horizon)
-        self.start_epoch({"inserted": inserted, "succeeded": state.get("succeeded", 0.0)})
+        self.start_epoch({"inserted": inserted, "succeeded": state.get("succeeded", 0.0),
+                          "goal_cells": state.get("goal_cells", 0)})

@@ -10,7 +10,7 @@ from typing import Any
 METRIC_COLUMNS = [
     "epoch", "env_steps", "updates", "success_rate", "wall_s", "train_success_rate",
     "critic_loss", "actor_loss", "q_mean", "her_variance_relabeled", "her_variance_original",
-    "env_steps_per_s", "updates_per_s",
+    "env_steps_per_s", "updates_per_s", "goal_cells", "goal_cells_new",
 ]
 
 

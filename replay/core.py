@@ -11,11 +11,12 @@ from collections.abc import Callable
 import numpy as np
 
 from bher.common.config.settings import TrainConfig
-from bher.common.envs.registry import goal_layout
+from bher.common.envs.registry import goal_cell, goal_layout
 from bher.common.nets.normalizer import Normalizer
 from bher.common.rundir import generator
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay import cher
+from bher.replay.coverage import GoalCoverage
 from bher.replay.energy import episode_probs, trajectory_energy
 from bher.replay.episodes import EpisodeBuffer
 from bher.replay.her_buffer import HERBuffer
@@ -48,6 +49,8 @@ class ReplayCore:
         # policy episodes in, and the sum of their successes; the warm-up's apart
         self.inserted, self.succeeded = 0, 0.0
         self.warmup_inserted = 0
+        # Appendix D: the goal-space cells the policy's exploration episodes reached
+        self.coverage = GoalCoverage(goal_cell(cfg.env))
         self.refill_due = 0.0  # transitions owed to B_h by the episodes inserted so far
         # Input statistics come from the data, so the replay owns them and hands them out.
         self.o_stats = Normalizer(spec.obs_dim, cfg.agent.norm_eps, cfg.agent.norm_clip)
@@ -64,6 +67,7 @@ class ReplayCore:
         else:
             self.inserted += episodes.n_episodes
             self.succeeded += float(episodes.success.sum())
+            self.coverage.add(episodes.ag)
             self.refill_due += episodes.n_episodes * self.cfg.refill() / self.cfg.cycle_episodes()
         if self.cfg.replay.episode_priority == "energy":
             r = self.cfg.replay
@@ -122,6 +126,7 @@ class ReplayCore:
         rel, orig = self.her.variance_by_origin()
         return {"inserted": self.inserted, "succeeded": self.succeeded,
                 "warmup_inserted": self.warmup_inserted, "her_size": self.her.size,
+                "goal_cells": len(self.coverage),
                 "her_variance_relabeled": rel, "her_variance_original": orig}
 
     def _episode_p(self) -> np.ndarray | None:
@@ -162,7 +167,7 @@ class ReplayCore:
             "rng": self.rng.bit_generator.state, "sample_rng": self.sample_rng.bit_generator.state,
             "sampled": self.sampled, "inserted": self.inserted, "succeeded": self.succeeded,
             "warmup_inserted": self.warmup_inserted,
-            "refill_due": self.refill_due,
+            "refill_due": self.refill_due, "coverage": self.coverage.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -180,3 +185,5 @@ class ReplayCore:
         self.succeeded = float(state.get("succeeded", 0.0))
         self.refill_due = float(state.get("refill_due", 0.0))
         self.warmup_inserted = int(state.get("warmup_inserted", 0))
+        if "coverage" in state:  # replay checkpoints from before the coverage count: none
+            self.coverage.load_state_dict(state["coverage"])

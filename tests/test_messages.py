@@ -202,7 +202,8 @@ CASES = [
          "decode_norm: an infinite normalizer count is accepted"),
     *[case("batch", batch_msg(**info), "bad_field", "the learner computes with these counters")
       for info in ({"inserted": -1}, {"inserted": 2.5}, {"inserted": 3, "succeeded": 4},
-                   {"inserted": 3, "succeeded": float("nan")}, {"succeeded": -1.0})],
+                   {"inserted": 3, "succeeded": float("nan")}, {"succeeded": -1.0},
+                   {"goal_cells": -1}, {"goal_cells": 1.5})],
     *[case("weights", weights_msg(*args), code) for args, code in (
         (({"kind": "critic"},), "wrong_type"), (({"kind": 1},), "bad_field"),
         ((None, {"2.bias": DROP}), "bad_field"), ((None, {"3.w": np.zeros(2, F32)}), "bad_field"),

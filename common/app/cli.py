@@ -323,6 +323,10 @@ class PlotArgs:
     variance: Annotated[bool, Flag] = False
     """Draw Fig. 2 instead, and tabulate in how many epochs hindsight transitions had the lower
     Q variance."""
+    coverage: Annotated[bool, Flag] = False
+    """Draw the goal coverage instead (Appendix D, Fig. 8): the cells of a grid over the
+    achieved-goal space that the exploration episodes reached by each epoch, and tabulate it
+    (IQM, CIs, P(X > Y) of bher, bher-uniform and her, or the --compare pairs)."""
     threshold: float = 0.9
     """Success rate whose first epoch is a run's second score."""
     compare: tuple[str, ...] = ()
@@ -358,7 +362,13 @@ PLOT = ("Success rate per epoch, one line per variant (the mean over seeds, with
 
 def _plot(argv: list[str]) -> int:
     args = tyro.cli(PlotArgs, args=argv, prog="bher plot", description=PLOT)
-    from bher.common.app.plotting import find_runs, plot_runs, premise_table, statistics
+    from bher.common.app.plotting import (
+        coverage_statistics,
+        find_runs,
+        plot_runs,
+        premise_table,
+        statistics,
+    )
 
     if not args.dirs:
         print("bher plot: give one or more run or grid directories (bher plot --help)",
@@ -380,19 +390,28 @@ def _plot(argv: list[str]) -> int:
         print(f"bher plot: no run directories (config.toml + metrics.csv) under {args.dirs}",
               file=sys.stderr)
         return 2
-    out = Path(args.out or Path(args.dirs[0]) / ("variance.png" if args.variance
+    if args.variance and args.coverage:
+        raise ConfigError("--variance and --coverage draw different figures: give one")
+    out = Path(args.out or Path(args.dirs[0]) / ("variance.png" if args.variance else
+                                                 "coverage.png" if args.coverage
                                                  else "success.png"))
     if args.no_stats:
         text = ""
     elif args.variance:
         text = premise_table(runs)
+    elif args.coverage:
+        try:
+            text = coverage_statistics(runs, args.reps, args.seed, list(args.compare))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     else:
         try:
             text = statistics(runs, args.threshold, args.reps, args.seed, list(args.compare),
                               args.final)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-    plot_runs(runs, out, variance=args.variance, reps=args.reps, seed=args.seed)
+    plot_runs(runs, out, variance=args.variance, reps=args.reps, seed=args.seed,
+              coverage=args.coverage)
     if not text:
         print(f"figure: {out}")
         return 0

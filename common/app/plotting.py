@@ -70,7 +70,7 @@ def _band(runs: list[RunData], column: str, reps: int,
     Runs with a missing value (NaN) in the column are left out; None if none is left."""
     from bher.common.app.stats import curve_band
 
-    values = [np.array([row[column] for row in r.rows], dtype=float) for r in runs]
+    values = [np.array([row.get(column, np.nan) for row in r.rows], dtype=float) for r in runs]
     values = [v for v in values if v.size and np.all(np.isfinite(v))]
     if not values:
         return None
@@ -97,9 +97,10 @@ BAND = "shaded: 95% CI of the mean\n(stratified bootstrap, rliable)"
 
 
 def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int = 2000,
-              seed: int = 0) -> Path:
+              seed: int = 0, coverage: bool = False) -> Path:
     """One panel per environment, one line per label: the mean over seeds per epoch with a
-    shaded 95% CI band."""
+    shaded 95% CI band, of the success rate (or, with `variance`, B_h's Q variance by origin;
+    with `coverage`, the goal cells the exploration episodes reached)."""
     groups = _groups(runs)
     envs = sorted(groups)
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.4), squeeze=False)
@@ -108,7 +109,7 @@ def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int 
             members = groups[env][label]
             columns = (("her_variance_relabeled", "-", "hindsight"),
                        ("her_variance_original", "--", "original")) if variance \
-                else (("success_rate", "-", ""),)
+                else (("goal_cells", "-", ""),) if coverage else (("success_rate", "-", ""),)
             for column, style, kind in columns:
                 band = _band(members, column, reps, seed)
                 if band is None:
@@ -119,8 +120,10 @@ def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int 
                 ax.fill_between(x, low, high, alpha=0.2, color=line.get_color())
         ax.set_title(env)
         ax.set_xlabel("epoch")
-        ax.set_ylabel("Q variance across heads in B_h" if variance else "success rate (mean)")
-        if not variance:
+        ax.set_ylabel("Q variance across heads in B_h" if variance else
+                      "goal cells reached by exploration (cumulative)" if coverage else
+                      "success rate (mean)")
+        if not (variance or coverage):
             ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         handles, names = ax.get_legend_handles_labels()
@@ -174,6 +177,40 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
                   for p in pairs]
         parts += ["", stats.final_tables(list(finals.values()), judged, final)]
     return "\n".join(parts)
+
+
+def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
+                        compare: list[str] | None = None) -> str:
+    """Markdown for Appendix D (`stats.coverage_tables`) over the runs that recorded their goal
+    coverage (runs from before it have no goal_cells column and are left out, and said so);
+    the pairs are `compare`'s, else bher, bher-uniform and her against each other."""
+    from bher.common.app import stats
+
+    curves: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    skipped = 0
+    for r in runs:
+        cells = [row.get("goal_cells", float("nan")) for row in r.rows]
+        if not cells or not np.all(np.isfinite(cells)):
+            skipped += 1
+            continue
+        curves[(r.env, r.label)].append(cells)
+    if not curves:
+        raise ValueError("no run has a goal_cells column (runs from before the coverage count)")
+    envs = sorted({env for env, _ in curves})
+    if compare:
+        pairs = [p for text in compare for p in stats.parse_pair(text, envs)]
+    else:
+        pairs = [stats.Pair("App. D", env, x, y) for env in envs
+                 for x, y in stats.COVERAGE_PAIRS]
+    pairs = [p for p in pairs if (p.env, p.x) in curves and (p.env, p.y) in curves]
+    note = (f"Goal coverage: the cells of a grid over the achieved-goal space (cell: the task's "
+            f"success distance) that a run's exploration episodes (warm-up not counted) reached "
+            f"by each epoch, cumulative. IQM and mean over runs with 95% stratified bootstrap "
+            f"CIs (rliable, {reps} resamples, numpy seed {seed}); P(X > Y): the probability of "
+            f"improvement, a verdict only where its CI excludes 0.5.")
+    if skipped:
+        note += f" {skipped} run(s) without a goal_cells column left out."
+    return note + "\n\n" + stats.coverage_tables(dict(curves), pairs, reps, seed)
 
 
 def premise_table(runs: list[RunData]) -> str:

@@ -271,7 +271,8 @@ def paper_pairs(labels_by_env: dict[str, Sequence[str]],
                 table_temperature: Callable[[str], float]) -> list[Pair]:
     """The paper's comparisons among the groups present: Fig. 4 (bher against each baseline),
     Fig. 5 (low-variance first against uniform, uniform against high-variance first, and
-    low-variance against high-variance), Appendix C (bher against bher-no-original) and Fig. 6
+    low-variance against high-variance), Appendix C (bher against bher-no-original), Fig. 7
+    (without original data: low against high variance first) and Fig. 6
     (in a temperature grid, the Table 1 temperature `table_temperature(env)` against each
     other)."""
     pairs = []
@@ -281,7 +282,8 @@ def paper_pairs(labels_by_env: dict[str, Sequence[str]],
         wanted += [("Fig. 5", "bher", "bher-uniform"),
                    ("Fig. 5", "bher-uniform", "bher-high-variance"),
                    ("Fig. 5", "bher", "bher-high-variance"),
-                   ("App. C", "bher", "bher-no-original")]
+                   ("App. C", "bher", "bher-no-original"),
+                   ("Fig. 7", "bher-no-original", "bher-no-original-high-variance")]
         pairs += [Pair(f, env, x, y) for f, x, y in wanted if x in have and y in have]
         sweeps: dict[str, dict[float, str]] = {}
         for label in have:
@@ -376,6 +378,43 @@ def final_tables(groups: Sequence[FinalStats], pairs: Sequence[tuple[Pair, Estim
         few = min(runs[(p.env, p.x)], runs[(p.env, p.y)]) < MIN_RUNS
         v = "too few runs" if few else verdict(e, f"{p.x} higher", f"{p.y} higher")
         lines.append(f"| {p.figure} | {p.env} | {p.x} vs {p.y} | {_ci(e, '.2f')} | {v} |")
+    return "\n".join(lines)
+
+
+COVERAGE_PAIRS = (("bher", "her"), ("bher", "bher-uniform"), ("bher-uniform", "her"))
+"""Appendix D's comparisons: BHER, BHER without prioritization and HER."""
+
+
+def coverage_tables(curves: dict[tuple[str, str], list[list[float]]], pairs: Sequence[Pair],
+                    reps: int, seed: int) -> str:
+    """Markdown for Appendix D: per group, its runs' cumulative goal cells at their last epoch
+    and averaged over their epochs (the area under the coverage curve: more cells sooner is
+    more), IQM and mean with CIs; then P(X > Y) of each for `pairs`, with its verdict."""
+    lines = ["| env | variant | runs | goal cells at the last epoch: IQM [95% CI] | mean "
+             "[95% CI] | goal cells averaged over the epochs: IQM [95% CI] | mean [95% CI] |",
+             "|---|---|---|---|---|---|---|"]
+    last: dict[tuple[str, str], FinalStats] = {}
+    area: dict[tuple[str, str], FinalStats] = {}
+    for key in sorted(curves):
+        n = max(len(c) for c in curves[key])
+        last[key] = final_stats(*key, curves[key], 1, reps, seed)
+        area[key] = final_stats(*key, curves[key], n, reps, seed)
+        lines.append(f"| {key[0]} | {key[1]} | {last[key].runs} | {_ci(last[key].iqm, '.0f')} | "
+                     f"{_ci(last[key].mean, '.0f')} | {_ci(area[key].iqm, '.0f')} | "
+                     f"{_ci(area[key].mean, '.0f')} |")
+    if pairs:
+        lines += ["", "| env | X vs Y | P(X > Y), cells at the last epoch [95% CI] | verdict | "
+                      "P(X > Y), cells averaged over the epochs [95% CI] | verdict |",
+                  "|---|---|---|---|---|---|"]
+    for p in pairs:
+        x, y = (p.env, p.x), (p.env, p.y)
+        few = min(last[x].runs, last[y].runs) < MIN_RUNS
+        cells = []
+        for table in (last, area):
+            e = final_improvement(table[x].scores, table[y].scores, reps, seed)
+            v = "too few runs" if few else verdict(e, f"{p.x} more", f"{p.y} more")
+            cells += [_ci(e, ".2f"), v]
+        lines.append(f"| {p.env} | {p.x} vs {p.y} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 

@@ -145,6 +145,9 @@ def decode_batch(payload: bytes | dict[str, Any], spec: EnvSpec, heads: int,
         raise ProtocolError("bad_field", f"inserted must be an integer >= 0, got {inserted!r}")
     if not (math.isfinite(succeeded) and 0 <= succeeded <= inserted):
         raise ProtocolError("bad_field", f"succeeded must be in [0, inserted], got {succeeded!r}")
+    cells = info.get("goal_cells", 0)
+    if not isinstance(cells, int) or cells < 0:
+        raise ProtocolError("bad_field", f"goal_cells must be an integer >= 0, got {cells!r}")
     return Batch(tr, weights), norm, info
 
 

@@ -137,8 +137,9 @@ class TrainConfig:
     """One training run of Algorithm 2."""
 
     variant: str = "bher"
-    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original, her, herebp, cher,
-    her-8x (her with 8x the updates per cycle; see bher.common.config.variants)."""
+    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original,
+    bher-no-original-high-variance, her, herebp, cher, her-8x (her with 8x the updates per
+    cycle; see bher.common.config.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
     HandReach, HandManipulatePenRotate), Meta-World's reach-v3 / door-open-v3, or any

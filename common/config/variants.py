@@ -7,6 +7,8 @@ under the TOML file and the command line).
 - `bher-uniform`: BHER without prioritization (uniform over B_h) — paper Fig. 5.
 - `bher-high-variance`: BHER with higher variance first, p ~ (s2 - s2_min + eps)^T — Fig. 5.
 - `bher-no-original`: BHER without original data: every transition relabeled — Appendix C.
+- `bher-no-original-high-variance`: BHER without original data, higher variance first — the
+  paper's Fig. 7 (against `bher-no-original`, low variance first).
 - `her`: Hindsight Experience Replay (Andrychowicz et al. 2017) as in OpenAI baselines: one
   head, ReLU after every hidden layer, no random-action warm-up, 'future' relabeling with
   replay_k = 4, uniform sampling, no loss weights; 8 episodes per
@@ -50,6 +52,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "bher-uniform": {"replay": {"priority": "uniform", "weight_by_priority": False}},
     "bher-high-variance": {"replay": {"priority": "high-variance"}},
     "bher-no-original": {"replay": {"relabel_all": True}},
+    "bher-no-original-high-variance": {"replay": {"relabel_all": True,
+                                                  "priority": "high-variance"}},
     "her": _HER,
     "her-8x": {**_HER},  # and n_batches scaled by HER_8X_FACTOR: variant_settings
     "herebp": {**_HER, "replay": {**_HER["replay"], "episode_priority": "energy"}},
