@@ -55,8 +55,8 @@ def measure(env: str, cycles: int, threads: int, precision: str,
         trainer = SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False)
         totals: collections.Counter = collections.Counter()
         for obj, name, key in ((trainer.explorer, "generate", "rollouts"),
-                               (trainer.replay, "refill_if_due", "refill B_h"),
-                               (trainer.replay, "sample", "sample"),
+                               (trainer.replay.core, "refill_if_due", "refill B_h"),
+                               (trainer.replay.core, "sample", "sample"),
                                (trainer.agent, "update", "updates"),
                                (trainer.agent, "update_targets", "targets"),
                                (trainer.evaluator, "evaluate", "evaluation")):

@@ -98,7 +98,7 @@ def main() -> None:
 
 
 def run(trainer: SyncTrainer, state: dict, args: argparse.Namespace) -> None:
-    agent, replay, cfg = trainer.agent, trainer.replay, trainer.cfg
+    agent, replay, cfg = trainer.agent, trainer.replay.core, trainer.cfg
     agent.load_state_dict(state["agent"])
     trainer.explorer.policy.load_weights(agent.actor_state(), agent.norm_state(), 0)
     for _ in range(args.rounds):

@@ -10,7 +10,8 @@ from typing import Annotated, Any
 
 import tyro
 
-from bher.common.config.flags import Flag, PublishEvery, parse
+from bher.common.config.errors import ConfigError
+from bher.common.config.flags import DEFAULT_PREFETCH, Flag, Prefetch, PublishEvery, parse
 from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
@@ -33,6 +34,7 @@ class LearnerArgs(ProcessArgs):
     evaluator is alive; at most --eval-wait seconds), so that on shared cores training does not
     take the CPU the evaluator needs; -1: never wait."""
     publish_every: PublishEvery = 0.0
+    prefetch: Prefetch = DEFAULT_PREFETCH
     checkpoint_every: Annotated[int, tyro.conf.arg(metavar="UPDATES")] = 1000
     """Also checkpoint every this many updates (always at each epoch's end and on
     SIGTERM/SIGINT)."""
@@ -44,6 +46,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     from bher.learner.service import LearnerServer
 
     args = ctx.args
+    if args.prefetch < 1:
+        raise ConfigError(f"--prefetch must be >= 1 (requests in flight), got {args.prefetch}")
     run_dir = Path(ctx.cfg.out or f"runs/{args.bus.run}")
     # a resumed run keeps its record, and so does a run whose launcher wrote the config file
     # this learner reads (bher run)
@@ -55,7 +59,7 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
                            device=str(device), eval_wait_s=args.eval_wait,
                            tensorboard=not args.no_tensorboard,
                            checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag,
-                           publish_every_s=args.publish_every)
+                           publish_every_s=args.publish_every, prefetch=args.prefetch)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
         server.load_checkpoint(checkpoint)

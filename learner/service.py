@@ -9,9 +9,7 @@ import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import torch
 import zenoh
@@ -20,46 +18,24 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
-    decode_batch,
     decode_control,
     decode_evaluations,
     decode_metrics,
     decode_norm,
     encode_control,
     encode_metrics,
-    encode_sample_request,
     encode_weights,
 )
+from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
+from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
 from bher.learner.evaluations import EvaluationBook, reconcile_metrics
-from bher.learner.loop import Sample
 from bher.learner.metrics import MetricsLog, epoch_line
 
 log = logging.getLogger("bher.learner")
-
-
-class BusReplay:
-    """The learner's replay client over the bus: sample requests to the replay service, resent
-    while it is busy or away (`stop` ends the wait)."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys, spec: EnvSpec, ident: str,
-                 timeout_s: float, stop: Any, version: Callable[[], int] = lambda: -1) -> None:
-        self.session, self.keys, self.spec, self.ident = session, keys, spec, ident
-        self.timeout_s, self.stop, self.version = timeout_s, stop, version
-
-    def sample(self, heads: int, batch_size: int) -> Sample:
-        # the version lets the replay report the policy lag even when weights go out seldom
-        req = encode_sample_request(self.ident, heads, batch_size, self.version())
-        try:
-            msg, _ = bus.request_until_served(self.session, self.keys.sample, req,
-                                              self.timeout_s, self.stop, "replay", log)
-        except bus.RemoteError as exc:  # e.g. a replay configured with another K
-            raise ValueError(f"the replay refused the sample request: {exc}") from exc
-        batch, norm, info = decode_batch(msg, self.spec, heads, batch_size)
-        return Sample(batch, norm["o"], norm["g"], info)
 
 
 class LearnerServer:
@@ -67,11 +43,13 @@ class LearnerServer:
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
                  eval_wait_s: float = 300.0, request_timeout_s: float = 10.0,
                  tensorboard: bool = True, checkpoint_every: int = 1000,
-                 eval_lag: int = 1, publish_every_s: float = 0.0) -> None:
+                 eval_lag: int = 1, publish_every_s: float = 0.0,
+                 prefetch: int = DEFAULT_PREFETCH) -> None:
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
         self.eval_wait_s, self.request_timeout_s = eval_wait_s, request_timeout_s
         self.eval_lag = eval_lag
+        self.prefetch = prefetch  # minibatch requests in flight (learner/bus_replay.py)
         # asynchronous runs may bound the weights traffic: at most one publication this often
         self.publish_every_s = publish_every_s
         self._published_at = -float("inf")
@@ -166,7 +144,8 @@ class LearnerServer:
         written: list[float] = []
         start = time.perf_counter() - self.wall_offset
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
-                           self.request_timeout_s, stop_any, lambda: self.version)
+                           self.request_timeout_s, stop_any, lambda: self.version,
+                           self.prefetch)
         if self.publish_every_s > 0 and self._replay_is_lockstep(stop_any):
             log.warning("--publish-every %g ignored: the replay runs lock-step, where the "
                         "actors and the replay wait for every version", self.publish_every_s)

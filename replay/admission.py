@@ -76,18 +76,28 @@ class Parking:
         self._queue.append(item)
         return True
 
-    def retry(self, serve: Callable[[Parked], bool]) -> list[Parked]:
+    def holds(self, kind: str) -> bool:
+        return any(p.kind == kind for p in self._queue)
+
+    def retry(self, serve: Callable[[Parked], bool],
+              in_order: frozenset[str] = frozenset({"sample"})) -> list[Parked]:
         """Serve what can be now, again while any was; returns those that waited too long
-        (taken out: the caller answers them busy)."""
+        (taken out: the caller answers them busy). Of the kinds `in_order` none is served
+        before an older one of its kind (a learner takes its minibatches in the order it
+        asked for them)."""
         expired: list[Parked] = []
         progress = True
         while progress and self._queue:
             progress = False
+            stuck: set[str] = set()  # kinds whose oldest could not be served in this pass
             for _ in range(len(self._queue)):
                 item = self._queue.popleft()
-                if serve(item):
+                if item.kind not in stuck and serve(item):
                     progress = True
-                elif time.monotonic() - item.since > self.park_s:
+                    continue
+                if item.kind in in_order:
+                    stuck.add(item.kind)
+                if time.monotonic() - item.since > self.park_s:
                     expired.append(item)
                 else:
                     self._queue.append(item)

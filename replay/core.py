@@ -79,12 +79,17 @@ class ReplayCore:
         self.o_stats.update(np.clip(o, -clip, clip))
         self.g_stats.update(np.clip(g, -clip, clip))
 
+    def draw(self, n: int | None = None) -> Transitions:
+        """Algorithm 1, lines 3-4: n transitions sampled from B_o and relabeled ('future'), to
+        be scored and pushed into B_h (`refill`, or a scorer worker and `HERBuffer.push`)."""
+        n = self.cfg.refill() if n is None else n
+        return sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn,
+                             self.rng, relabel_all=self.relabel_all, episode_p=self._episode_p())
+
     def refill(self, score: ScoreFn, n: int | None = None) -> Transitions:
         """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h. The returned
         transitions may be B_h's own storage now (`HERBuffer.push`): read them only."""
-        n = self.cfg.refill() if n is None else n
-        tr = sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn, self.rng,
-                           relabel_all=self.relabel_all, episode_p=self._episode_p())
+        tr = self.draw(n)
         # Scored in every mode, uniform included, so the ablations record the same variances.
         self.her.push(tr, score(tr))
         return tr
@@ -104,21 +109,29 @@ class ReplayCore:
         self.refill_due -= n
         return True
 
-    def refill_all_due(self, score: ScoreFn) -> bool:
-        """Asynchronous runs: every refill owed since the last one, as one refill drawn now.
-        A refill overwrites B_h's oldest transitions, so of k owed refills of n transitions
-        only the newest min(k n, capacity) could ever be sampled; drawing just those, from B_o
-        as it is now and scored by the newest critic, leaves B_h as fresh as the k refills
-        would have, at 1/k of their cost. The replay service calls it when the learner asks
-        for a minibatch, so that episodes arriving faster than the learner consumes them cost
-        no scoring (the first bottleneck of bench/bench_scale.py). Lock-step runs and
-        `bher train` refill once per cycle (`refill_if_due`), as Algorithm 2."""
+    def draw_owed(self) -> Transitions | None:
+        """Asynchronous runs: every refill owed since the last one, as one draw now (None if
+        none is owed), counted as made. A refill overwrites B_h's oldest transitions, so of k
+        owed refills of n transitions only the newest min(k n, capacity) could ever be
+        sampled; drawing just those, from B_o as it is now and scored by the newest critic,
+        leaves B_h as fresh as the k refills would have, at 1/k of their cost. The replay
+        draws them when the learner asks for a minibatch (bher.replay.replay), so that
+        episodes arriving faster than the learner consumes them cost no scoring. Lock-step
+        runs and `bher train` refill once per cycle (`refill_if_due`), as Algorithm 2."""
         if not self.refill_owed:
-            return False
+            return None
         n = self.cfg.refill()
         k = int((self.refill_due + 1e-6) // n)
-        self.refill(score, min(k * n, self.her.capacity))
+        tr = self.draw(min(k * n, self.her.capacity))
         self.refill_due -= k * n
+        return tr
+
+    def refill_all_due(self, score: ScoreFn) -> bool:
+        """`draw_owed`, scored and pushed here and now."""
+        tr = self.draw_owed()
+        if tr is None:
+            return False
+        self.her.push(tr, score(tr))
         return True
 
     def info(self) -> dict[str, float]:

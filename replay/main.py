@@ -10,6 +10,7 @@ from typing import Annotated, Any
 
 import tyro
 
+from bher.common.config.errors import ConfigError
 from bher.common.config.flags import Flag, Sync, Tolerance, parse
 from bher.common.process import Context, ProcessArgs, run_process
 
@@ -33,6 +34,10 @@ class ReplayArgs(ProcessArgs):
     """Seconds between replay checkpoints (the log covers the time between)."""
     log_segment_bytes: Annotated[int, tyro.conf.arg(metavar="BYTES")] = 64 << 20
     """Size past which the episode log moves on to a new segment file."""
+    scorer_workers: Annotated[int, tyro.conf.arg(metavar="W")] = 1
+    """Without --sync: threads that score B_h's refills (relabeled transitions' Q variance
+    across the critic's heads) beside the serve thread, on --agent.device (cuda where the host
+    has one); 0: on the serve thread. Lock-step refills are scored in place, as Algorithm 2."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
@@ -41,6 +46,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     from bher.replay.service import ReplayServer
 
     args = ctx.args
+    if args.scorer_workers < 0:
+        raise ConfigError(f"--scorer-workers must be >= 0, got {args.scorer_workers}")
     env = make_env(ctx.cfg.env, packages=ctx.cfg.env_packages)  # for compute_reward only
     tolerance = 0.0 if args.sync else args.tolerance
     data_dir = None if args.no_persist else Path(args.data_dir or f"runs/{args.bus.run}/replay")
@@ -48,7 +55,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
                           tolerance=tolerance, ident=args.id,
                           device=str(resolve_device(ctx.cfg.agent.device)),
                           data_dir=data_dir, checkpoint_s=args.checkpoint_every,
-                          segment_bytes=args.log_segment_bytes)
+                          segment_bytes=args.log_segment_bytes,
+                          scorer_workers=args.scorer_workers)
     try:
         server.serve(stop)
     finally:

@@ -1,4 +1,4 @@
-"""The replay server on the bus: a thin shell around ReplayCore, the rate limiter and the scorer.
+"""The replay server on the bus: decode -> `Replay` (the rules, bus-free) -> durability -> reply.
 
 One thread owns all state. Zenoh callbacks only enqueue; requests that the rate limiter holds
 back are parked (`admission.Parking`) and retried after every change, and answered 'busy' after
@@ -31,6 +31,7 @@ from bher.common.bus.messages import (
     decode_insert,
     decode_sample_request,
     encode_batch,
+    encode_insert,
     encode_metrics,
     encode_norm,
     insert_bytes_bound,
@@ -38,17 +39,18 @@ from bher.common.bus.messages import (
 )
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
-from bher.common.config.settings import TrainConfig, rows_for
+from bher.common.config.settings import TrainConfig
 from bher.common.types import EnvSpec
 from bher.replay import faults
-from bher.replay.admission import Admission, Parked, Parking
-from bher.replay.build import make_replay
+from bher.replay.admission import Parked, Parking
 from bher.replay.durability import SAMPLED_RECORD, Durability
-from bher.replay.rate_limiter import RateLimiter
 from bher.replay.relabel import RewardFn
-from bher.replay.staging import RoundStage
+from bher.replay.replay import Admit, Replay
 
 log = logging.getLogger("bher.replay")
+
+SAMPLE_BATCH_S = 0.002
+"""The longest a minibatch's reply waits for more requests to share its fsync."""
 
 
 class ReplayServer:
@@ -57,29 +59,23 @@ class ReplayServer:
                  park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
                  data_dir: Path | None = None, checkpoint_s: float = 60.0,
                  max_parked: int = 4096, min_free_bytes: int = 16 << 20,
-                 segment_bytes: int = 64 << 20) -> None:
+                 segment_bytes: int = 64 << 20, scorer_workers: int = 1) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
-        self.core, self.scorer = make_replay(cfg, spec, reward_fn, device)
-        # --sync: each round's inserts stored together, in head order (as bher train does)
-        self.stage: RoundStage[tuple[InsertRequest, bytes]] | None = (
-            RoundStage(rows_for(list(range(cfg.agent.heads)), cfg)) if tolerance == 0 else None)
-        self._restoring = False
+        # asynchronous refills are scored beside the serve thread; the last scorer thread to
+        # finish wakes the serve loop, which swaps the new B_h in and serves what waited for it
+        self.inbox = bus.Inbox(session)
+        self.replay = Replay(cfg, spec, reward_fn, tolerance=tolerance, device=device,
+                             scorer_workers=scorer_workers, on_scored=self.inbox.wake)
+        self.core, self.scorer, self.limiter = (self.replay.core, self.replay.scorer,
+                                                self.replay.limiter)
         self.critic = WeightsFollower(session, keys.critic_weights, "critic",
                                       self.scorer.critic.state_dict(),
                                       self.scorer.norm.state_dict(),
-                                      lambda w: self.scorer.load(w.params, w.version))
-        self.limiter = RateLimiter(cfg.cycle_episodes(), cfg.n_batches, tolerance)
+                                      lambda w: self.replay.offer_critic(w.params, w.version))
         self.stats_every_s = stats_every_s
         self.errors: Counter[str] = Counter()
         self.counts: Counter[str] = Counter()
         self.wait_s: Counter[str] = Counter()
-        # random_init episodes: stored outside the rate limiter's count, up to this run's share
-        self.admission = Admission(cfg.warmup_rounds() * cfg.cycle_episodes())
-        self.inserts_by_actor: Counter[str] = Counter()
-        # cycles between the weights that played an episode and the critic that scored it
-        self.lag_last = self.lag_sum = self.lag_max = 0
-        self.learner_version = -1  # the newest sample request's version (-1: not said)
-        self.samples_by_learner: Counter[str] = Counter()
         self.parking = Parking(max_parked, park_s)
         self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
         self.stopped = threading.Event()
@@ -97,7 +93,6 @@ class ReplayServer:
                 raise
         # every key refuses, before copying it, a message bigger than a valid one can be
         small = bus.SMALL_MESSAGE_BYTES
-        self.inbox = bus.Inbox(session)
         self.inbox.queryable("insert", keys.all_inserts,
                              insert_bytes_bound(spec, cfg.cycle_episodes()))
         # the learner (and an operator) before the actors: inserts can wait, the learner's
@@ -118,62 +113,25 @@ class ReplayServer:
         if query is not None:
             bus.reply_error(query, error_reply(exc.code, str(exc)))
 
-    def _apply_insert(self, req: InsertRequest, raw: bytes = b"") -> None:
-        """Count an accepted insert and store it (also when replaying the log after a
-        restart); under --sync it is stored once its round is complete."""
-        n = req.episodes.n_episodes
-        if not req.warmup:
-            self.limiter.insert(n)
-        self.inserts_by_actor[req.actor] += n
-        self.admission.stored(req)
-        if self.stage is None:
-            # warm-up episodes owe B_h no refill and the learner no cycle (random_init); what
-            # policy episodes owe is drawn when the learner next asks (_try_sample)
-            self.core.insert(req.episodes, warmup=req.warmup)
-        else:
-            self.stage.add(req.heads, req.episodes, req.warmup, (req, raw))
-            self._store_rounds()
-
-    def _store_rounds(self) -> None:
-        """--sync: store every complete round; refill B_h once the critic of the round's
-        version is in (Algorithm 2 scores cycle c's refill with the critic after c - 1 cycles,
-        published with the weights the round was played with)."""
-        assert self.stage is not None
-        while True:
-            if self.core.refill_owed:
-                if self._awaits_critic() and not self._restoring:
-                    return  # retried when the critic arrives
-                self.core.refill_if_due(self.scorer)
-            rnd = self.stage.pop_round()
-            if rnd is None:
-                return
-            self.core.insert(rnd.episodes, warmup=rnd.warmup)
-
-    def _awaits_critic(self) -> bool:
-        return (self.stage is not None and self.core.refill_owed
-                and self.scorer.version < self.core.inserted // self.cfg.cycle_episodes() - 1)
-
-    def _round_pending(self) -> bool:
-        """--sync: inserts that are not stored yet, or a refill that waits for its critic."""
-        return self.stage is not None and (
-            len(self.stage) > 0 or self.core.refill_owed)
+    def _ack(self, query: zenoh.Query, req: InsertRequest, stored: int, duplicate: bool,
+             waited: float) -> None:
+        self._acks.append((query, encode("insert_ok", {
+            "stored": stored, "duplicate": duplicate, "seq": req.seq,
+            "total_episodes": self.limiter.inserted, "waited_s": waited})))
 
     def _try_insert(self, query: zenoh.Query, item: tuple[InsertRequest, bytes],
                     since: float) -> bool:
         req, raw = item
-        if self.admission.is_duplicate(req):  # a resend
+        verdict = self.replay.admit(req)
+        if verdict is Admit.DUPLICATE:  # a resend
             self.counts["duplicate_inserts"] += 1
-            self._acks.append((query, encode("insert_ok", {
-                "stored": 0, "duplicate": True, "seq": req.seq,
-                "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
+            self._ack(query, req, 0, True, 0.0)
             return True
-        if self.admission.beyond_warmup(req):  # the run's warm-up is complete: not stored
+        if verdict is Admit.BEYOND_WARMUP:  # the run's warm-up is complete: not stored
             self.counts["warmup_beyond_quota"] += 1
-            self._acks.append((query, encode("insert_ok", {
-                "stored": 0, "duplicate": False, "seq": req.seq,
-                "total_episodes": self.limiter.inserted, "waited_s": 0.0})))
+            self._ack(query, req, 0, False, 0.0)
             return True
-        if not req.warmup and not self.limiter.can_insert(req.episodes.n_episodes):
+        if verdict is Admit.LATER:
             return False
         if self.store is not None and not self.store.has_room(len(raw)):
             self.errors["disk_full"] += 1
@@ -183,24 +141,16 @@ class ReplayServer:
             return True
         if self.store is not None:
             self.store.append_insert(raw)  # durable before the acknowledgement goes out
-        self._apply_insert(req, raw)
-        if not req.warmup:  # random actions: no policy to lag
-            # against the learner's own version where its requests say it: with --publish-every
-            # the critic here lags too; a resumed learner restarts lower, hence the floor
-            newest = max(self.scorer.version, self.learner_version)
-            self.lag_last = max(0, newest - req.version)
-            self.lag_sum += self.lag_last
-            self.lag_max = max(self.lag_max, self.lag_last)
+        self.replay.store(req)
         waited = time.monotonic() - since
         self.wait_s["insert"] += waited
         self.counts["warmup_inserts" if req.warmup else "inserts"] += 1
-        self._acks.append((query, encode("insert_ok", {
-            "stored": req.episodes.n_episodes, "duplicate": False, "seq": req.seq,
-            "total_episodes": self.limiter.inserted, "waited_s": waited})))
+        self._ack(query, req, req.episodes.n_episodes, False, waited)
         return True
 
     def _flush_acks(self) -> None:
-        """Group commit: one fsync for every insert handled since the last flush, then acks."""
+        """Group commit: one fsync for every insert and minibatch handled since the last
+        flush, then their replies."""
         if not self._acks:
             return
         if self.store is not None:
@@ -221,65 +171,42 @@ class ReplayServer:
             bus.reply(query, payload)
 
     def _try_sample(self, query: zenoh.Query, req: SampleRequest, since: float) -> bool:
-        if not self.limiter.can_sample() or self._round_pending():
+        drawn = self.replay.sample(req.heads, req.batch_size, learner=req.learner,
+                                   version=req.version)
+        if drawn is None:
             return False
-        if self.stage is None:  # asynchronous: the refills owed since the last, as one
-            self.core.refill_all_due(self.scorer)
-        if self.core.her.size == 0:
-            return False
-        batch = self.core.sample(req.heads, req.batch_size)
-        if req.version >= 0:
-            self.learner_version = req.version
-        self.limiter.sample()
-        if req.learner not in self.samples_by_learner and self.samples_by_learner:
-            log.warning("learner %r samples too, besides %s: two learners share this replay's "
-                        "rate limiter (one run name for two runs?)", req.learner,
-                        ", ".join(map(repr, self.samples_by_learner)))
-        if req.learner in self.samples_by_learner or len(self.samples_by_learner) < 64:
-            self.samples_by_learner[req.learner] += 1  # bounded: ids come from the wire
+        batch, info = drawn
         if self.store is not None:  # the limiter's sample count survives a crash too
             self.store.append_sampled()
         waited = time.monotonic() - since
         self.wait_s["sample"] += waited
-        info = {**self.core.info(), "waited_s": waited, "sampled": self.limiter.sampled,
-                "critic_version": self.scorer.version}
-        norm = encode_norm(self.core.o_stats.state_dict(), self.core.g_stats.state_dict())
-        self._reply_after_sync(query, encode_batch(batch, norm, info))
+        norm = encode_norm(*self.replay.norm_state())
+        self._reply_after_sync(query, encode_batch(batch, norm, {**info, "waited_s": waited}))
         return True
 
     def stats(self, digest: bool = False, norm: bool = False) -> dict[str, Any]:
-        rel, orig = self.core.her.variance_by_origin()
         extra: dict[str, Any] = {"original_digest": self.digest()} if digest else {}
         if norm:  # the learner's first weights act under the warm-up's statistics
-            extra["norm"] = encode_norm(self.core.o_stats.state_dict(),
-                                        self.core.g_stats.state_dict())
+            extra["norm"] = encode_norm(*self.replay.norm_state())
         return {**extra,
             "restored_checkpoint_episodes": self.restored["checkpoint_episodes"],
             "restored_log_episodes": self.restored["log_episodes"],
             "restored_log_samples": self.restored["log_samples"],
             **(self.store.stats() if self.store is not None else
                {"log_bytes": 0, "log_damage": 0, "log_damaged_bytes": 0}),
-            "inserted_episodes": self.limiter.inserted, "sampled_batches": self.limiter.sampled,
-            "warmup_episodes": self.admission.warmup_inserted,
-            "warmup_stored": self.core.warmup_inserted,
-            "warmup_quota": self.admission.warmup_quota, "lockstep": self.stage is not None,
-            "original_episodes": self.core.original.size,
-            "original_transitions": self.core.original.n_transitions,
-            "her_size": self.core.her.size, "critic_version": self.scorer.version,
+            **self.replay.stats(),
             "parked": len(self.parking), "busy_inserts": self.counts["busy_insert"],
             "busy_samples": self.counts["busy_sample"], "inbox_dropped": self.inbox.dropped,
             "errors": dict(self.errors),
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
             self.counts["duplicate_inserts"], "insert_wait_s": float(self.wait_s["insert"]),
-            "sample_wait_s": float(self.wait_s["sample"]), "her_variance_relabeled": rel,
-            "her_variance_original": orig, "inserts_by_actor": dict(self.inserts_by_actor),
-            "policy_lag_last": self.lag_last, "policy_lag_max": self.lag_max,
-            "policy_lag_mean": self.lag_sum / max(1, self.counts["inserts"]),
-            "samples_by_learner": dict(self.samples_by_learner),
+            "sample_wait_s": float(self.wait_s["sample"]),
         }
 
     def _handle(self, name: str, item: Any) -> None:
         now = time.monotonic()
+        if name == bus.WAKE:  # a refill is scored: `serve` pushes it
+            return None
         if isinstance(item, bus.OversizedQuery):  # refused before its payload was copied
             return self._fault(item, ProtocolError("too_large", f"message of {item.nbytes} "
                                                    "bytes exceeds the limit"), f"{name} request")
@@ -309,15 +236,15 @@ class ReplayServer:
                 sreq = decode_sample_request(bus.query_payload(item), self.cfg.agent.heads)
             except ProtocolError as exc:
                 return self._fault(item, exc, "sample request")
-            if not self._try_sample(item, sreq, now):
+            # minibatches go out in the order they were asked for (a learner with several
+            # requests in flight takes them in that order): none overtakes a parked one
+            if self.parking.holds("sample") or not self._try_sample(item, sreq, now):
                 self._park("sample", item, sreq, now)
         elif name == "critic":
             try:
                 self.critic.offer(item)
-            except ProtocolError as exc:
+            except ProtocolError as exc:  # taken: Replay.offer_critic (a refill may wait)
                 return self._fault(None, exc, "critic weights")
-            if self.stage is not None:
-                self._store_rounds()  # a refill may have waited for this critic
         elif name == "control":
             try:
                 if decode_control(item) == "stop":
@@ -352,19 +279,24 @@ class ReplayServer:
         next_fetch = time.monotonic() + 2.0
         while not (stop.is_set() or self.stopped.is_set()):
             item = self.inbox.get(timeout=0.05)
-            handled = 0
-            while item is not None:  # a batch of requests, then one fsync for their inserts
+            handled, first_sample = 0, 0.0
+            # a batch of requests, then one fsync for all their log records (inserts and
+            # minibatches alike: a learner with several requests in flight gets them under
+            # one fsync); a minibatch waits at most SAMPLE_BATCH_S for the batch to close
+            while item is not None:
                 self._safe_handle(item)
                 handled += 1
-                # a minibatch ends the batch: its reply waits for this fsync, not for 63 more
-                # inserts
-                item = self.inbox.get(0.0) if handled < 64 and item[0] != "sample" else None
-            if self._awaits_critic() and time.monotonic() >= next_fetch:
+                if item[0] == "sample" and not first_sample:
+                    first_sample = time.monotonic()
+                full = handled >= 64 or (
+                    first_sample and time.monotonic() - first_sample > SAMPLE_BATCH_S)
+                item = None if full else self.inbox.get(0.0)
+            if self.replay.awaits_critic() and time.monotonic() >= next_fetch:
                 # a lock-step refill waits for a critic whose publication this replay missed
                 # (it started, or restarted, after it): ask the learner for its latest
                 self.fetch_critic()
-                self._store_rounds()
                 next_fetch = time.monotonic() + 2.0
+            self.replay.poll()  # a refill the scorer threads finished goes into B_h whole
             if len(self.parking):
                 self._retry_parked()
             self._flush_acks()
@@ -405,11 +337,11 @@ class ReplayServer:
         t0 = time.monotonic()
         self._flush_acks()
         size = self.store.checkpoint(lambda: {
-            "core": self.core.state_dict(), "limiter": self.limiter.state_dict(),
-            **self.admission.state_dict(), "inserts_by_actor": dict(self.inserts_by_actor),
+            **self.replay.state_dict(),
             # --sync: acknowledged inserts of an incomplete round, stored on restore
-            "staged": {str(i): np.frombuffer(raw, np.uint8) for i, (_, raw) in
-                       enumerate(self.stage.items() if self.stage is not None else [])}})
+            "staged": {str(i): np.frombuffer(encode_insert(
+                r.actor, r.instance, r.seq, r.heads, r.episodes, r.version, r.warmup), np.uint8)
+                for i, r in enumerate(self.replay.staged())}})
         if size is not None:
             log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
                      size / 1e6, time.monotonic() - t0)
@@ -417,7 +349,7 @@ class ReplayServer:
     def _restage(self, staged: dict[str, Any]) -> None:
         """The checkpoint's inserts of an incomplete lock-step round: counted already, so they
         are held (or, for a replay that is not lock-step now, stored) without counting."""
-        if staged and self.stage is None:
+        if staged and not self.replay.lockstep:
             log.warning("the checkpoint holds %d inserts of an incomplete lock-step round; "
                         "this replay is not lock-step: storing them now", len(staged))
         for i in sorted(staged, key=int):
@@ -427,21 +359,14 @@ class ReplayServer:
                                     self.cfg.cycle_episodes())
             except ProtocolError as exc:
                 raise self.store.unreadable(exc) from None  # type: ignore[union-attr]
-            if self.stage is None:
-                self.core.insert(req.episodes, warmup=req.warmup)
-            else:
-                self.stage.add(req.heads, req.episodes, req.warmup, (req, raw))
+            self.replay.restage(req)
 
     def _restore(self) -> None:
         assert self.store is not None
         state, pos = self.store.load_checkpoint()
         if state is not None:
             try:  # any field missing or out of shape: one clear error, no traceback
-                self.core.load_state_dict(state["core"])
-                self.limiter.load_state_dict(state["limiter"])
-                self.admission.load_state_dict(state)
-                self.inserts_by_actor = Counter({str(a): int(n) for a, n in
-                                                 state["inserts_by_actor"].items()})
+                self.replay.load_state_dict(state)
                 if "inserted" not in state["core"]:  # a snapshot from before the core counted
                     self.core.inserted = self.limiter.inserted
                     self.core.refill_due = float(state.get("refill_due", 0.0))
@@ -450,12 +375,11 @@ class ReplayServer:
             self.restored["checkpoint_episodes"] = self.core.original.size
             self._restage(state.get("staged", {}))
         replayed = 0
-        self._restoring = True  # refills due in the log are made with the critic there is
-        if self.stage is not None:
-            self._store_rounds()
+        self.replay.restoring = True  # refills due in the log: with the critic there is
+        self.replay.store_rounds()
         for where, payload in self.store.records_from(pos):
             if payload == SAMPLED_RECORD:
-                self.limiter.sample()
+                self.replay.replayed_sample()
                 self.restored["log_samples"] += 1
                 continue
             try:
@@ -467,9 +391,9 @@ class ReplayServer:
                     f"this replay takes ({exc.code}: {exc}); written by another program or "
                     "for another configuration? move the data directory away to start "
                     "afresh") from None
-            self._apply_insert(req, payload)
+            self.replay.store(req)
             replayed += req.episodes.n_episodes
-        self._restoring = False
+        self.replay.restoring = False
         self.restored["log_episodes"] = replayed
         if state is not None or replayed:
             log.info("restored %d episodes from the checkpoint and %d from the log (%d inserted "
@@ -477,6 +401,7 @@ class ReplayServer:
                      self.limiter.inserted)
 
     def close(self) -> None:
+        self.replay.close()
         self._flush_acks()
         for p in self.parking.drain():
             bus.reply(p.query, encode("busy", {"waited_s": 0.0}))

@@ -60,7 +60,7 @@ def test_a_run_records_its_goal_coverage_per_epoch(tmp_path) -> None:
     cells = [r["goal_cells"] for r in rows]
     assert cells[0] > 0 and all(b >= a for a, b in zip(cells, cells[1:], strict=False))
     assert [r["goal_cells_new"] for r in rows] == [cells[0], *np.diff(cells)]
-    assert cells[-1] == len(trainer.replay.coverage)
+    assert cells[-1] == len(trainer.replay.core.coverage)
     # Point2DLarge's arena is [-4, 4]^2 in cells of 1.0: at most 64 cells
     assert cells[-1] <= 64
 

@@ -169,14 +169,14 @@ def test_a_crash_at_each_durability_point_loses_nothing_acknowledged(
         assert restored <= traffic.sent, f"never sent: {sorted(restored - traffic.sent)}"
         warm = {(w, seq) for w, seq in restored if w == 0 and seq < WARMUP_INSERTS}
         assert len(warm) <= 2  # the quota of 4 episodes
-        assert server.admission.warmup_inserted == 2 * len(warm)
+        assert server.replay.admission.warmup_inserted == 2 * len(warm)
         assert server.limiter.inserted == 2 * (len(restored) - len(warm))
         # the core counts the policy's episodes and the warm-up's apart
         assert server.core.inserted == 2 * (len(restored) - len(warm))
         assert server.core.warmup_inserted == 2 * len(warm)
-        assert server.inserts_by_actor == Counter(
+        assert server.replay.inserts_by_actor == Counter(
             {f"w{w}": 2 * n for w, n in Counter(w for w, _ in restored).items()})
-        assert server.admission.last_seq == {
+        assert server.replay.admission.last_seq == {
             (f"w{w}", "x"): max(seq for v, seq in restored if v == w) for w in
             {w for w, _ in restored}}
         assert traffic.samples_acked <= server.limiter.sampled <= traffic.samples_sent

@@ -118,7 +118,8 @@ def test_bher_train_with_env_workers_gives_the_same_run(tmp_path) -> None:
         assert [len(p) for p in per_role] == [explore_procs, eval_procs]
         procs = [p for role in per_role for p in role]
         result = trainer.run()
-        rows.append((result.success_rates, trainer.replay.original.o[:trainer.replay.original.size],
+        b_o = trainer.replay.core.original
+        rows.append((result.success_rates, b_o.o[:b_o.size],
                      [p.detach().clone() for p in trainer.agent.critic.parameters()]))
         assert all(p.poll() is not None for p in procs)  # the run stopped its workers
     r1, o1, p1 = rows[0]

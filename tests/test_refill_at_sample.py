@@ -6,8 +6,10 @@ Lock-step runs keep one refill per cycle (tests/test_same_numbers.py holds them 
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
+import pytest
 from test_replay_service import K, T, _ask, _episodes, _publish_critic, _stats
 
 from bher.common.bus.keys import Keys
@@ -66,15 +68,20 @@ def test_a_b_h_larger_than_a_refill_gets_every_owed_refill_in_one_draw() -> None
     assert core.her.size == 3 * n and abs(core.refill_due) < 1e-6
 
 
-def test_an_asynchronous_replay_scores_at_the_learner_s_pace_not_the_actors(client) -> None:
+@pytest.mark.parametrize("workers", [0, 1, 2])
+def test_an_asynchronous_replay_refills_once_per_critic_version_at_the_learner_s_pace(
+        client, workers: int) -> None:
+    """Owed refills are drawn when the learner asks, as one, and at most once per critic
+    version (the learner's cycle): more episodes under the same critic owe a refill that waits
+    for the next critic. Scored inline (0) or by scorer threads beside the serve thread."""
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
     cfg, keys = _cfg(), Keys("t")
     server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
-                          park_s=0.3, stats_every_s=0.5)
+                          park_s=0.3, stats_every_s=0.5, scorer_workers=workers)
     refills: list[int] = []
-    inner = server.core.refill
-    server.core.refill = lambda score, n=None: refills.append(n) or inner(score, n)
+    inner = server.core.draw
+    server.core.draw = lambda n=None: refills.append(n) or inner(n)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -94,8 +101,16 @@ def test_an_asynchronous_replay_scores_at_the_learner_s_pace_not_the_actors(clie
         assert refills == [cfg.refill()] and info["her_size"] == cfg.refill()
         _ask(s, keys.insert("a"), encode_insert("a", "i", 4, list(range(K)),
                                                 _episodes(spec, K, 4), 0))
-        _ask(s, keys.sample, req)  # one more cycle in: one more refill at the next request
+        _ask(s, keys.sample, req)  # one more cycle in, under the same critic: no refill yet
+        assert refills == [cfg.refill()] and _stats(s)["refills"] == 1
+        _publish_critic(s, keys, spec, cfg, 1, server)
+        first = _ask(s, keys.sample, req)  # critic 1: the owed refill at the next request
         assert refills == [cfg.refill()] * 2
+        end = time.monotonic() + 5
+        while _stats(s)["refills"] < 2 and time.monotonic() < end:  # scored beside, pushed
+            _ask(s, keys.sample, req)
+        st = _stats(s)
+        assert st["refills"] == 2 and st["critic_version"] == 1 and first["type"] == "batch"
     finally:
         stop.set()
         thread.join(timeout=5)

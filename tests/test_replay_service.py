@@ -259,7 +259,8 @@ def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypat
             ack = _ask(s, Keys("t").insert("a"), encode_insert("a", f"inst{i}", 0, [0, 1],
                                                           _episodes(spec, 2, i), 0))
             assert ack["type"] == "insert_ok" and not ack["duplicate"]
-        assert list(server.admission.last_seq) == [("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
+        assert list(server.replay.admission.last_seq) == [
+            ("a", "inst2"), ("a", "inst3"), ("a", "inst4")]
         again = _ask(s, Keys("t").insert("a"), encode_insert("a", "inst4", 0, [0, 1],
                                                         _episodes(spec, 2, 4), 0))
         assert again["duplicate"]  # the latest instances are still deduplicated
@@ -406,8 +407,8 @@ def test_a_replay_stopped_before_its_first_insert_starts_again(client, tmp_path)
         close()
     server = _point_server(client, data)  # and again, with the counters filled
     try:
-        assert server.inserts_by_actor == {"a": 2} and server.limiter.inserted == 2
-        assert server.admission.last_seq == {("a", "i"): 0}
+        assert server.replay.inserts_by_actor == {"a": 2} and server.limiter.inserted == 2
+        assert server.replay.admission.last_seq == {("a", "i"): 0}
     finally:
         server.close()
 

@@ -1,7 +1,8 @@
 """Same seed, same numbers, whichever runner: `bher train` (Algorithm 2 in one process) and
 `bher run --sync` (the service: replay, learner, actors and evaluator as processes on a Zenoh
-router) with 1, 2 or 4 actor processes write the same metrics.csv, every column but the
-timings, equal and not merely close, and the same final weights, bit for bit."""
+router) with 1, 2 or 4 actor processes and 1, 2 or 4 minibatch requests in flight write the
+same metrics.csv, every column but the timings, equal and not merely close, and the same final
+weights, bit for bit."""
 
 from __future__ import annotations
 
@@ -43,10 +44,11 @@ def test_bher_train_and_bher_run_sync_compute_the_same_run(env: str, tmp_path: P
     want = _rows(tmp_path / "train")
     assert len(want) == 3 and all(float(r["critic_loss"]) > 0 for r in want), want
     weights = _weights(tmp_path / "train")
-    for actors in (1, 2, 4):
+    for actors, prefetch in ((1, 1), (2, 2), (4, 4)):
         out = tmp_path / f"run-{actors}"
         cfg = build_config(env, overrides={**overrides, "out": str(out)})
-        outcome = Launcher(cfg, actors=actors, sync=True, progress=False).run()
+        outcome = Launcher(cfg, actors=actors, sync=True, progress=False,
+                           prefetch=prefetch).run()
         assert not outcome.interrupted
         got = _rows(out)
         for epoch, (a, b) in enumerate(zip(want, got, strict=True), 1):

@@ -13,11 +13,13 @@ import tyro
 from bher.common.app.experiment import SlurmOptions
 from bher.common.app.openmp import default_openmp_spin
 from bher.common.config.flags import (
+    DEFAULT_PREFETCH,
     Config,
     ConfigFile,
     Flag,
     NoProgress,
     NoShm,
+    Prefetch,
     PublishEvery,
     Sync,
     Tolerance,
@@ -87,6 +89,7 @@ class RunArgs:
     sync: Sync = False
     tolerance: Tolerance = 1.0
     publish_every: PublishEvery = 0.0
+    prefetch: Prefetch = DEFAULT_PREFETCH
     no_shm: NoShm = False
     no_progress: NoProgress = False
     no_preload: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
@@ -180,6 +183,8 @@ def _run(argv: list[str]) -> int:
         raise ConfigError("--actors must be >= 1")
     if args.tolerance < 0:
         raise ConfigError("--tolerance must be >= 0")
+    if args.prefetch < 1:
+        raise ConfigError(f"--prefetch must be >= 1, got {args.prefetch}")
     if args.publish_every < 0 or (args.sync and args.publish_every > 0):
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
@@ -191,6 +196,7 @@ def _run(argv: list[str]) -> int:
           f"run dir {cfg.run_dir()}", flush=True)
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
                         publish_every=args.publish_every, shm=not args.no_shm,
+                        prefetch=args.prefetch,
                         progress=not args.no_progress, preload=not args.no_preload)
     try:
         outcome = launcher.run()

@@ -27,6 +27,7 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_metrics, encode_control
 from bher.common.bus.parent import PARENT_ENV
 from bher.common.bus.shm import prune_orphans
+from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.record import prepare_run_dir
 from bher.common.config.settings import TrainConfig
 
@@ -156,7 +157,7 @@ def run_name(run_dir: Path) -> str:
 class Launcher:
     def __init__(self, cfg: TrainConfig, *, actors: int = 2, sync: bool = False,
                  tolerance: float = 1.0, publish_every: float = 0.0, shm: bool = True,
-                 progress: bool = True,
+                 progress: bool = True, prefetch: int = DEFAULT_PREFETCH,
                  child_args: list[str] | None = None,
                  until_success: float | None = None, preload: bool = True) -> None:
         from bher.common.config.settings import resolve
@@ -172,6 +173,7 @@ class Launcher:
         self.keys = Keys(run_name(self.run_dir))
         self.actors, self.sync, self.tolerance = actors, sync, tolerance
         self.publish_every = publish_every
+        self.prefetch = prefetch  # the learner's minibatch requests in flight
         self.shm, self.progress = shm, progress
         self.child_args = child_args or []
         self.max_restarts = 3
@@ -200,6 +202,7 @@ class Launcher:
                              "--tolerance", str(self.tolerance),
                              "--data-dir", str(self.run_dir / "replay")]),
             Child("learner", [*py, "bher.learner.main", *common,
+                              "--prefetch", str(self.prefetch),
                               *(["--publish-every", str(self.publish_every)]
                                 if self.publish_every > 0 else [])]),
             Child("evaluator", [*py, "bher.actor.main", *common, "--eval"]),

@@ -1,11 +1,14 @@
 """Algorithm 2 in one process: the parts the services are built from (the same builders),
 wired without a bus.
 
-The learner's loop asks its replay for minibatches; here the replay is `LocalReplay`, which
-plays a cycle's episodes with every head (lines 4-12), stores them and refills B_h (line 13)
-when the cycle's first minibatch is asked for, as the replay service waits for the actors'
-episodes. Publishing a cycle's weights is loading them into the explorer's policy; closing an
-epoch is evaluating every head noise-free (line 19) and writing the row.
+The learner's loop asks its replay for minibatches; here its client is `InProcessReplay`, over
+the same lock-step `Replay` (bher.replay.replay) that `bher-replay --sync` puts on the bus: when
+the replay says a minibatch must wait, the client plays the next cycle's episodes with every
+head (lines 4-12) and offers them, as the replay service waits for the actors' episodes; the
+replay's own rule stores the round and refills B_h (line 13) with the critic the round was
+played with. Publishing a cycle's weights is loading them into the explorer's policy and
+offering the critic to the replay; closing an epoch is evaluating every head noise-free
+(line 19) and writing the row.
 
 `train(cfg)` writes a run directory: config.toml (the resolved configuration, library versions
 and the code's commit), metrics.csv (one row per epoch) and checkpoint.pt (the final agent).
@@ -26,19 +29,20 @@ from tqdm import tqdm
 
 from bher.actor.build import make_evaluator, make_explorer
 from bher.actor.rollout import RolloutWorker
+from bher.common.bus.messages import InsertRequest
 from bher.common.config.record import prepare_run_dir
-from bher.common.config.settings import TrainConfig, resolve
+from bher.common.config.settings import TrainConfig, resolve, rows_for
 from bher.common.envs.base import GoalEnv
 from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs
 from bher.common.envs.registry import spec_for
 from bher.common.nets.device import resolve_device
+from bher.common.types import Episodes
 from bher.learner.build import make_learner
 from bher.learner.checkpoint import save_checkpoint
 from bher.learner.ddpg import MultiHeadDDPG
 from bher.learner.loop import Sample
 from bher.learner.metrics import MetricsLog, epoch_line
-from bher.replay.build import make_replay
-from bher.replay.core import ReplayCore
+from bher.replay.replay import Admit, Replay
 
 
 @dataclass
@@ -48,20 +52,37 @@ class RunResult:
     agent: MultiHeadDDPG
 
 
-class LocalReplay:
-    """The learner's replay client in one process: the `ReplayCore` itself, no copies. A
-    cycle's first minibatch first plays the cycle (`play_cycle`): in lock-step, as `--sync`."""
+class InProcessReplay:
+    """The learner's replay client in one process: the lock-step `Replay` itself, no copies.
+    A minibatch the replay holds back (its cycle's episodes are not in) first plays the cycle
+    (`play_cycle`)."""
 
-    def __init__(self, core: ReplayCore, n_batches: int, play_cycle: Callable[[], None]) -> None:
-        self.core, self.n_batches, self.play_cycle = core, n_batches, play_cycle
-        self.served = 0
+    def __init__(self, replay: Replay, play_cycle: Callable[[], None]) -> None:
+        self.replay, self.play_cycle = replay, play_cycle
 
     def sample(self, heads: int, batch_size: int) -> Sample:
-        if self.served % self.n_batches == 0:
+        for _ in range(2):
+            drawn = self.replay.sample(heads, batch_size, learner="local")
+            if drawn is not None:
+                batch, info = drawn
+                return Sample(batch, *self.replay.norm_state(), info)
             self.play_cycle()
-        self.served += 1
-        return Sample(self.core.sample(heads, batch_size), self.core.o_stats.state_dict(),
-                      self.core.g_stats.state_dict(), self.core.info())
+        raise RuntimeError("the replay holds back a minibatch after a whole cycle was played")
+
+
+class Inserts:
+    """In-process inserts as the replay admits them: one actor, numbered in order."""
+
+    def __init__(self, replay: Replay, heads: list[int]) -> None:
+        self.replay, self.heads, self.seq = replay, heads, 0
+
+    def offer(self, episodes: Episodes, version: int, warmup: bool = False) -> None:
+        req = InsertRequest("local", "local", self.seq, self.heads, episodes, version, warmup)
+        verdict = self.replay.admit(req)
+        if verdict is not Admit.STORE:
+            raise RuntimeError(f"the in-process replay refused a cycle's episodes: {verdict}")
+        self.replay.store(req)
+        self.seq += 1
 
 
 class SyncTrainer:
@@ -89,7 +110,9 @@ class SyncTrainer:
             raise
         try:
             reward_fn = _reward_env(self.explorer.envs).compute_reward
-            self.replay, self.scorer = make_replay(cfg, self.spec, reward_fn, device)
+            # lock-step (tolerance 0): exactly Algorithm 2, as `bher run --sync`
+            self.replay = Replay(cfg, self.spec, reward_fn, tolerance=0, device=device)
+            self.inserts = Inserts(self.replay, rows_for(heads, cfg))
         except BaseException:  # stop any env worker processes
             self.close()
             raise
@@ -114,13 +137,13 @@ class SyncTrainer:
 
     def _play_cycle(self) -> None:
         """Algorithm 2, lines 4-13: every head plays one exploratory episode (per row) into
-        B_o; Algorithm 1 moves relabeled, variance-scored transitions into B_h, scored by the
-        critic of the weights the episodes were played with."""
+        B_o; the replay moves relabeled, variance-scored transitions into B_h (Algorithm 1),
+        scored by the critic of the weights the episodes were played with, as the replay
+        service takes the critic the learner publishes with them."""
+        self.replay.offer_critic(self.agent.critic_state(), self.learner.version)
         with self._acting():
             episodes = self.explorer.generate(explore=True)
-        self.replay.insert(episodes)
-        self.scorer.load(self.agent.critic_state(), self.learner.version)
-        self.replay.refill_if_due(self.scorer)
+        self.inserts.offer(episodes, self.learner.version)
 
     def run(self, until_success: float | None = None) -> RunResult:
         """Train for cfg.epochs epochs, or stop after the first epoch whose evaluation success
@@ -130,7 +153,7 @@ class SyncTrainer:
         metrics = MetricsLog(self.run_dir, tensorboard=self.tensorboard)
         start = time.perf_counter()
         rates: list[float] = []
-        replay = LocalReplay(self.replay, cfg.n_batches, self._play_cycle)
+        replay = InProcessReplay(self.replay, self._play_cycle)
         bar: tqdm | None = None
         done = [False]
 
@@ -165,9 +188,8 @@ class SyncTrainer:
             # The authors' random_init: episodes of random actions into B_o before training,
             # whose statistics the first policy episodes act under.
             for episodes in self.explorer.warmup(cfg.warmup_rounds()):
-                self.replay.insert(episodes, warmup=True)
-            self.agent.set_normalizer(self.replay.o_stats.state_dict(),
-                                      self.replay.g_stats.state_dict())
+                self.inserts.offer(episodes, 0, warmup=True)
+            self.agent.set_normalizer(*self.replay.norm_state())
             self._publish(self.explorer)
             self.learner.restart_clock()
             bar = new_bar()

@@ -234,6 +234,11 @@ class Inbox:
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
+    def wake(self) -> None:
+        """Wake the component's loop (from one of its own worker threads): `get` returns
+        (WAKE, None), in the urgent lane."""
+        self._put((WAKE, None), urgent=True)
+
     def get(self, timeout: float) -> tuple[str, Any] | None:
         """The oldest urgent item, else the oldest other one; None after `timeout` s."""
         with self._ready:
@@ -254,6 +259,9 @@ class Inbox:
                 pass
         self._entities.clear()
 
+
+WAKE = "__wake__"
+"""The name of `Inbox.wake`'s item (no key is declared under it)."""
 
 SMALL_MESSAGE_BYTES = 64 << 10
 """The most a control, metrics, stats or sample-request message needs (they are far smaller)."""

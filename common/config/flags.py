@@ -53,6 +53,14 @@ PublishEvery = Annotated[float, tyro.conf.arg(
     metavar="SECONDS",
     help="without --sync: the learner publishes its weights at most every SECONDS (an epoch's "
     "last weights always), bounding the weights traffic to the actors; 0: after every cycle")]
+DEFAULT_PREFETCH = 2
+"""The learner's minibatch requests in flight by default (learner/bus_replay.py; chosen with
+bench/bench_scale.py, docs/scaling.md)."""
+Prefetch = Annotated[int, tyro.conf.arg(
+    metavar="W",
+    help="minibatch requests the learner keeps in flight to the replay, so that the next ones "
+    "are drawn while it trains on this one (1: one at a time); under --sync the numbers are the "
+    "same for any W")]
 Config = Annotated[TrainConfig, tyro.conf.arg(name="")]
 """The run configuration inside a command: its flags carry no `cfg.` prefix."""
 Flag = tyro.conf.FlagCreatePairsOff

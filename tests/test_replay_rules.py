@@ -1,0 +1,111 @@
+"""The bus-free `Replay` both runners drive: its admission, lock-step critic wait, asynchronous
+refills scored by worker threads, and the order parked minibatches go out in."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from test_replay_service import K, T, _episodes
+
+from bher.common.bus.messages import InsertRequest
+from bher.common.config.settings import build_config, resolve
+from bher.common.envs.registry import make_env
+from bher.common.nets.policy import make_critic
+from bher.common.types import EnvSpec
+from bher.replay.admission import Parked, Parking
+from bher.replay.replay import Admit, Replay
+
+
+def _replay(tolerance: float, workers: int = 0) -> tuple[Replay, EnvSpec]:
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={
+        "agent": {"heads": K}, "n_batches": 2, "random_init": 0}), T)
+    return Replay(cfg, spec, env.compute_reward, tolerance=tolerance,
+                  scorer_workers=workers), spec
+
+
+def _req(spec: EnvSpec, seq: int, version: int = 0) -> InsertRequest:
+    return InsertRequest("a", "i", seq, list(range(K)), _episodes(spec, K, seq), version)
+
+
+def test_admission_says_what_an_insert_gets() -> None:
+    replay, spec = _replay(0.0)
+    first = _req(spec, 0)
+    assert replay.admit(first) is Admit.STORE
+    replay.store(first)
+    assert replay.admit(first) is Admit.DUPLICATE  # a resend
+    assert replay.admit(_req(spec, 1)) is Admit.LATER  # lock-step: the learner owes a cycle
+    assert replay.limiter.inserted == K
+
+
+def test_a_lock_step_refill_waits_for_the_critic_of_its_round() -> None:
+    replay, spec = _replay(0.0)
+    critic = make_critic(spec, replay.cfg.agent).state_dict()
+    replay.store(_req(spec, 0))  # cycle 1's round, played with version 0
+    assert replay.awaits_critic() and replay.sample(K, 4) is None and replay.core.her.size == 0
+    replay.offer_critic(critic, 0)
+    assert not replay.awaits_critic() and replay.core.her.size == replay.cfg.refill()
+    for _ in range(replay.cfg.n_batches):
+        assert replay.sample(K, 4) is not None
+    assert replay.sample(K, 4) is None  # the cycle's minibatches are drawn
+    replay.store(_req(spec, 1, 1))  # cycle 2, played with version 1: waits for critic 1
+    replay.offer_critic(critic, 0)
+    assert replay.awaits_critic()
+    replay.offer_critic(critic, 1)
+    assert replay.sample(K, 4) is not None
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_asynchronous_refills_are_scored_beside_and_swapped_in_whole(workers: int) -> None:
+    replay, spec = _replay(1e9, workers)
+    inline, _ = _replay(1e9, 0)
+    inline.scorer.critic.load_state_dict(replay.scorer.critic.state_dict())  # one random critic
+    try:
+        for seq in range(3):
+            replay.store(_req(spec, seq))
+            inline.store(_req(spec, seq))
+        assert replay.sample(K, 4) is None  # B_h empty: the first refill is being scored
+        state = replay.state_dict()  # a checkpoint now: the refill counts as still owed
+        assert state["core"]["refill_due"] == pytest.approx(3 * replay.cfg.refill())
+        assert replay.core.refill_due == pytest.approx(0.0) and replay.refiller.busy
+        assert replay.poll(wait=True) and replay.core.her.size == replay.cfg.refill()
+        assert replay.sample(K, 4) is not None and replay.refills == 1
+        # the same draws, scored by threads or inline, give the same B_h
+        assert inline.sample(K, 4) is not None
+        np.testing.assert_array_equal(replay.core.her.variance, inline.core.her.variance)
+        np.testing.assert_array_equal(replay.core.her.o, inline.core.her.o)
+        # one more cycle under the same critic: no refill until the next critic version
+        replay.store(_req(spec, 3))
+        assert replay.sample(K, 4) is not None and not replay.refiller.busy
+        replay.offer_critic(make_critic(spec, replay.cfg.agent).state_dict(), 1)
+        assert replay.sample(K, 4) is not None  # from the B_h there is, while scoring
+        deadline = time.monotonic() + 10
+        while not replay.poll() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert replay.refills == 2 and replay.refilled_version == 1
+    finally:
+        replay.close()
+
+
+def test_parked_minibatches_go_out_in_the_order_they_were_asked_for() -> None:
+    """[s1, i1, s2]: i1 makes sampling possible; s2 must not go out before s1."""
+    parking = Parking(10, park_s=60.0)
+    now = time.monotonic()
+    for kind, name in (("sample", "s1"), ("insert", "i1"), ("sample", "s2")):
+        parking.park(Parked(kind, None, name, now))
+    served: list[str] = []
+    state = {"open": False}
+
+    def serve(p: Parked) -> bool:
+        if p.kind == "insert":
+            state["open"] = True
+        elif not state["open"]:
+            return False
+        served.append(p.req)
+        return True
+
+    assert parking.retry(serve) == [] and served == ["i1", "s1", "s2"]
+    assert parking.holds("sample") is False
