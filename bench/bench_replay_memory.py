@@ -66,7 +66,7 @@ def main() -> None:
             g=rng.uniform(-1, 1, (e, t, g)).astype(np.float32),
             u=rng.uniform(-1, 1, (e, t, a)).astype(np.float32), success=np.zeros(e, np.float32)))
     full = rss_mb()
-    first.checkpoint()
+    first.checkpoint(background=False)
     after, peak = rss_mb(), peak_mb()
     print(f"{args.env}: B_o {first.core.original.size} episodes, formula "
           f"{memory.original_buffer_bytes(cfg, spec) / 1e6:.1f} MB")

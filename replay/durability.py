@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
+import time
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator
@@ -40,6 +42,10 @@ class Durability:
         self.log = EpisodeLog(self.data_dir / "log", segment_bytes)
         self.min_free_bytes = min_free_bytes
         self._disk_full = False
+        # a checkpoint written beside the serve thread: its writer, log position and outcome
+        self._writer: threading.Thread | None = None
+        self._writing: tuple[LogPosition, float] | None = None
+        self._written: int | OSError | None = None
 
     # -- the write path -----------------------------------------------------------------------
 
@@ -83,6 +89,53 @@ class Durability:
         self.log.drop_before(pos)
         return size
 
+    def begin_checkpoint(self, state: dict[str, Any]) -> bool:
+        """Write `state` (taken now by the caller) in a thread of its own, covering the log up
+        to here: the log restarts in a new segment now, and the older ones go once the file
+        is in place (`finish_checkpoint`). False if one is still being written.
+
+        `state` may hold B_o's arrays as they live (no copy of hundreds of MB on the serve
+        thread): the slots that inserts overwrite while the writer reads them are exactly
+        the slots that replaying the log past this checkpoint writes again, in the same order,
+        so a restore ends in the state that was acknowledged. Everything else in `state` must
+        be the caller's copy."""
+        if self._writer is not None:
+            return False
+        self.log.rotate()  # syncs first: the checkpoint never covers an unsynced record
+        pos = self.log.position()
+        full = {**state, "log_segment": pos.segment, "log_offset": pos.offset}
+        self._writing, self._written = (pos, time.monotonic()), None
+        self._writer = threading.Thread(target=self._write, args=(full,),
+                                        name="bher-checkpoint", daemon=True)
+        self._writer.start()
+        return True
+
+    def _write(self, full: dict[str, Any]) -> None:
+        try:
+            self._written = snapshot.save(self.path, full)
+            faults.reached("checkpoint_renamed")
+        except OSError as exc:
+            self._written = exc
+
+    def finish_checkpoint(self, wait: bool = False) -> tuple[int, float] | None:
+        """Once the writer is done (with `wait`, after waiting for it): drop the log segments
+        the checkpoint covers; its size and seconds, None while it is written, when none was
+        begun, or when it failed (said in the log: the episode log still holds everything)."""
+        if self._writer is None or (not wait and self._writer.is_alive()):
+            return None
+        self._writer.join()
+        self._writer = None
+        assert self._writing is not None
+        pos, t0 = self._writing
+        self._writing, written = None, self._written
+        if isinstance(written, OSError) or written is None:
+            log.error("checkpoint failed (%s); the episode log keeps everything, retrying at the "
+                      "next checkpoint", written)
+            self.path.with_name(self.path.name + ".tmp").unlink(missing_ok=True)
+            return None
+        self.log.drop_before(pos)
+        return written, time.monotonic() - t0
+
     # -- the restore --------------------------------------------------------------------------
 
     def load_checkpoint(self) -> tuple[dict[str, Any] | None, LogPosition]:
@@ -121,4 +174,5 @@ class Durability:
                 "log_damaged_bytes": self.log.damaged_bytes()}
 
     def close(self) -> None:
+        self.finish_checkpoint(wait=True)
         self.log.close()

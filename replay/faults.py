@@ -23,6 +23,8 @@ POINTS = {
     "checkpoint_write": "the checkpoint's temporary file written, not yet fsynced or renamed",
     "checkpoint_renamed": "the checkpoint renamed into place, older log segments not yet dropped",
     "segment_rotate": "a new log segment created, the directory not yet fsynced",
+    "refill_scored": "an asynchronous refill scored by the scorer threads, not yet in B_h",
+    "refill_swapped": "an asynchronous refill swapped into B_h, no minibatch drawn from it yet",
 }
 
 

@@ -37,6 +37,7 @@ import torch
 from bher.common.bus.messages import InsertRequest
 from bher.common.config.settings import TrainConfig, rows_for
 from bher.common.types import Batch, EnvSpec
+from bher.replay import faults
 from bher.replay.admission import Admission
 from bher.replay.build import make_replay
 from bher.replay.rate_limiter import RateLimiter
@@ -224,7 +225,9 @@ class Replay:
         done = self.refiller.poll(wait)
         if done is None:
             return False
+        faults.reached("refill_scored")
         self.core.her.push(done.transitions, done.variance)
+        faults.reached("refill_swapped")
         self._pending_due = 0.0
         self._count_refill(done.version, done.wall_s)
         return True

@@ -80,6 +80,8 @@ class ReplayServer:
         self._acks: list[tuple[zenoh.Query, bytes]] = []  # sent once the log is synced
         self.stopped = threading.Event()
         self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
+        self._checkpoint_episodes = 0
+        self.stall_max_s = 0.0
         self.store: Durability | None = None
         self.restored = {"checkpoint_episodes": 0, "log_episodes": 0, "log_samples": 0}
         if data_dir is not None:
@@ -201,6 +203,8 @@ class ReplayServer:
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
             self.counts["duplicate_inserts"], "insert_wait_s": float(self.wait_s["insert"]),
             "sample_wait_s": float(self.wait_s["sample"]),
+            "serve_stall_max_s": self.stall_max_s,
+            "checkpoint_stall_s": self.counts["checkpoint_stall_us"] / 1e6,
         }
 
     def _handle(self, name: str, item: Any) -> None:
@@ -279,6 +283,7 @@ class ReplayServer:
         next_fetch = time.monotonic() + 2.0
         while not (stop.is_set() or self.stopped.is_set()):
             item = self.inbox.get(timeout=0.05)
+            busy_from = time.monotonic()  # the serve thread's work, not its wait, from here
             handled, first_sample = 0, 0.0
             # a batch of requests, then one fsync for all their log records (inserts and
             # minibatches alike: a learner with several requests in flight gets them under
@@ -300,9 +305,13 @@ class ReplayServer:
             if len(self.parking):
                 self._retry_parked()
             self._flush_acks()
-            if self.store is not None and time.monotonic() >= next_checkpoint:
-                self.checkpoint()
-                next_checkpoint = time.monotonic() + self.checkpoint_s
+            if self.store is not None:
+                self._finished_checkpoint(self.store.finish_checkpoint())
+                if time.monotonic() >= next_checkpoint:
+                    self.checkpoint()
+                    next_checkpoint = time.monotonic() + self.checkpoint_s
+            # the longest the serve thread went without taking a request: its worst stall
+            self.stall_max_s = max(self.stall_max_s, time.monotonic() - busy_from)
             if time.monotonic() >= next_stats:
                 self.metrics_pub.put(encode_metrics("replay", "stats", {
                     k: v for k, v in self.stats().items()
@@ -330,21 +339,38 @@ class ReplayServer:
                 h.update(np.ascontiguousarray(arr[slot]).tobytes())
         return h.hexdigest()
 
-    def checkpoint(self) -> None:
-        """Snapshot everything; the log restarts in a new segment and older ones go."""
+    def _state(self) -> dict[str, Any]:
+        return {**self.replay.state_dict(),
+                # --sync: acknowledged inserts of an incomplete round, stored on restore
+                "staged": {str(i): np.frombuffer(encode_insert(
+                    r.actor, r.instance, r.seq, r.heads, r.episodes, r.version, r.warmup),
+                    np.uint8) for i, r in enumerate(self.replay.staged())}}
+
+    def checkpoint(self, background: bool = True) -> None:
+        """Snapshot everything; the log restarts in a new segment and older ones go once it is
+        written. In the `background` the file is written by a thread of its own (the serve
+        loop goes on: `Durability.begin_checkpoint`); else here (at shutdown)."""
         if self.store is None:
             return
         t0 = time.monotonic()
         self._flush_acks()
-        size = self.store.checkpoint(lambda: {
-            **self.replay.state_dict(),
-            # --sync: acknowledged inserts of an incomplete round, stored on restore
-            "staged": {str(i): np.frombuffer(encode_insert(
-                r.actor, r.instance, r.seq, r.heads, r.episodes, r.version, r.warmup), np.uint8)
-                for i, r in enumerate(self.replay.staged())}})
-        if size is not None:
-            log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
-                     size / 1e6, time.monotonic() - t0)
+        if not background:
+            self._finished_checkpoint(self.store.finish_checkpoint(wait=True))
+            size = self.store.checkpoint(self._state)
+            if size is not None:
+                log.info("checkpoint: %d episodes, %.1f MB in %.2f s", self.core.original.size,
+                         size / 1e6, time.monotonic() - t0)
+            return
+        state = _detached(self._state())
+        if self.store.begin_checkpoint(state):
+            self.counts["checkpoint_stall_us"] = max(
+                self.counts["checkpoint_stall_us"], int((time.monotonic() - t0) * 1e6))
+            self._checkpoint_episodes = self.core.original.size
+
+    def _finished_checkpoint(self, done: tuple[int, float] | None) -> None:
+        if done is not None:
+            log.info("checkpoint: %d episodes, %.1f MB in %.2f s (written beside the serve "
+                     "thread)", self._checkpoint_episodes, done[0] / 1e6, done[1])
 
     def _restage(self, staged: dict[str, Any]) -> None:
         """The checkpoint's inserts of an incomplete lock-step round: counted already, so they
@@ -406,7 +432,25 @@ class ReplayServer:
         for p in self.parking.drain():
             bus.reply(p.query, encode("busy", {"waited_s": 0.0}))
         if self.store is not None:
-            self.checkpoint()
+            self.checkpoint(background=False)
             self.store.close()
         self.inbox.close()
         bus.undeclare_all([self.metrics_pub, self.token])
+
+
+LIVE = ("core/original/o", "core/original/ag", "core/original/g", "core/original/u")
+"""B_o's arrays, written by the checkpoint's thread as they live (`Durability.begin_checkpoint`
+says why that restores exactly); every other array of a checkpoint is copied first."""
+
+
+def _detached(state: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in state.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out[key] = _detached(value, f"{name}/")
+        elif isinstance(value, np.ndarray) and name not in LIVE:
+            out[key] = value.copy()
+        else:
+            out[key] = value
+    return out

@@ -35,7 +35,8 @@ from bher.replay.service import ReplayServer
 T, K, WRITERS, WARMUP_INSERTS = 50, 2, 3, 3
 RUN = "crash"
 POINTS = [("log_write", 40), ("log_torn", 40), ("log_synced", 25), ("log_acked", 25),
-          ("checkpoint_write", 5), ("checkpoint_renamed", 5), ("segment_rotate", 8)]
+          ("checkpoint_write", 5), ("checkpoint_renamed", 5), ("segment_rotate", 8),
+          ("refill_scored", 1), ("refill_swapped", 1)]
 """(point, passage it crashes at): past start-up and a few checkpoints, under all writers."""
 CLI = ("--agent.heads", str(K), "--random-init", "4", "--tolerance", "1000",
        "--checkpoint-every", "0.25", "--log-segment-bytes", "16384")
