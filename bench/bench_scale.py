@@ -3,24 +3,35 @@
 Run by hand:  python bench/bench_scale.py [--quick] [--env FetchReach] [--actors 1 2 4 ... 256]
 
 For the whole sweep one `bher-router` process and one `bher-replay` process (the env's preset,
-rate limiter opened wide: `--tolerance 1e9`, episode log fsynced in a temporary directory unless
---no-persist) run on loopback. Per N:
+the rate limiter at `--tolerance` cycles, 1 by default as for a user, `1e9` to open it wide;
+episode log fsynced in a temporary directory unless --no-persist) run on loopback. Per N:
 - N simulated actors, each its own Zenoh client session, spread over `--procs` processes:
   no simulator and no torch. Actor i plays head i mod K: it sends valid inserts of the env's
   shapes (C/K episodes, random finite values, actions within max_u) one at a time, each as soon
   as the previous one is acknowledged (or at --rate episodes/s), resending on `busy`, and
   subscribes to the learner's `weights/policy` as a real actor does, decoding each message;
-- a simulated learner in this process: per cycle it draws the preset's N minibatches
-  (`sample`, K x B, each decoded and checked as the learner does) and then publishes real
-  policy and critic weights (the preset's networks, 2.4 MB each for FetchReach) on the real
-  keys, at most --publish-hz cycles a second. It does no gradient step (stated: the learner's
-  compute is not what is measured here).
-Printed per N: episodes/s stored (the replay's count) and acknowledged (the actors'), ack
-latency p50/p99, the learner's sample latency p50/p99, weights publications/s and their
+- a simulated learner in this process: per cycle it draws the preset's n_batches minibatches
+  (K x B each, through the learner's own client `BusReplay` with `--prefetch` requests in
+  flight, decoded and checked as the learner does), spends `--update-ms` on each "update"
+  (a sleep: the time a GPU, or the CPU learner, takes; no gradient step here), and then
+  publishes real policy and critic weights (the preset's networks, 2.4 MB each for
+  FetchReach) on the real keys, at most --publish-hz cycles a second. Its utilization is
+  the time in updates over the window's wall time; the window starts after its first cycle
+  (the warm-up of B_h's first refill is not counted).
+Printed per N: the learner's utilization, episodes/s stored (the replay's count) and
+acknowledged (the actors'), ack latency p50/p99, the learner's sample latency p50/p99 (and
+how many samples carry them: a "p99" of fewer than 100 is a maximum), weights publications/s
+(and how many) and their
 fan-out (publish to the last of the N subscribers, p50/p99 over publications) with the bytes/s
 delivered, CPU ms per stored episode of the replay and of the router, the replay's RSS, and
 what was refused, dropped or lost: busy replies, error replies, publications that a subscriber
-never got, and acknowledged episodes that the replay does not count.
+never got, and acknowledged episodes that the replay does not count; then the replay's own
+figures: B_h refills in the window and the longest refill's wall time (scored beside the
+serve thread with --replay-args "--scorer-workers W"), and the serve thread's longest stall
+since the replay started (refill, checkpoint, anything between two requests) and the longest
+a checkpoint held it; and the longest the learner's loop spent publishing one version (encode
+and hand-over; on a checkout without bher.learner.publisher, the puts themselves). A replay
+from a checkout without these figures shows nan.
 """
 
 from __future__ import annotations
@@ -183,7 +194,8 @@ def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
 class Learner:
     """The simulated learner: per cycle the preset's minibatches, then policy and critic."""
 
-    def __init__(self, endpoint: str, env: str, publish_hz: float, publish_every: float) -> None:
+    def __init__(self, endpoint: str, env: str, publish_hz: float, publish_every: float,
+                 update_ms: float = 0.0, prefetch: int = 1) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
         from bher.common.config.settings import build_config, resolve
@@ -196,9 +208,19 @@ class Learner:
         self.agent = make_learner(self.cfg, self.spec).agent
         self.pub_policy = bus.publisher(self.session, self.keys.policy_weights)
         self.pub_critic = bus.publisher(self.session, self.keys.critic_weights)
+        try:  # the learner's own: the puts on a thread of their own
+            from bher.learner.publisher import WeightsPublisher
+
+            self.publisher: Any = WeightsPublisher([self.pub_policy, self.pub_critic])
+        except ImportError:  # a checkout from before it: the puts on the learner's thread
+            self.publisher = None
+        self.publish_ms: list[float] = []  # the learner's loop, per publication
         self.publish_hz, self.version = publish_hz, 0
         self.publish_every, self._published_at = publish_every, -float("inf")
         self.sample_ms: list[float] = []
+        self.update_s, self.prefetch = update_ms / 1e3, prefetch
+        self.busy_s = 0.0  # in updates, after the first cycle
+        self.t_start: float | None = None  # the end of the first cycle (warm-up excluded)
         self.published: dict[int, float] = {}  # version -> wall time of its put
         self.policy_bytes = 0
         self.stop = threading.Event()
@@ -214,39 +236,81 @@ class Learner:
         from bher.common.bus.messages import encode_weights
 
         self._published_at = time.monotonic()
-        a, norm = self.agent, self.agent.norm_state()
-        policy = encode_weights("policy", self.version, 0, a.actor_state(), norm, "bench")
-        critic = encode_weights("critic", self.version, 0, a.critic_state(), norm, "bench")
-        self.policy_bytes = len(policy)
+        a, version = self.agent, self.version
+
+        def copy(d: dict[str, Any]) -> dict[str, Any]:
+            return {k: v.clone() for k, v in d.items()}
+
+        actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
+
+        def encode() -> list[bytes]:  # as the learner: on the publisher's thread where it has one
+            return [encode_weights("policy", version, 0, actor, norm, "bench"),
+                    encode_weights("critic", version, 0, critic, norm, "bench")]
+
         self.published[self.version] = time.time()
-        self.pub_policy.put(policy)
-        self.pub_critic.put(critic)
+        if self.publisher is not None:
+            self.publisher.offer(encode)
+        else:
+            for pub, payload in zip((self.pub_policy, self.pub_critic), encode(), strict=True):
+                pub.put(payload)
+        self.publish_ms.append((time.monotonic() - self._published_at) * 1e3)
+        self.policy_bytes = self.policy_bytes or len(encode()[0])
 
     def run(self) -> None:
-        from bher.common.bus import session as bus
-        from bher.common.bus.messages import decode_batch, encode_sample_request
-
         k, b = self.cfg.agent.heads, self.cfg.batch_size
+        replay = _client(self.session, self.keys, self.spec, self.stop, lambda: self.version,
+                         self.prefetch)
         while not self.stop.is_set():
             t_cycle = time.perf_counter()
-            try:
-                req = encode_sample_request("bench", k, b, self.version)
-            except TypeError:  # a checkout from before requests carried the version
-                req = encode_sample_request("bench", k, b)
             for _ in range(self.cfg.n_batches):
                 t0 = time.perf_counter()
                 try:
-                    msg, _ = bus.request_until_served(self.session, self.keys.sample, req, 10.0,
-                                                      self.stop, "replay", _log())
+                    replay(k, b)
                 except InterruptedError:
                     return
-                decode_batch(msg, self.spec, k, b)
-                self.sample_ms.append((time.perf_counter() - t0) * 1e3)
+                t1 = time.perf_counter()
+                if self.t_start is not None:
+                    self.sample_ms.append((t1 - t0) * 1e3)
+                if self.update_s > 0:
+                    time.sleep(self.update_s)
+                    if self.t_start is not None:
+                        self.busy_s += time.perf_counter() - t1
             self.cycle_done()
+            if self.t_start is None:
+                self.t_start = time.perf_counter()
             self.stop.wait(max(0.0, 1.0 / self.publish_hz - (time.perf_counter() - t_cycle)))
 
     def close(self) -> None:
+        if self.publisher is not None:
+            self.publisher.close()
         self.session.close()
+
+
+def _client(session: Any, keys: Any, spec: Any, stop: threading.Event, version: Any,
+            prefetch: int) -> Any:
+    """The learner's own replay client (bher.learner.bus_replay.BusReplay) with `prefetch`
+    requests in flight; on a checkout from before it, one request at a time as its learner."""
+    try:
+        from bher.learner.bus_replay import BusReplay
+    except ImportError:
+        from bher.common.bus import session as bus
+        from bher.common.bus.messages import decode_batch, encode_sample_request
+
+        if prefetch != 1:
+            raise SystemExit("--prefetch needs a checkout with bher.learner.bus_replay") from None
+
+        def one(k: int, b: int) -> Any:
+            try:
+                req = encode_sample_request("bench", k, b, version())
+            except TypeError:  # a checkout from before requests carried the version
+                req = encode_sample_request("bench", k, b)
+            msg, _ = bus.request_until_served(session, keys.sample, req, 10.0, stop, "replay",
+                                              _log())
+            return decode_batch(msg, spec, k, b)
+
+        return one
+    client = BusReplay(session, keys, spec, "bench", 10.0, stop, version, prefetch)
+    return client.sample
 
 
 def _log() -> Any:
@@ -315,7 +379,8 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     for _, conn in workers:
         if conn.recv() != "ready":
             raise RuntimeError("a worker did not start")
-    learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every)
+    learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every, args.update_ms,
+                      args.prefetch)
     learner.publish()  # version 0 before the clock starts, as the learner's start
     before = _stats(monitor)
     cpu0 = {name: _cpu(p) for name, p in procs.items()}
@@ -325,8 +390,15 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     thread.start()
     for _, conn in workers:
         conn.send("go")
+    while learner.t_start is None and time.time() - t0 < 120:  # the first cycle: warm-up
+        time.sleep(0.05)
+    first = dict(learner.published)  # publications of the warm-up: not counted
+    mid = _stats(monitor)
+    t_meas = time.perf_counter()
     time.sleep(args.seconds)
     learner.stop.set()
+    measured = time.perf_counter() - t_meas  # the learner's clock stops here, not at the drain
+    end = _stats(monitor)
     thread.join(timeout=15)
     elapsed = time.time() - t0
     for _, conn in workers:
@@ -349,13 +421,28 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         missed += n - len(got)
         if got:
             fan.append((max(got) - t_pub) * 1e3)
-    n_pub = len(learner.published) - 1
+    n_pub = len(learner.published) - len(first)
     learner.close()
+    busy_window = learner.busy_s / max(time.perf_counter() - (learner.t_start or 0), 1e-9)
+
+    def stat(key: str, d: dict[str, Any] = after) -> float:
+        return float(d.get(key, float("nan")))
+
     return {
-        "n": n, "stored_s": stored / elapsed, "acked_s": acked / elapsed,
+        "n": n, "util": busy_window if args.update_ms > 0 else float("nan"),
+        "samples": len(learner.sample_ms), "pubs": n_pub,
+        "refills": stat("refills") - stat("refills", mid),
+        "refill_ms": 1e3 * stat("refill_wall_s_max"),
+        "stall_ms": 1e3 * stat("serve_stall_max_s"),
+        "ckpt_ms": 1e3 * stat("checkpoint_stall_s"),
+        "pub_stall": max(learner.publish_ms[len(first):], default=float("nan")),
+        # stored over the measured window only (warm-up and the end's drain not counted);
+        # acknowledged over the whole run of the actors, drain included
+        "stored_s": (end["inserted_episodes"] - mid["inserted_episodes"]) / measured,
+        "acked_s": acked / elapsed,
         "ack_p50": _pct(ack_ms, 0.5), "ack_p99": _pct(ack_ms, 0.99),
         "sample_p50": _pct(learner.sample_ms, 0.5), "sample_p99": _pct(learner.sample_ms, 0.99),
-        "pub_s": n_pub / elapsed, "fan_p50": _pct(fan, 0.5), "fan_p99": _pct(fan, 0.99),
+        "pub_s": n_pub / measured, "fan_p50": _pct(fan, 0.5), "fan_p99": _pct(fan, 0.99),
         "weights_mb_s": sum(r.weights_bytes for r in results) / elapsed / 1e6,
         "lo_mb_s": (lo1 - lo0) / elapsed / 1e6,
         "replay_ms_ep": 1e3 * (cpu1["replay"] - cpu0["replay"]) / max(stored, 1),
@@ -376,7 +463,9 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     }
 
 
-COLUMNS = [("N", "n", "d"), ("stored ep/s", "stored_s", ".0f"), ("acked ep/s", "acked_s", ".0f"),
+COLUMNS = [("N", "n", "d"), ("learner busy", "util", ".2f"), ("samples", "samples", "d"),
+           ("pubs", "pubs", "d"), ("stored ep/s", "stored_s", ".0f"),
+           ("acked ep/s", "acked_s", ".0f"),
            ("ack p50 ms", "ack_p50", ".1f"), ("ack p99 ms", "ack_p99", ".1f"),
            ("sample p50 ms", "sample_p50", ".1f"), ("sample p99 ms", "sample_p99", ".1f"),
            ("pub/s", "pub_s", ".1f"), ("fan-out p50 ms", "fan_p50", ".1f"),
@@ -386,7 +475,10 @@ COLUMNS = [("N", "n", "d"), ("stored ep/s", "stored_s", ".0f"), ("acked ep/s", "
            ("router cores", "router_cpu", ".2f"), ("replay RSS MB", "rss_mb", ".0f"),
            ("busy", "busy", "d"), ("errors", "errors", "d"), ("no reply", "no_reply", "d"),
            ("inbox dropped", "dropped", "d"), ("weights missed", "missed", "d"),
-           ("stored unacked", "unacked", "d"), ("lost", "lost", "d")]
+           ("stored unacked", "unacked", "d"), ("lost", "lost", "d"),
+           ("refills", "refills", ".0f"), ("longest refill ms", "refill_ms", ".0f"),
+           ("serve stall max ms", "stall_ms", ".0f"), ("checkpoint stall ms", "ckpt_ms", ".0f"),
+           ("learner publish max ms", "pub_stall", ".1f")]
 
 
 def table(rows: list[dict[str, float]]) -> str:
@@ -412,6 +504,14 @@ def main() -> None:
                         "at most")
     p.add_argument("--publish-every", type=float, default=0.0, metavar="SECONDS",
                    help="publish weights at most every SECONDS (the learner's --publish-every)")
+    p.add_argument("--tolerance", type=float, default=1.0,
+                   help="the replay's rate limiter in cycles (1: bher run's default; 1e9: wide "
+                        "open, the first benches')")
+    p.add_argument("--update-ms", type=float, default=0.0,
+                   help="the simulated learner's time per update (a sleep), e.g. 32 (one CPU "
+                        "thread, FetchReach's preset) or 2 (a GPU's order); 0: none")
+    p.add_argument("--prefetch", type=int, default=2,
+                   help="minibatch requests in flight (bher-learner --prefetch)")
     p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off everywhere")
     p.add_argument("--actor-shm-send", action="store_true",
                    help="actors send through shared memory (Zenoh's default; bher-actor does "
@@ -428,6 +528,8 @@ def main() -> None:
     args.actors = args.actors or list(FULL_ACTORS)
     if any(n < 1 for n in args.actors) or args.procs < 1 or args.seconds <= 0:
         p.error("--actors, --procs and --seconds must be positive")
+    if args.prefetch < 1 or args.update_ms < 0 or args.tolerance < 0:
+        p.error("--prefetch must be >= 1, --update-ms and --tolerance >= 0")
 
     import psutil
 
@@ -448,7 +550,8 @@ def main() -> None:
     try:
         monitor = _connect(endpoint, time.time() + 60)  # once the router listens
         cmd = [sys.executable, "-m", "bher.replay.main", "--connect", endpoint,
-               "--no-multicast", "--run", "bench", "--env", args.env, "--tolerance", "1e9",
+               "--no-multicast", "--run", "bench", "--env", args.env, "--tolerance",
+               str(args.tolerance),
                *quiet, *shm_flag]
         cmd += ["--no-persist"] if args.no_persist else ["--data-dir", data]
         replay = subprocess.Popen(cmd + args.replay_args.split())
@@ -464,7 +567,8 @@ def main() -> None:
         for n in args.actors:
             rows.append(window(n, args, endpoint, procs, monitor))
             r = rows[-1]
-            print(f"N={n:>4}: stored {r['stored_s']:.0f} ep/s, ack p99 {r['ack_p99']:.1f} ms, "
+            print(f"N={n:>4}: learner busy {r['util']:.2f}, stored {r['stored_s']:.0f} ep/s, "
+                  f"ack p99 {r['ack_p99']:.1f} ms, "
                   f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms"
                   + (f", error replies {r['codes']}" if r["codes"] else ""),
                   flush=True)
@@ -477,7 +581,9 @@ def main() -> None:
         router.terminate()
         router.wait(timeout=30)
     print(f"\n{args.env}, {rows[0]['policy_mb']:.2f} MB policy weights per publication, "
-          f"{args.seconds:.0f} s per N, actors over {args.procs} processes, rate "
+          f"{args.seconds:.0f} s per N after the first cycle, tolerance {args.tolerance:g} "
+          f"cycles, learner {args.update_ms:g} ms per update with {args.prefetch} requests in "
+          f"flight, actors over {args.procs} processes, rate "
           f"{'as fast as acked' if args.rate <= 0 else f'{args.rate:g} ep/s each'}, learner "
           f"at most {args.publish_hz:g} cycles/s, publishing "
           f"{f'at most every {args.publish_every:g} s' if args.publish_every else 'every cycle'}"

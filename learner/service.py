@@ -34,6 +34,7 @@ from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
 from bher.learner.evaluations import EvaluationBook, reconcile_metrics
 from bher.learner.metrics import MetricsLog, epoch_line
+from bher.learner.publisher import WeightsPublisher
 
 log = logging.getLogger("bher.learner")
 
@@ -61,10 +62,13 @@ class LearnerServer:
         self.checkpoint_every = checkpoint_every
         self.instance = uuid.uuid4().hex[:12]
         self.book = EvaluationBook(self.instance)  # epoch rows waiting for their evaluation
-        self._latest: dict[str, bytes] = {}
         self.stop_requested = threading.Event()
         self.pub_policy = bus.publisher(session, keys.policy_weights)
         self.pub_critic = bus.publisher(session, keys.critic_weights)
+        # the weights go out from a thread of their own (learner/publisher.py); lock-step runs
+        # send every version (set in `run`, once the replay has said which it is)
+        self.publisher = WeightsPublisher([self.pub_policy, self.pub_critic])
+        self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
         small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; metrics and control little
@@ -91,7 +95,8 @@ class LearnerServer:
                 if name in ("policy", "critic"):
                     if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
                         continue
-                    payload = self._latest.get(name)
+                    latest = self.publisher.latest  # the newest version encoded
+                    payload = latest[0 if name == "policy" else 1] if latest else None
                     if payload is None:
                         bus.reply_error(obj, encode("error", {"code": "not_ready",
                                                               "error": "no weights yet"}))
@@ -110,17 +115,27 @@ class LearnerServer:
     # -- weights ------------------------------------------------------------------------------
 
     def publish_weights(self, epoch: int = 0) -> None:
-        """Publish policy and critic; `epoch` (1-based) when this publication closes one."""
-        a = self.agent
-        norm = a.norm_state()
-        policy = encode_weights("policy", self.version, epoch, a.actor_state(), norm,
-                                self.instance)
-        critic = encode_weights("critic", self.version, epoch, a.critic_state(), norm,
-                                self.instance)
-        self._latest = {"policy": policy, "critic": critic}
+        """Publish policy and critic; `epoch` (1-based) when this publication closes one. The
+        messages are encoded here (a copy of the weights as they are now) and put on the bus
+        by the publisher's thread."""
+        t0 = time.perf_counter()
+        self._encode_and_offer(epoch)
+        self.publish_s_max = max(self.publish_s_max, time.perf_counter() - t0)
+
+    def _encode_and_offer(self, epoch: int) -> None:
+        a, version, instance = self.agent, self.version, self.instance
+
+        def copy(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            return {k: v.clone() for k, v in d.items()}  # the next update changes them
+
+        actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
+
+        def encode() -> list[bytes]:  # on the publisher's thread
+            return [encode_weights("policy", version, epoch, actor, norm, instance),
+                    encode_weights("critic", version, epoch, critic, norm, instance)]
+
+        self.publisher.offer(encode)
         self._published_at = time.monotonic()
-        self.pub_policy.put(policy)
-        self.pub_critic.put(critic)
 
     # -- training -----------------------------------------------------------------------------
 
@@ -146,7 +161,9 @@ class LearnerServer:
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
                            self.request_timeout_s, stop_any, lambda: self.version,
                            self.prefetch)
-        if self.publish_every_s > 0 and self._replay_is_lockstep(stop_any):
+        lockstep = self._replay_is_lockstep(stop_any)
+        self.publisher.every = lockstep  # lock-step: every version goes out, in order
+        if self.publish_every_s > 0 and lockstep:
             log.warning("--publish-every %g ignored: the replay runs lock-step, where the "
                         "actors and the replay wait for every version", self.publish_every_s)
             self.publish_every_s = 0.0
@@ -360,9 +377,15 @@ class LearnerServer:
                  self.version, self.agent.updates)
 
     def announce_stop(self) -> None:
+        self.publisher.flush()  # the last weights before the word to stop
         self.pub_control.put(encode_control("stop"))
 
     def close(self) -> None:
+        self.publisher.close()
+        log.info("weights: %d versions sent, %d superseded before they went out; the update "
+                 "loop's longest hand-over %.1f ms, the longest put %.1f ms",
+                 self.publisher.sent, self.publisher.dropped, 1e3 * self.publish_s_max,
+                 1e3 * self.publisher.put_s_max)
         self._server_stop.set()
         self._server.join(timeout=2.0)
         self.inbox.close()

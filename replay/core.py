@@ -118,13 +118,18 @@ class ReplayCore:
         draws them when the learner asks for a minibatch (bher.replay.replay), so that
         episodes arriving faster than the learner consumes them cost no scoring. Lock-step
         runs and `bher train` refill once per cycle (`refill_if_due`), as Algorithm 2."""
+        n = self.claim_owed()
+        return None if n is None else self.draw(n)
+
+    def claim_owed(self) -> int | None:
+        """`draw_owed`'s count: the transitions to draw for every refill owed (counted as made
+        now), None if none is owed; for a caller that draws them in slices."""
         if not self.refill_owed:
             return None
         n = self.cfg.refill()
         k = int((self.refill_due + 1e-6) // n)
-        tr = self.draw(min(k * n, self.her.capacity))
         self.refill_due -= k * n
-        return tr
+        return min(k * n, self.her.capacity)
 
     def refill_all_due(self, score: ScoreFn) -> bool:
         """`draw_owed`, scored and pushed here and now."""

@@ -41,7 +41,7 @@ from bher.replay import faults
 from bher.replay.admission import Admission
 from bher.replay.build import make_replay
 from bher.replay.rate_limiter import RateLimiter
-from bher.replay.refiller import Refiller
+from bher.replay.refiller import CHUNK, Refiller
 from bher.replay.relabel import RewardFn
 from bher.replay.staging import RoundStage
 
@@ -206,10 +206,23 @@ class Replay:
             self._count_refill(self.scorer.version, time.perf_counter() - t0)
             return
         due = self.core.refill_due
-        tr = self.core.draw_owed()
-        if tr is not None:
+        n = self.core.claim_owed()
+        if n is not None:
             self._pending_due = due - self.core.refill_due
-            self.refiller.submit(tr)
+            self.refiller.begin(n)
+            self._draw_slice()
+
+    def _draw_slice(self) -> None:
+        """The next slice of the refill under way, drawn here and handed to the scorers."""
+        assert self.refiller is not None
+        wanted = self.refiller.wanted
+        if wanted > 0:
+            self.refiller.add(self.core.draw(min(wanted, CHUNK)))
+
+    @property
+    def drawing(self) -> bool:
+        """A refill under way has slices left to draw (`poll` draws the next)."""
+        return self.refiller is not None and self.refiller.busy and self.refiller.wanted > 0
 
     def _count_refill(self, version: int, wall_s: float) -> None:
         self.refilled_version = version
@@ -218,10 +231,14 @@ class Replay:
         self.refill_wall_s_max = max(self.refill_wall_s_max, wall_s)
 
     def poll(self, wait: bool = False) -> bool:
-        """Push a refill that the scorer threads have finished into B_h (with `wait`, after
-        waiting for it); True if one was pushed."""
+        """Draw the next slice of a refill under way (with `wait`, all of them), and push a
+        refill that the scorer threads have finished into B_h (with `wait`, after waiting for
+        it); True if one was pushed."""
         if self.refiller is None:
             return False
+        self._draw_slice()
+        while wait and self.drawing:
+            self._draw_slice()
         done = self.refiller.poll(wait)
         if done is None:
             return False

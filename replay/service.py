@@ -282,7 +282,8 @@ class ReplayServer:
         next_checkpoint = time.monotonic() + self.checkpoint_s
         next_fetch = time.monotonic() + 2.0
         while not (stop.is_set() or self.stopped.is_set()):
-            item = self.inbox.get(timeout=0.05)
+            # a refill being drawn in slices: one slice per turn of the loop, no idle wait
+            item = self.inbox.get(timeout=0.0 if self.replay.drawing else 0.05)
             busy_from = time.monotonic()  # the serve thread's work, not its wait, from here
             handled, first_sample = 0, 0.0
             # a batch of requests, then one fsync for all their log records (inserts and
@@ -301,7 +302,8 @@ class ReplayServer:
                 # (it started, or restarted, after it): ask the learner for its latest
                 self.fetch_critic()
                 next_fetch = time.monotonic() + 2.0
-            self.replay.poll()  # a refill the scorer threads finished goes into B_h whole
+            # the next slice of a refill under way; one the scorers finished goes in whole
+            self.replay.poll()
             if len(self.parking):
                 self._retry_parked()
             self._flush_acks()

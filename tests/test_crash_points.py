@@ -152,6 +152,7 @@ def _stats(session) -> dict | None:
 def test_a_crash_at_each_durability_point_loses_nothing_acknowledged(
         tmp_path, forks, router, client, caplog, point: str, count: int) -> None:
     traffic = _crash(tmp_path, forks, router, client, point, count)
+    print(f"{point}:{count}: {len(traffic.acked)} inserts acknowledged before the crash")
     assert len(traffic.acked) >= 3, "too little traffic before the crash to test anything"
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)

@@ -109,3 +109,75 @@ def test_parked_minibatches_go_out_in_the_order_they_were_asked_for() -> None:
 
     assert parking.retry(serve) == [] and served == ["i1", "s1", "s2"]
     assert parking.holds("sample") is False
+
+
+def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_path) -> None:
+    """The background checkpoint writes B_o's arrays as they live: inserts stored while it is
+    written overwrite slots (here the ring wraps) that replaying the log past the checkpoint
+    writes again, so the restore equals the replay that kept going; everything else in the
+    checkpoint is a copy taken when it began."""
+    from bher.replay import snapshot
+    from bher.replay.service import _detached
+
+    def small() -> tuple[Replay, EnvSpec]:
+        env = make_env("Point2DLargeEnv")
+        spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+        cfg = resolve(build_config("Point2DLargeEnv", overrides={
+            "agent": {"heads": K}, "n_batches": 2, "random_init": 0,
+            "replay": {"buffer_size": 5 * T}}), T)  # B_o: 5 episodes, wrapping
+        return Replay(cfg, spec, env.compute_reward, tolerance=1e9), spec
+
+    live, spec = small()
+    for seq in range(4):
+        live.store(_req(spec, seq))
+    state = _detached(live.state_dict())  # the checkpoint begins: B_o as it lives
+    later = [_req(spec, seq) for seq in range(4, 7)]  # in the log past the checkpoint
+    for req in later:
+        live.store(req)  # overwrites slots the writer may not have read yet
+    snapshot.save(tmp_path / "replay.npz", state)  # the writer reads the slots only now
+    restored, _ = small()
+    restored.load_state_dict(snapshot.load(tmp_path / "replay.npz"))
+    for req in later:
+        restored.store(req)  # the restore replays the log
+    a, b = live.core, restored.core
+    assert (a.original.size, a.original.next) == (b.original.size, b.original.next)
+    for name in ("o", "ag", "g", "u"):
+        np.testing.assert_array_equal(getattr(a.original, name), getattr(b.original, name))
+    for x, y in ((a.o_stats, b.o_stats), (a.g_stats, b.g_stats)):
+        np.testing.assert_array_equal(x.sum, y.sum)
+        assert x.count == y.count
+    assert a.inserted == b.inserted and len(a.coverage) == len(b.coverage)
+    assert live.limiter.inserted == restored.limiter.inserted
+
+
+def test_a_refill_is_drawn_in_slices_and_every_slice_scored_by_the_refill_s_critic(
+        monkeypatch) -> None:
+    """The serve thread draws a refill a slice at a time (`poll` each turn of its loop); the
+    scorers score every slice with the critic the refill began with; B_h takes the whole."""
+    import bher.replay.replay as replay_module
+    from bher.common.types import Transitions
+
+    monkeypatch.setattr(replay_module, "CHUNK", 7)
+    replay, spec = _replay(1e9, 2)
+    try:
+        for seq in range(2):
+            replay.store(_req(spec, seq))
+        assert replay.sample(K, 4) is None and replay.drawing  # one slice drawn so far
+        slices = 1
+        while replay.drawing:
+            replay.poll()
+            slices += 1
+        n = replay.cfg.refill()
+        assert slices == -(-n // 7)
+        # a newer critic arriving now does not change what the refill is scored with
+        before = {k: v.clone() for k, v in replay.scorer.critic.state_dict().items()}
+        other = make_critic(spec, replay.cfg.agent).state_dict()
+        replay.offer_critic(other, 1)
+        assert replay.poll(wait=True) and replay.core.her.size == n
+        her = replay.core.her
+        replay.scorer.load(before, 0)
+        want = replay.scorer(Transitions(her.o, her.g, her.u, her.r, her.o2, her.relabeled))
+        np.testing.assert_allclose(her.variance, want, rtol=1e-4, atol=1e-9)  # float32 sums
+        assert replay.refilled_version == -1  # begun under the random critic
+    finally:
+        replay.close()

@@ -210,3 +210,20 @@ def test_final_success_tables_match_rliable_and_leave_the_two_scores_alone(tmp_p
     assert stats.final_score([0.2, 0.4, 0.9], 5) == pytest.approx(0.5)
     with pytest.raises(ValueError):
         stats.final_score([], 2)
+
+
+def test_a_verdict_that_flips_with_the_bootstrap_seed_is_marked_borderline() -> None:
+    """Of 10 bootstrap seeds, `kept` counts those whose CI lies on the main seed's side of 0.5
+    (each recomputed on its own here), and the verdict says so where not all do."""
+    x = [0.5, 0.6, 0.7, 0.8, 0.9]
+    seen = set()
+    for shift in (0.2, 0.25, 0.3):
+        y = [v - shift for v in x]
+        e = stats.final_improvement(x, y, REPS, SEED)
+        sides = [stats.final_improvement(x, y, REPS, SEED + i, seeds=1).side for i in range(10)]
+        assert e.of == 10 and e.kept == sum(s == sides[0] for s in sides)
+        said = stats.verdict(e, "x higher", "y higher")
+        assert ("borderline" in said) == (e.kept < 10)
+        assert said.startswith({1: "x higher", 0: "not separable", -1: "y higher"}[sides[0]])
+        seen.add(e.borderline)
+    assert seen == {True, False}  # the shifts above give both kinds

@@ -352,6 +352,9 @@ class PlotArgs:
     """Bootstrap resamples of every confidence interval."""
     seed: int = 0
     """numpy seed of the bootstraps (the same seed, the same tables)."""
+    robust_seeds: Annotated[int, tyro.conf.arg(metavar="N")] = 10
+    """Bootstrap every P(X > Y) with the seeds SEED .. SEED + N - 1 too, and mark a verdict
+    that they do not all give as borderline (with how many keep it); 1: the one seed only."""
 
 
 PLOT = ("Success rate per epoch, one line per variant (the mean over seeds, with its 95% "
@@ -382,6 +385,8 @@ def _plot(argv: list[str]) -> int:
         return 2
     if args.reps < 1:
         raise ConfigError("--reps must be >= 1")
+    if args.robust_seeds < 1:
+        raise ConfigError("--robust-seeds must be >= 1")
     if not 0.0 < args.threshold <= 1.0:
         raise ConfigError("--threshold must be in (0, 1]")
     if args.epochs < 0:
@@ -407,13 +412,14 @@ def _plot(argv: list[str]) -> int:
         text = premise_table(runs)
     elif args.coverage:
         try:
-            text = coverage_statistics(runs, args.reps, args.seed, list(args.compare))
+            text = coverage_statistics(runs, args.reps, args.seed, list(args.compare),
+                                       args.robust_seeds)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     else:
         try:
             text = statistics(runs, args.threshold, args.reps, args.seed, list(args.compare),
-                              args.final)
+                              args.final, args.robust_seeds)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     plot_runs(runs, out, variance=args.variance, reps=args.reps, seed=args.seed,

@@ -137,7 +137,8 @@ def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int 
 
 
 def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, seed: int = 0,
-               compare: list[str] | None = None, final: int = 0) -> str:
+               compare: list[str] | None = None, final: int = 0,
+               seeds: int | None = None) -> str:
     """Markdown: the per-group scores (IQM and mean with CIs) and the paper's comparisons (or
     the `compare` pairs, X:Y or ENV/X:Y) as probabilities of improvement with CIs; with
     `final` > 0 also the final success (mean over the last `final` epochs), in tables of its
@@ -145,6 +146,7 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
     from bher.common.app import stats
     from bher.common.config.settings import build_config
 
+    seeds = stats.ROBUST_SEEDS if seeds is None else seeds
     groups = _groups(runs)
     by_key: dict[tuple[str, str], stats.GroupStats] = {}
     curves: dict[tuple[str, str], list[list[float]]] = {}
@@ -165,22 +167,22 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
             pairs += found
     else:
         pairs = stats.paper_pairs(labels, lambda env: build_config(env).replay.temperature)
-    compared = [stats.pair_stats(p, by_key, reps, seed) for p in pairs]
-    parts = [stats.legend(threshold, reps, seed, final), "",
+    compared = [stats.pair_stats(p, by_key, reps, seed, seeds) for p in pairs]
+    parts = [stats.legend(threshold, reps, seed, final, seeds), "",
              stats.summary_table(list(by_key.values()), threshold)]
     if compared:
         parts += ["", stats.comparison_table(compared, threshold)]
     if final:
         finals = {key: stats.final_stats(*key, curves[key], final, reps, seed) for key in by_key}
         judged = [(p, stats.final_improvement(finals[(p.env, p.x)].scores,
-                                              finals[(p.env, p.y)].scores, reps, seed))
+                                              finals[(p.env, p.y)].scores, reps, seed, seeds))
                   for p in pairs]
         parts += ["", stats.final_tables(list(finals.values()), judged, final)]
     return "\n".join(parts)
 
 
 def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
-                        compare: list[str] | None = None) -> str:
+                        compare: list[str] | None = None, seeds: int | None = None) -> str:
     """Markdown for Appendix D (`stats.coverage_tables`) over the runs that recorded their goal
     coverage (runs from before it have no goal_cells column and are left out, and said so);
     the pairs are `compare`'s, else bher, bher-uniform and her against each other."""
@@ -210,7 +212,8 @@ def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
             f"improvement, a verdict only where its CI excludes 0.5.")
     if skipped:
         note += f" {skipped} run(s) without a goal_cells column left out."
-    return note + "\n\n" + stats.coverage_tables(dict(curves), pairs, reps, seed)
+    seeds = stats.ROBUST_SEEDS if seeds is None else seeds
+    return note + "\n\n" + stats.coverage_tables(dict(curves), pairs, reps, seed, seeds)
 
 
 def premise_table(runs: list[RunData]) -> str:

@@ -30,6 +30,7 @@ rliable called directly after `numpy.random.seed(seed)`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import re
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -76,14 +77,43 @@ def _seeded(seed: int) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class Estimate:
-    """A point estimate with its 95% bootstrap confidence interval."""
+    """A point estimate with its 95% bootstrap confidence interval; for a probability of
+    improvement also how many of `of` bootstrap seeds put the CI on the same side of 0.5 as
+    this one (`robust`; `of` 0: not checked)."""
 
     value: float
     low: float
     high: float
+    kept: int = 0
+    of: int = 0
 
     def excludes(self, x: float) -> bool:
         return self.low > x or self.high < x
+
+    @property
+    def side(self) -> int:
+        """1: the CI is above 0.5, -1: below, 0: it holds 0.5 (not separable)."""
+        return 1 if self.low > 0.5 else -1 if self.high < 0.5 else 0
+
+    @property
+    def borderline(self) -> bool:
+        """The verdict changes with the bootstrap's seed."""
+        return self.of > 0 and self.kept < self.of
+
+
+ROBUST_SEEDS = 10
+"""Bootstrap seeds each probability of improvement is recomputed with (seed, seed + 1, ...):
+a verdict that they do not all give is marked borderline, with how many keep it."""
+
+
+def robust(compute: Callable[[int], Estimate], seed: int,
+           seeds: int = ROBUST_SEEDS) -> Estimate:
+    """`compute(seed)`, with how many of `seeds` bootstrap seeds give its side of 0.5."""
+    main = compute(seed)
+    if seeds <= 1:
+        return main
+    kept = 1 + sum(compute(seed + i).side == main.side for i in range(1, seeds))
+    return dataclasses.replace(main, kept=kept, of=seeds)
 
 
 def iqm(scores: np.ndarray, axis: int | None = None) -> np.ndarray:
@@ -160,12 +190,20 @@ LOWER_IS_BETTER: dict[Score, bool] = {"auc": False, "epochs": True}
 
 
 def improvement(x: dict[Score, Sequence[float]], y: dict[Score, Sequence[float]], reps: int,
-                seed: int) -> dict[Score, Estimate]:
+                seed: int, seeds: int = ROBUST_SEEDS) -> dict[Score, Estimate]:
     """P(X better than Y) for each score (higher mean success; fewer epochs to the threshold)
     with its CI (rliable's independent stratified bootstrap of the two groups' runs)."""
     sign = {k: -1.0 if LOWER_IS_BETTER[k] else 1.0 for k in SCORES}
-    p, c = _improvement(_scores_matrix(x, sign), _scores_matrix(y, sign), reps, seed)
-    return {name: _estimate(p, c, i) for i, name in enumerate(SCORES)}
+    mx, my = _scores_matrix(x, sign), _scores_matrix(y, sign)
+    runs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def at(i: int, s: int) -> Estimate:
+        if s not in runs:  # both scores come from one bootstrap per seed
+            runs[s] = _improvement(mx, my, reps, s)
+        return _estimate(*runs[s], i)
+
+    return {name: robust(lambda s, i=i: at(i, s), seed, seeds)
+            for i, name in enumerate(SCORES)}
 
 
 def final_score(success: Sequence[float], last: int) -> float:
@@ -197,11 +235,12 @@ def final_stats(env: str, label: str, success: Sequence[Sequence[float]], last: 
     return FinalStats(env, label, len(scores), _estimate(p, c, 0), _estimate(p, c, 1), scores)
 
 
-def final_improvement(x: Sequence[float], y: Sequence[float], reps: int, seed: int) -> Estimate:
-    """P(X's final success > Y's) with its CI."""
-    p, c = _improvement(np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None],
-                        reps, seed)
-    return _estimate(p, c, 0)
+def final_improvement(x: Sequence[float], y: Sequence[float], reps: int, seed: int,
+                      seeds: int = ROBUST_SEEDS) -> Estimate:
+    """P(X's final success > Y's) with its CI (and how many of `seeds` bootstrap seeds keep
+    its verdict)."""
+    mx, my = np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None]
+    return robust(lambda s: _estimate(*_improvement(mx, my, reps, s), 0), seed, seeds)
 
 
 def curve_band(curves: np.ndarray, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray,
@@ -308,20 +347,19 @@ def parse_pair(text: str, envs: Sequence[str]) -> list[Pair]:
 
 
 def pair_stats(pair: Pair, groups: dict[tuple[str, str], GroupStats], reps: int,
-               seed: int) -> PairStats:
+               seed: int, seeds: int = ROBUST_SEEDS) -> PairStats:
     gx, gy = groups[(pair.env, pair.x)], groups[(pair.env, pair.y)]
-    p = improvement(gx.scores, gy.scores, reps, seed)
+    p = improvement(gx.scores, gy.scores, reps, seed, seeds)
     return PairStats(pair, (gx.runs, gy.runs), p["auc"], p["epochs"])
 
 
 def verdict(p: Estimate, x_wins: str, y_wins: str) -> str:
     """`x_wins` / `y_wins` when the CI of P(X > Y) excludes 0.5 above / below, else "not
-    separable"."""
-    if p.low > 0.5:
-        return x_wins
-    if p.high < 0.5:
-        return y_wins
-    return "not separable"
+    separable"; "borderline" with how many bootstrap seeds keep it where not all do."""
+    said = x_wins if p.side > 0 else y_wins if p.side < 0 else "not separable"
+    if p.borderline:
+        said += f" (borderline: {p.kept} of {p.of} bootstrap seeds)"
+    return said
 
 
 def _ci(e: Estimate, fmt: str) -> str:
@@ -386,7 +424,7 @@ COVERAGE_PAIRS = (("bher", "her"), ("bher", "bher-uniform"), ("bher-uniform", "h
 
 
 def coverage_tables(curves: dict[tuple[str, str], list[list[float]]], pairs: Sequence[Pair],
-                    reps: int, seed: int) -> str:
+                    reps: int, seed: int, seeds: int = ROBUST_SEEDS) -> str:
     """Markdown for Appendix D: per group, its runs' cumulative goal cells at their last epoch
     and averaged over their epochs (the area under the coverage curve: more cells sooner is
     more), IQM and mean with CIs; then P(X > Y) of each for `pairs`, with its verdict."""
@@ -411,14 +449,15 @@ def coverage_tables(curves: dict[tuple[str, str], list[list[float]]], pairs: Seq
         few = min(last[x].runs, last[y].runs) < MIN_RUNS
         cells = []
         for table in (last, area):
-            e = final_improvement(table[x].scores, table[y].scores, reps, seed)
+            e = final_improvement(table[x].scores, table[y].scores, reps, seed, seeds)
             v = "too few runs" if few else verdict(e, f"{p.x} more", f"{p.y} more")
             cells += [_ci(e, ".2f"), v]
         lines.append(f"| {p.env} | {p.x} vs {p.y} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 
-def legend(threshold: float, reps: int, seed: int, final: int = 0) -> str:
+def legend(threshold: float, reps: int, seed: int, final: int = 0,
+           seeds: int = ROBUST_SEEDS) -> str:
     last = (f" Final success (its own tables): a run's mean success over its last {final} "
             f"epochs (all of them where it has fewer).") if final else ""
     return (f"Per run: mean success over its epochs (the area under its learning curve over "
@@ -428,4 +467,7 @@ def legend(threshold: float, reps: int, seed: int, final: int = 0) -> str:
             f"intervals (rliable, percentile, {reps} resamples, numpy seed {seed}). P(X > Y): "
             f"rliable's probability of improvement over the run pairs, ties counted one half; "
             f"a verdict names a side only where the CI excludes 0.5 (and each side has at "
-            f"least {MIN_RUNS} runs).{last}")
+            f"least {MIN_RUNS} runs)"
+            + (f"; each P(X > Y) is bootstrapped again with numpy seeds {seed}-{seed + seeds - 1}"
+               f", and a verdict that not all {seeds} give is marked borderline, with how many "
+               f"keep it" if seeds > 1 else "") + f".{last}")

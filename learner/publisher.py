@@ -1,0 +1,97 @@
+"""The learner's weights go out from a thread of their own, so that its update loop never waits
+on the network: a put under CongestionControl.BLOCK returns only once the slowest subscriber's
+link has taken the message (2.4 MB per network for FetchReach's 8 heads, to every actor).
+
+The learner hands each version to `offer` as a function that encodes its messages (over a
+copy of the weights taken at the hand-over) and goes on; the thread encodes and puts them.
+Asynchronous runs send only the newest version waiting (an older one that was not sent yet is
+dropped: an actor wants the newest weights, and the replay's critic likewise). Lock-step runs
+(`every`) send every version, in order: the actors wait for each, and none can be dropped
+anyway, since the learner cannot start cycle c + 1 before the actors have played cycle c + 1
+with version c.
+`flush` waits until everything offered is out (before the learner announces the end).
+
+This is the one pattern for work beside a component's loop (as the replay's scorer threads and
+checkpoint writer): a worker thread owned by the component, fed by the loop, never reading
+the component's state, and stopped by its `close`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+log = logging.getLogger("bher.learner")
+
+
+class WeightsPublisher:
+    def __init__(self, publishers: Sequence[Any], every: bool = False) -> None:
+        """`publishers`: Zenoh publishers (anything with `put(bytes)`), one per message of a
+        version (policy, critic)."""
+        self.publishers, self.every = list(publishers), every
+        self._queue: deque[Callable[[], Sequence[bytes]]] = deque()
+        self._cv = threading.Condition()
+        self._in_flight = False
+        self._closed = False
+        self.sent = self.dropped = 0
+        self.put_s_max = 0.0  # the longest one version's encoding and puts took (this thread)
+        self.latest: list[bytes] = []  # the newest version's messages once encoded
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="bher-publish", daemon=True)
+        self._thread.start()
+
+    def offer(self, encode: Callable[[], Sequence[bytes]]) -> None:
+        """One version: `encode()` gives its messages, in the publishers' order (called on the
+        publisher's thread, and not at all for a version superseded before it went out);
+        returns at once."""
+        with self._cv:
+            if self._closed:
+                raise RuntimeError("the weights publisher is closed")
+            if not self.every and self._queue:  # an older version not sent yet: superseded
+                self.dropped += len(self._queue)
+                self._queue.clear()
+            self._queue.append(encode)
+            self._cv.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._queue or self._closed)
+                if not self._queue:
+                    return  # closed, and everything sent
+                encode = self._queue.popleft()
+                self._in_flight = True
+            t0 = time.perf_counter()
+            try:
+                payloads = list(encode())
+                if len(payloads) != len(self.publishers):
+                    raise ValueError(f"{len(payloads)} messages for {len(self.publishers)} "
+                                     "publishers")
+                with self._cv:
+                    self.latest = payloads
+                for pub, payload in zip(self.publishers, payloads, strict=True):
+                    pub.put(payload)
+            except Exception as exc:  # e.g. the session closed under it: said, not raised here
+                self.error = exc
+                log.warning("publishing weights failed: %s", exc)
+            with self._cv:
+                self.put_s_max = max(self.put_s_max, time.perf_counter() - t0)
+                self.sent += 1
+                self._in_flight = False
+                self._cv.notify_all()
+
+    def flush(self, timeout: float = 60.0) -> bool:
+        """Wait until every version offered is sent (or dropped); False after `timeout`."""
+        with self._cv:
+            return self._cv.wait_for(lambda: not self._queue and not self._in_flight, timeout)
+
+    def close(self, timeout: float = 60.0) -> None:
+        """Send what is waiting, then stop the thread."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._thread.join(timeout)
