@@ -36,8 +36,11 @@ CHECKPOINT = "replay.npz"
 
 class Durability:
     def __init__(self, data_dir: Path, *, min_free_bytes: int = 16 << 20,
-                 segment_bytes: int = 64 << 20) -> None:
+                 segment_bytes: int = 64 << 20, strict: bool = False) -> None:
+        """`strict`: refuse to start on a log segment the checkpoint names and that is gone
+        (else an ERROR, counted as damage, and what is left is served)."""
         self.data_dir = Path(data_dir)
+        self.strict = strict
         self.path = self.data_dir / CHECKPOINT
         self.log = EpisodeLog(self.data_dir / "log", segment_bytes)
         self.min_free_bytes = min_free_bytes
@@ -154,7 +157,30 @@ class Durability:
         except (KeyError, ValueError, TypeError, OSError, EOFError, zipfile.BadZipFile,
                 zlib.error) as exc:
             raise self.unreadable(exc) from None
+        self._check_log(state, pos)
         return state, pos
+
+    def _check_log(self, state: dict[str, Any], pos: LogPosition) -> None:
+        """The log segments the checkpoint says follow it must be there: one that is gone
+        (or the whole log/ folder) is damage, an ERROR naming it and counted in `log_damage`;
+        with `strict` the replay refuses to start instead."""
+        missing = self.log.missing_from(pos)
+        if not missing:
+            return
+        held = state.get("core", {}).get("inserted", "?")
+        tail_gone = all(s < pos.segment for s in self.log.segments())
+        gone = "the log/ folder is empty or gone" if tail_gone else "a gap between its segments"
+        why = (f"{self.path} (which holds {held} policy episodes) says the log goes on in "
+               f"segment {pos.segment}; {gone}. Every insert acknowledged after that "
+               "checkpoint and held there is lost (how many is recorded only in the log)")
+        if self.strict:
+            raise ValueError(f"cannot restore the replay: episode log segment(s) "
+                             f"{', '.join(map(str, missing))} missing: {why}; start without "
+                             "--strict to serve what is left")
+        for seg in missing:
+            self.log.report_missing(seg, why)
+        if tail_gone:  # what comes now goes past the checkpoint's position, where it is read
+            self.log.continue_at(pos.segment + 1)
 
     def unreadable(self, exc: BaseException) -> ValueError:
         return ValueError(f"cannot restore the replay from {self.path}: {type(exc).__name__}: "

@@ -243,6 +243,38 @@ class EpisodeLog:
         self._fh.flush()
         return LogPosition(self._segment, self._fh.tell())
 
+    def missing_from(self, pos: LogPosition) -> list[int]:
+        """Segments from `pos` on that should be here and are not: a gap between the segments
+        there are, or `pos`'s own segment when none from it on is (a checkpoint is written
+        after the log moved on to that segment, so it exists whenever the checkpoint does)."""
+        have = [s for s in self.segments() if s >= pos.segment]
+        if not have:
+            return [pos.segment]
+        expected = range(pos.segment, have[-1] + 1)
+        return [s for s in expected if s not in set(have)]
+
+    def report_missing(self, seg: int, why: str) -> None:
+        """A segment file that is gone: counted as damage (no bytes of it can be read)."""
+        damage = Damage(seg, 0, 0)
+        if damage not in self.damage:
+            self.damage.append(damage)
+            log.error("episode log %s is missing: %s", self._path(seg), why)
+
+    def continue_at(self, seg: int) -> None:
+        """Append from segment `seg` on (past a gap, so that a restart reads what comes now);
+        an empty segment this log opened below it is removed."""
+        if seg <= self._segment:
+            return
+        self.sync()
+        self._fh.close()
+        old = self._path(self._segment)
+        if old.exists() and old.stat().st_size == 0:
+            old.unlink()
+        self._segment = seg
+        self._fh = self._path(seg).open("ab")
+        self._write_mark()
+        _fsync_dir(self.dir)
+
     def records_from(self, pos: LogPosition) -> Iterator[tuple[LogPosition, bytes]]:
         """(where, payload) of every record appended after `pos`, in order."""
         for seg in self.segments():

@@ -1,9 +1,11 @@
 """A test-only fault hook: end the replay at a named point of its write path (crash-point tests).
 
 `BHER_REPLAY_FAULT=<point>:<n>` makes the n-th passage through `<point>` end the process at once
-with `os._exit(FAULT_EXIT)`: no flush, no cleanup, no reply, as SIGKILL leaves it. Never set in
-production; unset, a point costs one comparison. docs/operations.md lists the points and what the
-crash-point sweep (tests/test_crash_points.py) found at each.
+with `os._exit(FAULT_EXIT)`: no flush, no cleanup, no reply, as SIGKILL leaves it;
+`<point>:<n>:<file>` does so once: the hook writes `<file>` as it fires and stays unarmed
+while the file exists (a supervisor that restarts the replay with the same environment).
+Never set in production; unset, a point costs one comparison. docs/operations.md lists the
+points and what the crash-point sweep (tests/test_crash_points.py) found at each.
 """
 
 from __future__ import annotations
@@ -28,17 +30,18 @@ POINTS = {
 }
 
 
-def _parse(text: str) -> tuple[str, int] | None:
+def _parse(text: str) -> tuple[str, int, str] | None:
     if not text:
         return None
-    point, _, count = text.partition(":")
+    point, _, rest = text.partition(":")
+    count, _, once = rest.partition(":")
     if point not in POINTS or not count.isdigit() or int(count) < 1:
-        raise ValueError(f"${ENV}={text!r}: expected POINT:N with N >= 1 and POINT one of "
-                         f"{', '.join(POINTS)}")
-    return point, int(count)
+        raise ValueError(f"${ENV}={text!r}: expected POINT:N[:FILE] with N >= 1 and POINT one "
+                         f"of {', '.join(POINTS)}")
+    return point, int(count), once
 
 
-_armed: tuple[str, int] | None = None
+_armed: tuple[str, int, str] | None = None
 _passed = 0
 
 
@@ -47,6 +50,8 @@ def arm() -> None:
     environment); ValueError for a value that names no point."""
     global _armed, _passed
     _armed, _passed = _parse(os.environ.get(ENV, "")), 0
+    if _armed is not None and _armed[2] and os.path.exists(_armed[2]):
+        _armed = None  # fired once already
 
 
 def reached(point: str, last_words: Callable[[], object] | None = None) -> None:
@@ -59,4 +64,7 @@ def reached(point: str, last_words: Callable[[], object] | None = None) -> None:
     if _passed >= _armed[1]:
         if last_words is not None:
             last_words()
+        if _armed[2]:
+            with open(_armed[2], "w") as fh:
+                fh.write(point)
         os._exit(FAULT_EXIT)

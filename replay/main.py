@@ -34,6 +34,10 @@ class ReplayArgs(ProcessArgs):
     """Seconds between replay checkpoints (the log covers the time between)."""
     log_segment_bytes: Annotated[int, tyro.conf.arg(metavar="BYTES")] = 64 << 20
     """Size past which the episode log moves on to a new segment file."""
+    strict: Annotated[bool, Flag] = False
+    """Refuse to start when a log segment that the checkpoint says follows it is gone (the
+    log/ folder deleted, or a gap): by default that is an ERROR naming it, counted in
+    log_damage, and the replay serves what is left, as for any other damage of the log."""
     scorer_workers: Annotated[int, tyro.conf.arg(metavar="W")] = 1
     """Without --sync: threads that score B_h's refills (relabeled transitions' Q variance
     across the critic's heads) beside the serve thread, on --agent.device (cuda where the host
@@ -56,7 +60,7 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
                           device=str(resolve_device(ctx.cfg.agent.device)),
                           data_dir=data_dir, checkpoint_s=args.checkpoint_every,
                           segment_bytes=args.log_segment_bytes,
-                          scorer_workers=args.scorer_workers)
+                          scorer_workers=args.scorer_workers, strict=args.strict)
     try:
         server.serve(stop)
     finally:

@@ -36,7 +36,7 @@ import torch
 
 from bher.common.bus.messages import InsertRequest
 from bher.common.config.settings import TrainConfig, rows_for
-from bher.common.types import Batch, EnvSpec
+from bher.common.types import Batch, EnvSpec, Transitions
 from bher.replay import faults
 from bher.replay.admission import Admission
 from bher.replay.build import make_replay
@@ -80,7 +80,12 @@ class Replay:
         self.lag_last = self.lag_sum = self.lag_max = 0
         self.learner_version = -1  # the newest sample request's version (-1: not said)
         self.samples_by_learner: Counter[str] = Counter()
-        self.restoring = False  # replaying the log: refills due there use the critic there is
+        self.restoring = False  # replaying the log (`begin_restore` .. `end_restore`)
+        # lock-step: the critic version the newest refill had to be scored with, and the one it
+        # was; after a restore B_h waits for the first (`rescore_for`) before it is sampled
+        self.refill_needed: int | None = None
+        self.refill_scored: int | None = None
+        self.rescore_for: int | None = None
         self.refiller = (Refiller(self.scorer, scorer_workers, on_scored)
                          if scorer_workers > 0 and tolerance > 0 else None)
         self._pending_due = 0.0  # refill_due handed to the refiller and not yet pushed
@@ -145,26 +150,90 @@ class Replay:
             if self.core.refill_owed:
                 if self.awaits_critic() and not self.restoring:
                     return  # again when the critic arrives (`offer_critic`)
+                self.refill_needed = self._round_version()
+                self.refill_scored = self.scorer.version
                 self.core.refill_if_due(self.scorer)
             rnd = self.stage.pop_round()
             if rnd is None:
                 return
             self.core.insert(rnd.episodes, warmup=rnd.warmup)
 
+    def _round_version(self) -> int:
+        """The weights version the newest stored round was played with: the critic its refill
+        is scored with (Algorithm 2 scores cycle c's refill with the critic after c - 1)."""
+        return self.core.inserted // self.cfg.cycle_episodes() - 1
+
     def awaits_critic(self) -> bool:
-        """Lock-step: a refill is owed and the critic it must be scored with is not in."""
-        return (self.stage is not None and self.core.refill_owed
-                and self.scorer.version < self.core.inserted // self.cfg.cycle_episodes() - 1)
+        """Lock-step: a refill is owed, or B_h restored, and the critic it must be scored with
+        is not in."""
+        if self.stage is None:
+            return False
+        if self.rescore_for is not None:
+            return self.scorer.version < self.rescore_for
+        return self.core.refill_owed and self.scorer.version < self._round_version()
 
     def round_pending(self) -> bool:
-        """Lock-step: inserts that are not stored yet, or a refill that waits for its critic."""
-        return self.stage is not None and (len(self.stage) > 0 or self.core.refill_owed)
+        """Lock-step: inserts that are not stored yet, a refill that waits for its critic, or
+        a restored B_h that does."""
+        return self.stage is not None and (len(self.stage) > 0 or self.core.refill_owed
+                                           or self.rescore_for is not None)
 
     # -- the critic ---------------------------------------------------------------------------
 
     def offer_critic(self, params: dict[str, torch.Tensor], version: int) -> None:
         self.scorer.load(params, version)
+        if self.rescore_for is not None and version >= self.rescore_for:
+            self._rescore()
         self.store_rounds()  # a lock-step refill may have waited for it
+
+    # -- restore ------------------------------------------------------------------------------
+
+    def begin_restore(self) -> None:
+        """Replaying the log from here (refills due there are made with the critic there is:
+        the critics of past versions are gone; `end_restore` says what that costs)."""
+        self.restoring = True
+        self.store_rounds()
+
+    def end_restore(self) -> None:
+        """Lock-step: B_h as restored holds the newest refill's transitions, but scored with
+        whatever critic the restore had. Each refill replaces all of B_h (refill = its
+        capacity, the authors' setting), so its transitions are those of the run, and so is
+        every draw from the minibatch stream (a draw takes as many random numbers whatever
+        the priorities); only the variances are not. B_h is held back from sampling until the
+        critic of that refill's version arrives (the learner still has it: it cannot go past
+        that version before this cycle's minibatches are drawn), rescored with it, and the
+        run goes on with Algorithm 2's numbers."""
+        self.restoring = False
+        if (self.stage is None or self.core.her.size == 0 or self.refill_needed is None
+                or self.refill_scored == self.refill_needed):
+            return
+        rounds = self.core.inserted // self.cfg.cycle_episodes()
+        if self.limiter.sampled >= self.cfg.n_batches * rounds:
+            return  # the cycle's minibatches are all drawn: the next round's refill replaces B_h
+        if self.cfg.refill() < self.core.her.capacity:
+            log.warning("B_h (%d transitions) holds several refills (%d each): after this "
+                        "restart all of it is rescored with the critic of version %d, and the "
+                        "run departs from Algorithm 2's numbers", self.core.her.capacity,
+                        self.cfg.refill(), self.refill_needed)
+        self.rescore_for = self.refill_needed
+        log.info("B_h waits for the critic of version %d, to be rescored as before the restart",
+                 self.rescore_for)
+        if self.scorer.version >= self.rescore_for:
+            self._rescore()
+
+    def _rescore(self) -> None:
+        her = self.core.her
+        if self.scorer.version != self.rescore_for:
+            log.warning("B_h rescored with the critic of version %d, not %d (the learner's "
+                        "newest): the run departs from Algorithm 2's numbers",
+                        self.scorer.version, self.rescore_for)
+        n = her.size
+        tr = Transitions(her.o[:n], her.g[:n], her.u[:n], her.r[:n], her.o2[:n],
+                         her.relabeled[:n])
+        her.variance[:n] = self.scorer(tr)
+        her.changed()
+        self.refill_scored = self.scorer.version
+        self.rescore_for = None
 
     # -- minibatches --------------------------------------------------------------------------
 
@@ -216,8 +285,9 @@ class Replay:
         """The next slice of the refill under way, drawn here and handed to the scorers."""
         assert self.refiller is not None
         wanted = self.refiller.wanted
-        if wanted > 0:
-            self.refiller.add(self.core.draw(min(wanted, CHUNK)))
+        if wanted > 0:  # at most CHUNK rows, and a refill spread over every scorer thread
+            share = -(-self.refiller.pending_n // self.refiller.workers)
+            self.refiller.add(self.core.draw(min(wanted, CHUNK, share)))
 
     @property
     def drawing(self) -> bool:
@@ -254,8 +324,12 @@ class Replay:
             self.refiller.close()
 
     def replayed_sample(self) -> None:
-        """A minibatch drawn before a restart (the log's `sampled` record): counted only."""
+        """A minibatch drawn before a restart (the log's `sampled` record): counted, and drawn
+        again and dropped, so that the minibatch stream (and CHER's count) goes on where it
+        was (a draw takes as many random numbers whatever B_h's priorities)."""
         self.limiter.sample()
+        if self.core.her.size > 0:
+            self.core.sample(self.cfg.agent.heads, self.cfg.batch_size)
 
     # -- state --------------------------------------------------------------------------------
 
@@ -269,9 +343,14 @@ class Replay:
         core = self.core.state_dict()
         core["refill_due"] = self.core.refill_due + self._pending_due
         return {"core": core, "limiter": self.limiter.state_dict(),
+                "refill_critic": [-2 if v is None else v for v in (
+                    self.refill_needed, self.refill_scored, self.rescore_for)],
                 **self.admission.state_dict(), "inserts_by_actor": dict(self.inserts_by_actor)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "refill_critic" in state:  # checkpoints from before it: unknown, not rescored
+            self.refill_needed, self.refill_scored, self.rescore_for = (
+                None if int(v) == -2 else int(v) for v in state["refill_critic"])
         self.core.load_state_dict(state["core"])
         self.limiter.load_state_dict(state["limiter"])
         self.admission.load_state_dict(state)

@@ -59,7 +59,8 @@ class ReplayServer:
                  park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
                  data_dir: Path | None = None, checkpoint_s: float = 60.0,
                  max_parked: int = 4096, min_free_bytes: int = 16 << 20,
-                 segment_bytes: int = 64 << 20, scorer_workers: int = 1) -> None:
+                 segment_bytes: int = 64 << 20, scorer_workers: int = 1,
+                 strict: bool = False) -> None:
         self.cfg, self.spec, self.keys, self.session = cfg, spec, keys, session
         # asynchronous refills are scored beside the serve thread; the last scorer thread to
         # finish wakes the serve loop, which swaps the new B_h in and serves what waited for it
@@ -87,7 +88,7 @@ class ReplayServer:
         if data_dir is not None:
             faults.arm()  # test-only: unset in production
             self.store = Durability(Path(data_dir), min_free_bytes=min_free_bytes,
-                                    segment_bytes=segment_bytes)
+                                    segment_bytes=segment_bytes, strict=strict)
             try:
                 self._restore()
             except BaseException:
@@ -403,8 +404,7 @@ class ReplayServer:
             self.restored["checkpoint_episodes"] = self.core.original.size
             self._restage(state.get("staged", {}))
         replayed = 0
-        self.replay.restoring = True  # refills due in the log: with the critic there is
-        self.replay.store_rounds()
+        self.replay.begin_restore()  # refills due in the log: with the critic there is
         for where, payload in self.store.records_from(pos):
             if payload == SAMPLED_RECORD:
                 self.replay.replayed_sample()
@@ -421,7 +421,7 @@ class ReplayServer:
                     "afresh") from None
             self.replay.store(req)
             replayed += req.episodes.n_episodes
-        self.replay.restoring = False
+        self.replay.end_restore()  # lock-step: B_h waits for its critic, asked for at serve
         self.restored["log_episodes"] = replayed
         if state is not None or replayed:
             log.info("restored %d episodes from the checkpoint and %d from the log (%d inserted "

@@ -73,10 +73,12 @@ def test_asynchronous_refills_are_scored_beside_and_swapped_in_whole(workers: in
         assert replay.core.refill_due == pytest.approx(0.0) and replay.refiller.busy
         assert replay.poll(wait=True) and replay.core.her.size == replay.cfg.refill()
         assert replay.sample(K, 4) is not None and replay.refills == 1
-        # the same draws, scored by threads or inline, give the same B_h
         assert inline.sample(K, 4) is not None
-        np.testing.assert_array_equal(replay.core.her.variance, inline.core.her.variance)
-        np.testing.assert_array_equal(replay.core.her.o, inline.core.her.o)
+        if workers == 1:  # one slice: the same draws, scored by a thread or inline, same B_h
+            np.testing.assert_array_equal(replay.core.her.variance, inline.core.her.variance)
+            np.testing.assert_array_equal(replay.core.her.o, inline.core.her.o)
+        else:  # a slice per thread: other draws, of the same size
+            assert replay.core.her.size == inline.core.her.size
         # one more cycle under the same critic: no refill until the next critic version
         replay.store(_req(spec, 3))
         assert replay.sample(K, 4) is not None and not replay.refiller.busy

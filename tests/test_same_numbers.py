@@ -86,3 +86,35 @@ def test_an_unchanged_checkpoint_evaluates_the_same(tmp_path: Path) -> None:
     for field in ("o", "ag", "g", "u", "success"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     assert rate_a == rate_b
+
+
+@pytest.mark.slow
+def test_a_lock_step_replay_killed_mid_run_restarts_into_the_same_numbers(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`bher run --sync` whose replay dies (os._exit, as SIGKILL) in the middle of the run and is
+    started again by bher run on its data directory: the restore replays the log, redraws the
+    minibatches served before the crash (so the minibatch stream goes on where it was), and
+    holds B_h back until the learner's critic of the refill's version is in and B_h is
+    rescored with it. The run then computes `bher train`'s numbers, bit for bit."""
+    from bher.replay import faults
+
+    overrides = {"epochs": 3, "seed": 3, "torch_threads": 1, "n_cycles": 2}
+    env = "Point2DLargeEnv"
+    cfg = build_config(env, overrides={**overrides, "out": str(tmp_path / "train")})
+    SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False).run()
+    want, weights = _rows(tmp_path / "train"), _weights(tmp_path / "train")
+    fired = tmp_path / "fired"
+    # the 20th group commit: past the warm-up and a few cycles, before the end
+    monkeypatch.setenv(faults.ENV, f"log_acked:20:{fired}")
+    out = tmp_path / "run"
+    cfg = build_config(env, overrides={**overrides, "out": str(out)})
+    outcome = Launcher(cfg, actors=2, sync=True, progress=False).run()
+    assert not outcome.interrupted and fired.exists(), "the replay was not killed"
+    log = (out / "logs" / "replay.log").read_text()
+    assert "restored 0 episodes from the checkpoint" in log and "Traceback" not in log
+    got = _rows(out)
+    for epoch, (a, b) in enumerate(zip(want, got, strict=True), 1):
+        differ = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        assert not differ, f"epoch {epoch}: {differ}"
+    for name, w in weights.items():
+        assert torch.equal(w, _weights(out)[name]), f"{name} differs"

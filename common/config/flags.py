@@ -53,7 +53,7 @@ PublishEvery = Annotated[float, tyro.conf.arg(
     metavar="SECONDS",
     help="without --sync: the learner publishes its weights at most every SECONDS (an epoch's "
     "last weights always), bounding the weights traffic to the actors; 0: after every cycle")]
-DEFAULT_PREFETCH = 2
+DEFAULT_PREFETCH = 4
 """The learner's minibatch requests in flight by default (learner/bus_replay.py; chosen with
 bench/bench_scale.py, docs/scaling.md)."""
 Prefetch = Annotated[int, tyro.conf.arg(
