@@ -98,6 +98,9 @@ class EpisodeLog:
         # None: no mark (a log of an older version) or an unreadable one: all of it counts as
         # acknowledged, so that nothing acknowledged can be cut as a torn tail
         self._acked: LogPosition | None = LogPosition(0, 0) if fresh else self._read_mark()
+        # records from here on were written but never synced, so never answered (None: not
+        # known, all of it may have been)
+        self.answered_end: LogPosition | None = self._acked
         self._segment = self._open_tail(segments)
         self._fh: BinaryIO = self._path(self._segment).open("ab")
         self._dirty = False

@@ -405,8 +405,15 @@ class ReplayServer:
             self._restage(state.get("staged", {}))
         replayed = 0
         self.replay.begin_restore()  # refills due in the log: with the critic there is
+        unanswered = 0
+        answered_end = self.store.log.answered_end
         for where, payload in self.store.records_from(pos):
             if payload == SAMPLED_RECORD:
+                if answered_end is not None and where >= answered_end:
+                    # written, never synced, so its batch never went out: not drawn for the
+                    # learner, which asks for it again
+                    unanswered += 1
+                    continue
                 self.replay.replayed_sample()
                 self.restored["log_samples"] += 1
                 continue
@@ -422,6 +429,9 @@ class ReplayServer:
             self.replay.store(req)
             replayed += req.episodes.n_episodes
         self.replay.end_restore()  # lock-step: B_h waits for its critic, asked for at serve
+        if unanswered:
+            log.info("%d minibatches logged after the last fsync were never answered: not "
+                     "counted", unanswered)
         self.restored["log_episodes"] = replayed
         if state is not None or replayed:
             log.info("restored %d episodes from the checkpoint and %d from the log (%d inserted "

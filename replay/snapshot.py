@@ -40,8 +40,24 @@ def save(path: Path, state: dict[str, Any]) -> int:
     return path.stat().st_size
 
 
+NOT_A_CHECKPOINT = ("it is not a checkpoint the replay wrote (a zip of numpy arrays with a "
+                    "JSON header)")
+
+
 def load(path: Path) -> dict[str, Any]:
-    with np.load(path, allow_pickle=False) as npz:
+    try:
+        npz_file = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        # numpy takes a file that is not .npy/.npz for a pickle and says so, with advice to
+        # load it unsafely: never do that with a file from disk; say what it is instead
+        if "pickle" in str(exc).lower():
+            raise ValueError(NOT_A_CHECKPOINT) from None
+        raise
+    if not hasattr(npz_file, "files"):  # a lone .npy array
+        raise ValueError(NOT_A_CHECKPOINT)
+    with npz_file as npz:
+        if _META not in npz.files:
+            raise ValueError(f"{NOT_A_CHECKPOINT}: no {_META} header")
         flat: dict[str, Any] = {k: npz[k] for k in npz.files if k != _META}
         flat.update(json.loads(bytes(npz[_META]).decode()))
     tree: dict[str, Any] = {}

@@ -101,3 +101,26 @@ def test_damaged_replay_checkpoint_is_a_clear_error(tmp_path, client) -> None:
     with pytest.raises(ValueError, match="replay.npz"):
         ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1.0,
                      data_dir=data)
+
+
+@pytest.mark.parametrize("content", ["random", "npy"])
+def test_a_replay_checkpoint_that_is_no_checkpoint_is_named_so_never_with_unsafe_advice(
+        tmp_path, content: str) -> None:
+    """numpy takes bytes that are no .npy/.npz for a pickle and advises loading them unsafely;
+    the replay says what the file is not, in its own words."""
+    from bher.replay import snapshot
+    from bher.replay.durability import Durability
+
+    (tmp_path / "replay.npz").write_bytes(
+        bytes(np.random.default_rng(2).integers(0, 256, 4096, np.uint8)) if content == "random"
+        else b"")
+    if content == "npy":
+        np.save(tmp_path / "replay.npz.npy", np.zeros(3))
+        (tmp_path / "replay.npz.npy").rename(tmp_path / "replay.npz")
+    d = Durability(tmp_path)
+    with pytest.raises(ValueError) as info:
+        d.load_checkpoint()
+    d.close()
+    message = str(info.value)
+    assert "replay.npz" in message and "pickle" not in message.lower()
+    assert snapshot.NOT_A_CHECKPOINT in message and "\n" not in message

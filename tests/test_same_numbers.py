@@ -104,14 +104,17 @@ def test_a_lock_step_replay_killed_mid_run_restarts_into_the_same_numbers(
     SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False).run()
     want, weights = _rows(tmp_path / "train"), _weights(tmp_path / "train")
     fired = tmp_path / "fired"
-    # the 20th group commit: past the warm-up and a few cycles, before the end
-    monkeypatch.setenv(faults.ENV, f"log_acked:20:{fired}")
+    # the log's records come in a fixed order: 4 warm-up inserts (2 rounds, 2 actors), then per
+    # cycle 2 inserts and 5 minibatches; the 23rd is cycle 3's third minibatch, written and
+    # not yet synced (nor answered) when the replay dies
+    monkeypatch.setenv(faults.ENV, f"log_write:23:{fired}")
     out = tmp_path / "run"
     cfg = build_config(env, overrides={**overrides, "out": str(out)})
     outcome = Launcher(cfg, actors=2, sync=True, progress=False).run()
     assert not outcome.interrupted and fired.exists(), "the replay was not killed"
     log = (out / "logs" / "replay.log").read_text()
     assert "restored 0 episodes from the checkpoint" in log and "Traceback" not in log
+    assert "B_h waits for the critic of version 2" in log  # rescored before it is sampled
     got = _rows(out)
     for epoch, (a, b) in enumerate(zip(want, got, strict=True), 1):
         differ = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
