@@ -86,12 +86,14 @@ class ProcessArgs:
     config: ConfigFile = None
 
 
-def bus_options(args: BusFlags, shm_send: bool | None = None) -> bus.BusOptions:
+def bus_options(args: BusFlags, shm_send: bool | None = None,
+                max_message_bytes: int | None = None) -> bus.BusOptions:
     mode = args.mode or ("client" if args.connect else "peer")
     return bus.BusOptions(mode=mode, connect=args.connect, listen=args.listen,
                           config_file=args.zenoh_config, multicast=not args.no_multicast,
                           shm=False if args.no_shm else None, shm_send=shm_send,
-                          user=args.user, password=args.password)
+                          user=args.user, password=args.password,
+                          max_message_bytes=max_message_bytes)
 
 
 def resolve(args: Any) -> Context:
@@ -106,9 +108,12 @@ def resolve(args: Any) -> Context:
 def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[str] | None,
                 start: Callable[[Context, Any, threading.Event], None],
                 check: Callable[[Any], None] | None = None,
-                shm_send: bool | None = None) -> int:
+                shm_send: bool | None = None,
+                max_message: Callable[[Context], int] | None = None) -> int:
     """Parse, `check` the options (ValueError: exit 2), set up, open the session, run
-    `start(ctx, session, stop)`, close everything. `shm_send`: as `bus.BusOptions`'s.
+    `start(ctx, session, stop)`, close everything. `shm_send`: as `bus.BusOptions`'s;
+    `max_message(ctx)`: the largest message this process takes (its transport drops a bigger
+    one before reassembling it).
 
     `parse_args` returns the process's options: a ProcessArgs (see `flags.parse`).
     """
@@ -139,7 +144,8 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
     signal.signal(signal.SIGTERM, on_signal)
     watch_parent()
     try:
-        session = bus.open_session(bus_options(args.bus, shm_send))
+        session = bus.open_session(bus_options(
+            args.bus, shm_send, max_message(ctx) if max_message is not None else None))
     except Exception as exc:  # zenoh raises ZError for bad endpoints and configs
         print(f"{name}: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 2

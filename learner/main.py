@@ -75,8 +75,16 @@ def parse_args(argv: list[str]) -> LearnerArgs:
     return parse(LearnerArgs, argv, "bher-learner", DESCRIPTION)
 
 
+def max_message(ctx: Context) -> int:
+    """The largest message the learner takes: a minibatch reply (its queries and the
+    evaluator's metrics are small)."""
+    from bher.common.bus.messages import batch_bytes_bound
+
+    return batch_bytes_bound(ctx.spec, ctx.cfg.agent.heads, ctx.cfg.batch_size)
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_process("bher-learner", parse_args, argv, _start)
+    return run_process("bher-learner", parse_args, argv, _start, max_message=max_message)
 
 
 if __name__ == "__main__":

@@ -72,8 +72,20 @@ def parse_args(argv: list[str]) -> ReplayArgs:
     return parse(ReplayArgs, argv, "bher-replay", DESCRIPTION)
 
 
+def max_message(ctx: Context) -> int:
+    """The largest message the replay takes: an insert of a whole cycle, or the critic's
+    weights (each bound is twice a valid one's size), whichever is larger."""
+    from bher.common.bus.messages import insert_bytes_bound, weights_bytes_bound
+    from bher.common.bus.session import SMALL_MESSAGE_BYTES
+    from bher.common.nets.policy import make_critic, make_norm
+
+    critic, norm = make_critic(ctx.spec, ctx.cfg.agent), make_norm(ctx.spec, ctx.cfg.agent)
+    return max(insert_bytes_bound(ctx.spec, ctx.cfg.cycle_episodes()), SMALL_MESSAGE_BYTES,
+               weights_bytes_bound(critic.state_dict(), norm.state_dict()))
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_process("bher-replay", parse_args, argv, _start)
+    return run_process("bher-replay", parse_args, argv, _start, max_message=max_message)
 
 
 if __name__ == "__main__":

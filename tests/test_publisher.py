@@ -48,3 +48,32 @@ def test_lock_step_sends_every_version_in_order() -> None:
     link.gate.set()
     pub.close()  # sends what waits, then stops
     assert link.got == [b"%d" % v for v in range(6)] and pub.dropped == 0 and pub.sent == 6
+
+
+def test_a_learner_with_no_replay_anywhere_says_it_waits_for_the_replay(
+        client, tmp_path, caplog) -> None:
+    """Not "waiting for the actors' warm-up episodes": with no replay there is none to hold
+    them, and the learner says what it waits for."""
+    import logging
+
+    from bher.common.bus.keys import Keys
+    from bher.common.config.settings import build_config, resolve
+    from bher.common.envs.registry import spec_for
+    from bher.learner.service import LearnerServer
+
+    spec = spec_for("Point2DLargeEnv")
+    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"hidden": 16}}),
+                  spec.horizon)
+    learner = LearnerServer(cfg, spec, client(), Keys("nobody"), tmp_path, tensorboard=False,
+                            request_timeout_s=0.5)
+    stop = threading.Event()
+    thread = threading.Thread(target=learner.run, args=(stop,), daemon=True)
+    with caplog.at_level(logging.INFO, logger="bher.learner"):
+        thread.start()
+        time.sleep(3.0)
+        stop.set()
+        thread.join(timeout=15)
+    learner.close()
+    said = [r.getMessage() for r in caplog.records]
+    assert any("waiting for the replay" in m for m in said), said
+    assert not any("warm-up episodes" in m for m in said), said

@@ -84,6 +84,14 @@ def insert_bytes_bound(spec: EnvSpec, max_episodes: int) -> int:
     return 2 * len(encode_insert("a" * 64, "i" * 64, 2**62, [0] * e, ep, 2**62, True)) + 4096
 
 
+def batch_bytes_bound(spec: EnvSpec, heads: int, batch_size: int) -> int:
+    """Twice the size of a valid `batch` reply (K x B transitions, the normalizer, the
+    counters): the learner's transport refuses a bigger message."""
+    per_row = 4 * (2 * spec.obs_dim + spec.goal_dim + spec.act_dim + 2) + 1
+    norm = 16 * (spec.obs_dim + spec.goal_dim) + 256
+    return 2 * (heads * batch_size * per_row + norm) + (64 << 10)
+
+
 class SampleRequest(NamedTuple):
     learner: str
     heads: int

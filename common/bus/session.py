@@ -41,6 +41,10 @@ class BusOptions:
     over 3 KiB goes through a 16 MiB pool of this session's, which each receiver maps."""
     user: str | None = None
     password: str | None = None
+    max_message_bytes: int | None = None
+    """The largest message this session's transport reassembles (Zenoh's
+    transport/link/rx/max_message_size, 1 GiB by default): a bigger one is dropped as its
+    fragments arrive, before it takes its size in memory. None: Zenoh's default."""
 
 
 def make_config(opts: BusOptions) -> zenoh.Config:
@@ -59,6 +63,8 @@ def make_config(opts: BusOptions) -> zenoh.Config:
     if opts.shm_send is not None:
         cfg.insert_json5("transport/shared_memory/transport_optimization/enabled",
                          json.dumps(opts.shm_send))
+    if opts.max_message_bytes is not None:
+        cfg.insert_json5("transport/link/rx/max_message_size", str(int(opts.max_message_bytes)))
     if opts.user is not None:
         auth = {"user": opts.user, "password": opts.password or ""}
         cfg.insert_json5("transport/auth/usrpwd", json.dumps(auth))
