@@ -33,6 +33,17 @@ def rss_mb() -> float:
     raise RuntimeError("no VmRSS in /proc/self/status")
 
 
+def trim_mb() -> float:
+    """RSS after glibc's malloc_trim (freed heap back to the system), where there is glibc."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    return rss_mb()
+
+
 def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6
 
@@ -66,12 +77,16 @@ def main() -> None:
             g=rng.uniform(-1, 1, (e, t, g)).astype(np.float32),
             u=rng.uniform(-1, 1, (e, t, a)).astype(np.float32), success=np.zeros(e, np.float32)))
     full = rss_mb()
+    trimmed = trim_mb()
+    cells = len(first.core.coverage)
     first.checkpoint(background=False)
     after, peak = rss_mb(), peak_mb()
     print(f"{args.env}: B_o {first.core.original.size} episodes, formula "
           f"{memory.original_buffer_bytes(cfg, spec) / 1e6:.1f} MB")
-    print(f"RSS above the empty replay: B_o full +{full - base:.1f} MB, after the checkpoint "
-          f"+{after - base:.1f} MB, peak so far +{peak - base:.1f} MB")
+    print(f"RSS above the empty replay: B_o full +{full - base:.1f} MB (+{trimmed - base:.1f} "
+          f"MB once malloc_trim has handed freed heap back; the goal coverage holds {cells} "
+          f"cells), after the checkpoint +{after - base:.1f} MB, peak so far "
+          f"+{peak - base:.1f} MB")
     first.close()
     before = rss_mb()
     restored = server("c", data / "a")

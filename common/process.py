@@ -8,6 +8,7 @@ Each entry point (bher-replay, bher-learner, bher-actor) adds its own options an
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import signal
@@ -22,7 +23,8 @@ import tyro
 
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
-from bher.common.bus.parent import watch_parent
+from bher.common.bus.parent import PARENT_ENV, watch_parent
+from bher.common.bus.shm import prune_after_exit, prune_orphans
 from bher.common.config.flags import Config, ConfigFile, Flag, NoShm
 from bher.common.config.settings import ConfigError, TrainConfig
 from bher.common.config.settings import resolve as resolve_derived
@@ -86,6 +88,24 @@ class ProcessArgs:
     config: ConfigFile = None
 
 
+def trim_heap() -> None:
+    """Hand freed heap back to the system (glibc's malloc_trim; nothing elsewhere): numpy's
+    temporaries of many small requests otherwise stay in the process's RSS after they are
+    freed, above what the configuration says it holds (docs/operations.md, Memory)."""
+    global _libc
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL("libc.so.6")
+            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc:
+        _libc.malloc_trim(0)
+
+
+_libc: Any = None
+
+
 def bus_options(args: BusFlags, shm_send: bool | None = None,
                 max_message_bytes: int | None = None) -> bus.BusOptions:
     mode = args.mode or ("client" if args.connect else "peer")
@@ -143,6 +163,7 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     watch_parent()
+    prune_orphans()  # segments of processes that were killed before they could remove theirs
     try:
         session = bus.open_session(bus_options(
             args.bus, shm_send, max_message(ctx) if max_message is not None else None))
@@ -156,4 +177,8 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
         return 2
     finally:
         session.close()
+        if os.environ.get(PARENT_ENV) is None:
+            # started by hand: no launcher outlives this process to remove the shared-memory
+            # segments it holds until it exits (bher run's launcher does it for its children)
+            prune_after_exit()
     return 0

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-MAX_CELLS = 1 << 20
-"""Cells remembered at most (about 60 MB of Python ints at the limit)."""
+MAX_CELLS = 1 << 18
+"""Cells remembered at most (about 15 MB of Python ints at the limit)."""
 
 _P = np.uint64(0x9E3779B97F4A7C15)  # odd, large: h * P + c mixes every coordinate in
 

@@ -40,6 +40,7 @@ from bher.common.bus.messages import (
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
 from bher.common.config.settings import TrainConfig
+from bher.common.process import trim_heap
 from bher.common.types import EnvSpec
 from bher.replay import faults
 from bher.replay.admission import Parked, Parking
@@ -316,6 +317,7 @@ class ReplayServer:
             # the longest the serve thread went without taking a request: its worst stall
             self.stall_max_s = max(self.stall_max_s, time.monotonic() - busy_from)
             if time.monotonic() >= next_stats:
+                trim_heap()  # freed temporaries back to the system: RSS as the formula says
                 self.metrics_pub.put(encode_metrics("replay", "stats", {
                     k: v for k, v in self.stats().items()
                     if isinstance(v, int | float) and not isinstance(v, bool)}))

@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from helpers import stop_processes, wait_for
 
 from bher.common.bus import session as bus
@@ -60,3 +61,42 @@ def test_oversized_inserts_cost_the_replay_no_memory(router, client) -> None:
         assert _stats(s, keys) is not None  # and it still serves
     finally:
         stop_processes([proc])
+
+
+@pytest.mark.parametrize("shm", [True, False])
+def test_no_shared_memory_segment_outlives_a_hand_started_replay(router, client,
+                                                                 shm: bool) -> None:
+    """A process started by hand (no launcher outlives it) has its segments removed once it
+    has exited, with Zenoh's shared memory on or off; one killed is cleaned up by the next
+    process that starts."""
+    from bher.common.bus.shm import is_orphan, zenoh_segments
+
+    def orphans_since(before: set) -> list:
+        return sorted(p for p in zenoh_segments() - before if is_orphan(p))
+
+    def replay() -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "bher.replay.main", "--connect", router,
+                                 "--no-multicast", "--run", "shm", "--env", "Point2DLargeEnv",
+                                 "--no-persist", "--log-level", "WARNING",
+                                 *([] if shm else ["--no-shm"])])
+
+    keys, s = Keys("shm"), client()
+    before = zenoh_segments()
+    proc = replay()
+    try:
+        wait_for(lambda: _stats(s, keys), 60, "the replay")
+        bus.request(s, keys.stats, None, 2.0)
+    finally:
+        stop_processes([proc])
+    wait_for(lambda: not orphans_since(before), 20, "the replay's segments to go")
+    killed = replay()  # killed: it cannot remove its own
+    wait_for(lambda: _stats(s, keys), 60, "the replay")
+    killed.kill()
+    killed.wait(10)
+    again = replay()  # the next process to start removes them
+    try:
+        wait_for(lambda: _stats(s, keys), 60, "the replay")
+        assert not orphans_since(before)
+    finally:
+        stop_processes([again])
+    wait_for(lambda: not orphans_since(before), 20, "the replay's segments to go")
