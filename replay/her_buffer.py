@@ -26,6 +26,9 @@ class HERBuffer:
         # derived from its contents (the probabilities and their CDF, 2/3 of a draw's time;
         # the per-origin means) is kept here until the next change (`changed`).
         self._derived: dict[tuple, Any] = {}
+        # a state_dict hands out views of the arrays (a checkpoint's writer reads them beside
+        # the serve thread): the next write in place copies them first (copy-on-write)
+        self._shared = False
 
     def push(self, tr: Transitions, variance: np.ndarray) -> None:
         """Append transitions with their variances, dropping the oldest when full. A push of
@@ -45,7 +48,9 @@ class HERBuffer:
             self.o, self.g, self.u, self.r, self.o2, self.relabeled = (
                 tr.o, tr.g, tr.u, tr.r, tr.o2, tr.relabeled)
             self.variance = variance.copy()
+            self._shared = False  # new arrays: the views handed out keep the old ones
         else:
+            self._own()
             slots = (self.next + np.arange(n)) % self.capacity
             self.o[slots], self.g[slots], self.u[slots] = tr.o, tr.g, tr.u
             self.r[slots], self.o2[slots], self.relabeled[slots] = tr.r, tr.o2, tr.relabeled
@@ -61,6 +66,19 @@ class HERBuffer:
                    for a, mine in zip(tr, (self.o, self.g, self.u, self.r, self.o2,
                                            self.relabeled), strict=True))
 
+    def _own(self) -> None:
+        """Before a write in place: arrays a state_dict handed out are copied first."""
+        if self._shared:
+            for name in self._ARRAYS:
+                setattr(self, name, getattr(self, name).copy())
+            self._shared = False
+
+    def set_variance(self, variance: np.ndarray) -> None:
+        """New variances for the transitions there are (a restored B_h rescored)."""
+        self._own()
+        self.variance[: self.size] = variance
+        self.changed()
+
     def changed(self) -> None:
         """Drop what was derived from the contents (after any change of them)."""
         self._derived.clear()
@@ -68,7 +86,9 @@ class HERBuffer:
     _ARRAYS = ("o", "g", "u", "r", "o2", "relabeled", "variance")
 
     def state_dict(self) -> dict[str, Any]:
+        """Views of the arrays, which stay as they are (copy-on-write) for whoever holds them."""
         n = self.size
+        self._shared = True
         return {**{name: getattr(self, name)[:n] for name in self._ARRAYS},
                 "size": n, "next": self.next}
 
@@ -83,6 +103,7 @@ class HERBuffer:
             if arr.shape != (n, *mine.shape[1:]):
                 raise ValueError(f"checkpoint's B_h {name} has shape {arr.shape}, expected "
                                  f"{(n, *mine.shape[1:])}")
+        self._own()
         for name, arr in arrays.items():
             getattr(self, name)[:n] = arr
         self.size, self.next = n, nxt

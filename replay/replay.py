@@ -230,8 +230,7 @@ class Replay:
         n = her.size
         tr = Transitions(her.o[:n], her.g[:n], her.u[:n], her.r[:n], her.o2[:n],
                          her.relabeled[:n])
-        her.variance[:n] = self.scorer(tr)
-        her.changed()
+        her.set_variance(self.scorer(tr))
         self.refill_scored = self.scorer.version
         self.rescore_for = None
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import sys
 import threading
 import time
 from collections import Counter
@@ -45,10 +46,14 @@ from bher.common.types import EnvSpec
 from bher.replay import faults
 from bher.replay.admission import Parked, Parking
 from bher.replay.durability import SAMPLED_RECORD, Durability
+from bher.replay.her_buffer import HERBuffer
 from bher.replay.relabel import RewardFn
 from bher.replay.replay import Admit, Replay
 
 log = logging.getLogger("bher.replay")
+
+SWITCH_INTERVAL_S = 0.0005
+"""Python's thread switch interval in a replay with scorer threads (the default is 5 ms)."""
 
 SAMPLE_BATCH_S = 0.002
 """The longest a minibatch's reply waits for more requests to share its fsync."""
@@ -68,6 +73,11 @@ class ReplayServer:
         self.inbox = bus.Inbox(session)
         self.replay = Replay(cfg, spec, reward_fn, tolerance=tolerance, device=device,
                              scorer_workers=scorer_workers, on_scored=self.inbox.wake)
+        if self.replay.refiller is not None:
+            # the scorer threads hold the GIL between their kernels; each time the serve thread
+            # takes it back (after every reply, fsync, Zenoh call) it would wait up to Python's
+            # 5 ms switch interval: a turn of 64 requests could wait hundreds of ms
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.core, self.scorer, self.limiter = (self.replay.core, self.replay.scorer,
                                                 self.replay.limiter)
         self.critic = WeightsFollower(session, keys.critic_weights, "critic",
@@ -452,9 +462,11 @@ class ReplayServer:
         bus.undeclare_all([self.metrics_pub, self.token])
 
 
-LIVE = ("core/original/o", "core/original/ag", "core/original/g", "core/original/u")
-"""B_o's arrays, written by the checkpoint's thread as they live (`Durability.begin_checkpoint`
-says why that restores exactly); every other array of a checkpoint is copied first."""
+LIVE = ("core/original/o", "core/original/ag", "core/original/g", "core/original/u",
+        *(f"core/her/{name}" for name in HERBuffer._ARRAYS))
+"""Arrays the checkpoint's thread writes as they are: B_o's as they live
+(`Durability.begin_checkpoint` says why that restores exactly) and B_h's, which are
+copy-on-write once a state_dict has handed them out; every other array is copied first."""
 
 
 def _detached(state: dict[str, Any], prefix: str = "") -> dict[str, Any]:

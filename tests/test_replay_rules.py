@@ -118,6 +118,7 @@ def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_
     written overwrite slots (here the ring wraps) that replaying the log past the checkpoint
     writes again, so the restore equals the replay that kept going; everything else in the
     checkpoint is a copy taken when it began."""
+    from bher.common.types import Transitions
     from bher.replay import snapshot
     from bher.replay.service import _detached
 
@@ -132,7 +133,16 @@ def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_
     live, spec = small()
     for seq in range(4):
         live.store(_req(spec, seq))
+    live.core.refill(lambda tr: np.abs(tr.o[:, 0]).astype(np.float64))  # B_h not empty
     state = _detached(live.state_dict())  # the checkpoint begins: B_o as it lives
+    her_then = {k: np.array(v, copy=True) for k, v in state["core"]["her"].items()
+                if isinstance(v, np.ndarray)}
+    her = live.core.her  # a push in place (not a whole refill): copy-on-write
+    part = Transitions(*(np.array(a[:7]) for a in (her.o, her.g, her.u, her.r, her.o2,
+                                                   her.relabeled)))
+    her.push(part, np.full(7, 9.0))
+    for k, v in her_then.items():  # what the writer reads of B_h is still the checkpoint's
+        np.testing.assert_array_equal(state["core"]["her"][k], v)
     later = [_req(spec, seq) for seq in range(4, 7)]  # in the log past the checkpoint
     for req in later:
         live.store(req)  # overwrites slots the writer may not have read yet
