@@ -435,6 +435,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         "refill_ms": 1e3 * stat("refill_wall_s_max"),
         "stall_ms": 1e3 * stat("serve_stall_max_s"),
         "ckpt_ms": 1e3 * stat("checkpoint_stall_s"),
+        "stall_parts": after.get("serve_stall_parts_ms", {}),
         "pub_stall": max(learner.publish_ms[len(first):], default=float("nan")),
         # stored over the measured window only (warm-up and the end's drain not counted);
         # acknowledged over the whole run of the actors, drain included
@@ -567,6 +568,7 @@ def main() -> None:
         for n in args.actors:
             rows.append(window(n, args, endpoint, procs, monitor))
             r = rows[-1]
+            print(f"N={n:>4}: the replay's longest turn, by phase (ms): {r['stall_parts']}")
             print(f"N={n:>4}: learner busy {r['util']:.2f}, stored {r['stored_s']:.0f} ep/s, "
                   f"ack p99 {r['ack_p99']:.1f} ms, "
                   f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms"

@@ -94,6 +94,7 @@ class ReplayServer:
         self.data_dir, self.checkpoint_s = data_dir, checkpoint_s
         self._checkpoint_episodes = 0
         self.stall_max_s = 0.0
+        self.stall_parts: dict[str, float] = {}  # the longest turn's phases, ms
         self.store: Durability | None = None
         self.restored = {"checkpoint_episodes": 0, "log_episodes": 0, "log_samples": 0}
         if data_dir is not None:
@@ -215,7 +216,7 @@ class ReplayServer:
             "errors_total": sum(self.errors.values()), "duplicate_inserts":
             self.counts["duplicate_inserts"], "insert_wait_s": float(self.wait_s["insert"]),
             "sample_wait_s": float(self.wait_s["sample"]),
-            "serve_stall_max_s": self.stall_max_s,
+            "serve_stall_max_s": self.stall_max_s, "serve_stall_parts_ms": self.stall_parts,
             "checkpoint_stall_s": self.counts["checkpoint_stall_us"] / 1e6,
         }
 
@@ -297,6 +298,7 @@ class ReplayServer:
             # a refill being drawn in slices: one slice per turn of the loop, no idle wait
             item = self.inbox.get(timeout=0.0 if self.replay.drawing else 0.05)
             busy_from = time.monotonic()  # the serve thread's work, not its wait, from here
+            turn: dict[str, float] = {}  # its phases, for the longest turn's breakdown
             handled, first_sample = 0, 0.0
             # a batch of requests, then one fsync for all their log records (inserts and
             # minibatches alike: a learner with several requests in flight gets them under
@@ -309,6 +311,8 @@ class ReplayServer:
                 full = handled >= 64 or (
                     first_sample and time.monotonic() - first_sample > SAMPLE_BATCH_S)
                 item = None if full else self.inbox.get(0.0)
+            mark = _Marks(turn, busy_from)
+            mark("requests")
             if self.replay.awaits_critic() and time.monotonic() >= next_fetch:
                 # a lock-step refill waits for a critic whose publication this replay missed
                 # (it started, or restarted, after it): ask the learner for its latest
@@ -316,22 +320,31 @@ class ReplayServer:
                 next_fetch = time.monotonic() + 2.0
             # the next slice of a refill under way; one the scorers finished goes in whole
             self.replay.poll()
+            mark("refill")
             if len(self.parking):
                 self._retry_parked()
+            mark("parked")
             self._flush_acks()
+            mark("fsync and replies")
             if self.store is not None:
                 self._finished_checkpoint(self.store.finish_checkpoint())
                 if time.monotonic() >= next_checkpoint:
                     self.checkpoint()
                     next_checkpoint = time.monotonic() + self.checkpoint_s
-            # the longest the serve thread went without taking a request: its worst stall
-            self.stall_max_s = max(self.stall_max_s, time.monotonic() - busy_from)
+            mark("checkpoint")
             if time.monotonic() >= next_stats:
                 trim_heap()  # freed temporaries back to the system: RSS as the formula says
                 self.metrics_pub.put(encode_metrics("replay", "stats", {
                     k: v for k, v in self.stats().items()
                     if isinstance(v, int | float) and not isinstance(v, bool)}))
                 next_stats = time.monotonic() + self.stats_every_s
+            mark("stats")
+            # the longest the serve thread went without taking a request: its worst stall
+            took = time.monotonic() - busy_from
+            if took > self.stall_max_s:
+                self.stall_max_s = took
+                self.stall_parts = {k: round(v * 1e3, 1) for k, v in turn.items() if v > 5e-4}
+                self.stall_parts["requests handled"] = handled
 
     def _safe_handle(self, item: tuple[str, Any]) -> None:
         try:
@@ -480,3 +493,15 @@ def _detached(state: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[key] = value
     return out
+
+
+class _Marks:
+    """Times the phases of one turn of the serve loop into `turn` (name -> seconds)."""
+
+    def __init__(self, turn: dict[str, float], start: float) -> None:
+        self.turn, self.last = turn, start
+
+    def __call__(self, name: str) -> None:
+        now = time.monotonic()
+        self.turn[name] = now - self.last
+        self.last = now
