@@ -13,6 +13,7 @@ from test_replay_service import K, T, _ask, _episodes, _publish_critic, _stats
 from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_sample_request, encode_insert, encode_sample_request
+from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.settings import build_config, resolve
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec
@@ -68,7 +69,10 @@ def test_an_asynchronous_learner_publishes_at_most_every_interval_and_every_epoc
     published, stats, _ = _train(client, tmp_path, 1e9, publish_every_s=1e6)
     # version 0 at the start, then only the epochs' last weights (versions 4 and 8)
     assert published == [(0, 0), (CYCLES, 1), (2 * CYCLES, 2)]
-    assert stats["sampled_batches"] == EPOCHS * CYCLES * 2
+    # the learner trained on exactly its cycles' minibatches; the replay may have served up to
+    # prefetch - 1 more, drawn ahead and never used once the run ended
+    used = EPOCHS * CYCLES * 2
+    assert used <= stats["sampled_batches"] <= used + DEFAULT_PREFETCH - 1
 
 
 def test_without_an_interval_every_cycle_is_published(client, tmp_path) -> None:

@@ -79,9 +79,16 @@ def test_an_asynchronous_replay_refills_once_per_critic_version_at_the_learner_s
     cfg, keys = _cfg(), Keys("t")
     server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
                           park_s=0.3, stats_every_s=0.5, scorer_workers=workers)
-    refills: list[int] = []
-    inner = server.core.draw
-    server.core.draw = lambda n=None: refills.append(n) or inner(n)
+    refills: list[int] = []  # rows of each refill claimed (inline or in slices, as one)
+    inner = server.core.claim_owed
+
+    def claim() -> int | None:
+        n = inner()
+        if n is not None:
+            refills.append(n)
+        return n
+
+    server.core.claim_owed = claim  # type: ignore[method-assign]
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
