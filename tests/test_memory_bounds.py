@@ -63,40 +63,68 @@ def test_oversized_inserts_cost_the_replay_no_memory(router, client) -> None:
         stop_processes([proc])
 
 
+CLIENT = """
+import sys, time
+from bher.common.bus import session as bus
+from bher.common.bus.keys import Keys
+for _ in range(120):  # the router may not listen yet
+    try:
+        s = bus.open_session(bus.BusOptions(mode="client", connect=[sys.argv[1]],
+                                            multicast=False))
+        break
+    except Exception:
+        time.sleep(0.5)
+for _ in range(120):
+    try:
+        bus.request(s, Keys("shm").stats, None, 2.0)
+        break
+    except (bus.NoReply, bus.RemoteError):
+        time.sleep(0.5)
+for _ in range(5):  # over 3 KiB: through this session's shared memory, where it is on
+    try:
+        bus.request(s, Keys("shm").insert("x"), bytes(20000), 2.0)
+    except (bus.NoReply, bus.RemoteError):
+        pass
+s.close()
+"""
+
+
+def _free_endpoint() -> str:
+    return bus.free_tcp_endpoint()
+
+
 @pytest.mark.parametrize("shm", [True, False])
-def test_no_shared_memory_segment_outlives_a_hand_started_replay(router, client,
-                                                                 shm: bool) -> None:
-    """A process started by hand (no launcher outlives it) has its segments removed once it
-    has exited, with Zenoh's shared memory on or off; one killed is cleaned up by the next
-    process that starts."""
+def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool) -> None:
+    """A router, a replay and a client, each its own process started by hand (no launcher
+    outlives them): once all have exited, none of their segments is left, with the replay's
+    shared memory on or off (at 712cf07 one of 1.3 MB was, with it on); after all of them are
+    killed, the next router to start removes what they left."""
     from bher.common.bus.shm import is_orphan, zenoh_segments
 
-    def orphans_since(before: set) -> list:
+    before = zenoh_segments()
+
+    def orphans() -> list:
         return sorted(p for p in zenoh_segments() - before if is_orphan(p))
 
-    def replay() -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, "-m", "bher.replay.main", "--connect", router,
-                                 "--no-multicast", "--run", "shm", "--env", "Point2DLargeEnv",
-                                 "--no-persist", "--log-level", "WARNING",
-                                 *([] if shm else ["--no-shm"])])
+    def start() -> list[subprocess.Popen]:
+        ep = _free_endpoint()
+        router = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+                                   ep], stdout=subprocess.DEVNULL)
+        replay = subprocess.Popen([sys.executable, "-m", "bher.replay.main", "--connect", ep,
+                                   "--no-multicast", "--run", "shm", "--env", "Point2DLargeEnv",
+                                   "--no-persist", "--log-level", "ERROR",
+                                   *([] if shm else ["--no-shm"])])
+        subprocess.run([sys.executable, "-c", CLIENT, ep], timeout=120, check=True)
+        return [replay, router]
 
-    keys, s = Keys("shm"), client()
-    before = zenoh_segments()
-    proc = replay()
+    stop_processes(start())  # the replay, then the router, stopped as an operator would
+    wait_for(lambda: not orphans(), 30, "the run's segments to go")
+    for proc in start():  # killed: nobody removes anything
+        proc.kill()
+        proc.wait(10)
+    again = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+                              _free_endpoint()], stdout=subprocess.DEVNULL)
     try:
-        wait_for(lambda: _stats(s, keys), 60, "the replay")
-        bus.request(s, keys.stats, None, 2.0)
-    finally:
-        stop_processes([proc])
-    wait_for(lambda: not orphans_since(before), 20, "the replay's segments to go")
-    killed = replay()  # killed: it cannot remove its own
-    wait_for(lambda: _stats(s, keys), 60, "the replay")
-    killed.kill()
-    killed.wait(10)
-    again = replay()  # the next process to start removes them
-    try:
-        wait_for(lambda: _stats(s, keys), 60, "the replay")
-        assert not orphans_since(before)
+        wait_for(lambda: not orphans(), 30, "the next router to remove them")
     finally:
         stop_processes([again])
-    wait_for(lambda: not orphans_since(before), 20, "the replay's segments to go")

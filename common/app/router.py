@@ -14,6 +14,7 @@ end of the run (its `control` stop).
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -23,6 +24,8 @@ import zenoh
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys, check_name
 from bher.common.bus.messages import decode_control
+from bher.common.bus.parent import PARENT_ENV
+from bher.common.bus.shm import prune_after_exit, prune_orphans
 
 
 def _cfg_item(text: str) -> tuple[str, str]:
@@ -93,6 +96,7 @@ def make_config(args: argparse.Namespace) -> zenoh.Config:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    prune_orphans()  # segments of processes killed before they could remove theirs
     try:
         cfg = make_config(args)
         endpoints = cfg.get_json("listen/endpoints")
@@ -131,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         if subscriber is not None:
             subscriber.undeclare()
         session.close()
+        # the router maps the segments of what it routes: once it has exited, whatever the
+        # processes it served left behind is nobody's (bher run's launcher prunes its own)
+        if os.environ.get(PARENT_ENV) is None:
+            prune_after_exit()
     return 0
 
 
