@@ -61,8 +61,8 @@ def test_a_run_records_its_goal_coverage_per_epoch(tmp_path) -> None:
     assert cells[0] > 0 and all(b >= a for a, b in zip(cells, cells[1:], strict=False))
     assert [r["goal_cells_new"] for r in rows] == [cells[0], *np.diff(cells)]
     assert cells[-1] == len(trainer.replay.core.coverage)
-    # Point2DLarge's arena is [-4, 4]^2 in cells of 1.0: at most 64 cells
-    assert cells[-1] <= 64
+    # Point2DLarge's arena is [-4, 4]^2 in cells of 0.1: at most 6 400 cells
+    assert cells[-1] <= 6400
 
 
 def test_plot_coverage_tabulates_appendix_d(tmp_path, capsys) -> None:

@@ -49,8 +49,10 @@ class EnvEntry:
     """planar, points3 (3-d points), pose7 (position + quaternion) or vector."""
     paper: bool = True
     """One of the paper's seven environments."""
-    goal_cell: float = 0.05
-    """The cell of the goal-coverage grid (Appendix D): the task's success distance."""
+    goal_cell: float = 0.005
+    """The cell of the goal-coverage grid (Appendix D): a tenth of the task's success distance
+    (at the success distance itself Reacher's whole reachable disk is 392 cells, which every
+    variant covers within 3-6 epochs)."""
     dims: tuple[int, int, int, float] | None = None
     """(observation, goal, action dimensions, max_u): what the learner needs, known without a
     simulator (`spec_for`); tests check them against the built environment."""
@@ -60,10 +62,10 @@ ENVS: dict[str, EnvEntry] = {e.name: e for e in (
     EnvEntry("Point2DLargeEnv", "point2d:Point2DLargeEnv", dims=(2, 2, 2, 1.0),
              aliases=("Point2DLargeEnv-v1",),
              preset={**_GOAL_REACHING, "n_cycles": 1, "replay": {"temperature": 9.0}},
-             goal_layout="planar", goal_cell=1.0),
+             goal_layout="planar", goal_cell=0.1),
     EnvEntry("Reacher", "reacher:ReacherGoalEnv", dims=(8, 2, 2, 1.0), aliases=("Reacher-v5",),
              preset={**_GOAL_REACHING, "n_cycles": 15, "replay": {"temperature": 9.0}},
-             goal_layout="planar", goal_cell=0.02),
+             goal_layout="planar", goal_cell=0.002),
     EnvEntry("FetchReach", "gym_goal:GymGoalEnv", dims=(10, 3, 4, 1.0), gym_id="FetchReach-v4",
              aliases=("FetchReach-v4",),
              preset={**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 9.0}},
@@ -71,19 +73,19 @@ ENVS: dict[str, EnvEntry] = {e.name: e for e in (
     EnvEntry("SawyerReach", "sawyer:SawyerReachXYGoalEnv", dims=(3, 3, 2, 1.0),
              aliases=("SawyerReachXYEnv-v1",),
              preset={**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 7.0}},
-             goal_layout="points3", goal_cell=0.06),
+             goal_layout="points3", goal_cell=0.006),
     # Authors: 10-20 cycles of 64 x 5 for SawyerDoor; 100 epochs as a robotics task.
     EnvEntry("SawyerDoor", "sawyer:SawyerDoorAngleGoalEnv", dims=(4, 1, 3, 1.0),
              aliases=("SawyerDoorAngle-v1",),
              preset={"epochs": 100, "batch_size": 64, "n_batches": 5, "n_cycles": 20,
-                     "replay": {"temperature": 1.0}}, goal_cell=0.02),
+                     "replay": {"temperature": 1.0}}, goal_cell=0.002),
     EnvEntry("HandReach", "gym_goal:GymGoalEnv", dims=(63, 15, 20, 1.0), gym_id="HandReach-v3",
              aliases=("HandReach-v3",), preset={**_ROBOTICS, "replay": {"temperature": 7.0}},
-             goal_layout="points3", goal_cell=0.01),
+             goal_layout="points3", goal_cell=0.001),
     EnvEntry("HandManipulatePenRotate", "gym_goal:GymGoalEnv", dims=(61, 7, 20, 1.0),
              gym_id="HandManipulatePenRotate-v1", aliases=("HandManipulatePenRotate-v1",),
              preset={**_ROBOTICS, "replay": {"temperature": 7.0}}, goal_layout="pose7",
-             goal_cell=0.1),
+             goal_cell=0.01),
     EnvEntry("reach-v3", "sawyer:MetaWorldReachGoalEnv", dims=(36, 3, 4, 1.0),
              goal_layout="points3", paper=False),
     EnvEntry("door-open-v3", "sawyer:MetaWorldDoorGoalEnv", dims=(36, 1, 4, 1.0),
@@ -121,10 +123,10 @@ def goal_layout(name: str, goal_dim: int) -> str:
 
 
 def goal_cell(name: str) -> float:
-    """The goal-coverage grid's cell for an environment: its entry's, else 0.05 (gymnasium's
-    robotics tasks' success distance)."""
+    """The goal-coverage grid's cell for an environment: its entry's, else 0.005 (a tenth of
+    gymnasium's robotics tasks' success distance)."""
     e = entry(name)
-    return e.goal_cell if e is not None else 0.05
+    return e.goal_cell if e is not None else 0.005
 
 
 def import_packages(modules: str | list[str] | tuple[str, ...]) -> None:
