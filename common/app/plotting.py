@@ -205,9 +205,9 @@ def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
         pairs = [stats.Pair("App. D", env, x, y) for env in envs
                  for x, y in stats.COVERAGE_PAIRS]
     pairs = [p for p in pairs if (p.env, p.x) in curves and (p.env, p.y) in curves]
-    note = (f"Goal coverage: the cells of a grid over the achieved-goal space (cell: a tenth of the "
-            f"task's success distance) that a run's exploration episodes (warm-up not counted) reached "
-            f"by each epoch, cumulative. IQM and mean over runs with 95% stratified bootstrap "
+    note = (f"Goal coverage: the cells of a grid over the achieved-goal space (cell: a tenth "
+            f"of the task's success distance) that a run's exploration episodes (warm-up not "
+            f"counted) reached by each epoch, cumulative. IQM and mean over runs with 95% stratified bootstrap "
             f"CIs (rliable, {reps} resamples, numpy seed {seed}); P(X > Y): the probability of "
             f"improvement, a verdict only where its CI excludes 0.5.")
     if skipped:
