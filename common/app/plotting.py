@@ -207,9 +207,10 @@ def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
     pairs = [p for p in pairs if (p.env, p.x) in curves and (p.env, p.y) in curves]
     note = (f"Goal coverage: the cells of a grid over the achieved-goal space (cell: a tenth "
             f"of the task's success distance) that a run's exploration episodes (warm-up not "
-            f"counted) reached by each epoch, cumulative. IQM and mean over runs with 95% stratified bootstrap "
-            f"CIs (rliable, {reps} resamples, numpy seed {seed}); P(X > Y): the probability of "
-            f"improvement, a verdict only where its CI excludes 0.5.")
+            f"counted) reached by each epoch, cumulative. IQM and mean over runs with 95% "
+            f"stratified bootstrap CIs (rliable, {reps} resamples, numpy seed {seed}); "
+            f"P(X > Y): the probability of improvement, a verdict only where its CI excludes "
+            f"0.5.")
     if skipped:
         note += f" {skipped} run(s) without a goal_cells column left out."
     seeds = stats.ROBUST_SEEDS if seeds is None else seeds
