@@ -3,10 +3,10 @@ achieved-goal space the exploration episodes have reached.
 
 The grid's cell is a tenth of the environment's success distance (`registry.goal_cell`): at
 the success distance itself Reacher's whole reachable disk is 392 cells, covered by every
-variant within a few epochs, which tells nothing about how fast they explore. Cells are kept as 64-bit hashes of their integer coordinates:
-a set whose size is bounded (`max_cells`); past it the count stops growing and says so
-(`saturated`), so a high-dimensional goal space (HandReach's 15-d) cannot take the replay's
-memory. Pure algorithm: no bus.
+variant within a few epochs, which tells nothing about how fast they explore. Cells are kept
+as 64-bit hashes of their integer coordinates: a set whose size is bounded (`max_cells`);
+past it the count stops growing and says so (`saturated`), so a high-dimensional goal space
+(HandReach's 15-d) cannot take the replay's memory. Pure algorithm: no bus.
 """
 
 from __future__ import annotations
