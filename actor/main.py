@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from bher.actor.replica import HEAD_ENV, head_of
+from bher.actor.replica import HEAD_ENV, actor_id, head_of
 from bher.common.config.flags import Flag, Sync, parse
 from bher.common.process import Context, ProcessArgs, run_process
 
@@ -31,7 +31,11 @@ class ActorArgs(ProcessArgs):
     """Run the evaluator instead of an actor."""
     sync: Sync = False
     id: Annotated[str | None, tyro.conf.arg(metavar="ID")] = None
-    """Id in liveliness tokens (default: from the heads)."""
+    """This actor's id (its insert key and liveliness token; the replay counts and
+    deduplicates per id). Default: its heads and this host's name, h<first>-<last>.<host>
+    (h<k>.<host> for one head), unique across hosts; the evaluator's default is 0."""
+    print_id: Annotated[bool, Flag] = False
+    """Print the id this actor would use with these flags, and exit."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
@@ -43,7 +47,7 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
                                       ident=args.id or "0")
     else:
         heads = parse_heads(head_of(args.head, ctx.cfg.agent.heads), ctx.cfg.agent.heads)
-        ident = args.id or (f"h{heads[0]}" if len(heads) == 1 else f"h{heads[0]}-{heads[-1]}")
+        ident = args.id or actor_id(heads)
         server = ActorServer(ctx.cfg, ctx.spec, session, ctx.keys, heads, ident=ident,
                              sync=args.sync)
     try:
@@ -63,7 +67,32 @@ def parse_args(argv: list[str]) -> ActorArgs:
     return parse(ActorArgs, argv, "bher-actor", DESCRIPTION)
 
 
+def _print_id(argv: list[str]) -> int | None:
+    """--print-id: the id these flags give, printed without opening a session; None when
+    the flag is not given."""
+    if "--print-id" not in argv:
+        return None
+    from bher.actor.service import parse_heads
+    from bher.common.config.settings import ConfigError
+
+    try:
+        args = parse_args(argv)
+        _check(args)
+        if args.eval:
+            print(args.id or "0")
+            return 0
+        heads = parse_heads(head_of(args.head, args.cfg.agent.heads), args.cfg.agent.heads)
+    except (ConfigError, ValueError) as exc:
+        print(f"bher-actor: {exc}", file=sys.stderr)
+        return 2
+    print(args.id or actor_id(heads))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    printed = _print_id(sys.argv[1:] if argv is None else argv)
+    if printed is not None:
+        return printed
     # Episodes go through the socket even with shared memory on: each sending session makes a
     # 16 MiB pool that the replay maps, and at 256 actors the replay held 3 GB of them and
     # stored 40 episodes/s instead of 830 (bench/bench_scale.py, docs/scaling.md). Weights

@@ -65,3 +65,13 @@ def head_of(value: str, n_heads: int, index: int | None = None) -> str:
     logging.getLogger("bher.actor").info("compose replica %d of %d heads: head %d", index,
                                          n_heads, head)
     return str(head)
+
+
+def actor_id(heads: list[int], host: str | None = None) -> str:
+    """An actor's default id: its heads and its host (`h0-3.gpu-node-2`), so that two hosts'
+    actors of the same heads are two actors to the replay's per-actor tables, not one. The
+    host name is cut to what a key chunk may hold (letters, digits, _ . -; 64 in all)."""
+    h = f"h{heads[0]}" if len(heads) == 1 else f"h{heads[0]}-{heads[-1]}"
+    name = re.sub(r"[^A-Za-z0-9_.-]", "-", host if host is not None else socket.gethostname())
+    name = name.strip("-.")[: 63 - len(h)]
+    return f"{h}.{name}" if name else h

@@ -3,12 +3,15 @@ the requests parked while the rate limiter holds them back."""
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from bher.common.bus.messages import InsertRequest
+
+log = logging.getLogger("bher.replay")
 
 MAX_DEDUP_ENTRIES = 4096
 """(actor, instance) pairs whose last sequence number is kept for deduplication; a restarted
@@ -23,6 +26,10 @@ class Admission:
         self.last_seq: dict[tuple[str, str], int] = {}  # (actor, instance): last stored
         self.warmup_quota = warmup_quota
         self.warmup_inserted = 0
+        # per actor id, its newest instance and the one before: an older instance inserting
+        # again after a newer one is two live processes under one id, not a restart
+        self._instances: dict[str, tuple[str, str]] = {}
+        self.collisions: set[str] = set()  # ids two processes were seen to share
 
     def is_duplicate(self, req: InsertRequest) -> bool:
         return req.seq <= self.last_seq.get((req.actor, req.instance), -1)
@@ -32,7 +39,28 @@ class Admission:
         return req.warmup and (self.warmup_inserted + req.episodes.n_episodes
                                > self.warmup_quota)
 
+    def _watch_instances(self, req: InsertRequest) -> None:
+        if req.actor not in self._instances:
+            self._instances[req.actor] = (req.instance, "")
+            while len(self._instances) > MAX_DEDUP_ENTRIES:  # ids come from the wire
+                self._instances.pop(next(iter(self._instances)))
+            return
+        newest, before = self._instances[req.actor]
+        if req.instance == newest:
+            return
+        if req.instance == before and req.actor not in self.collisions:
+            self.collisions.add(req.actor)
+            log.warning("two processes insert as actor %r (instances %s and %s), so their "
+                        "counts and deduplication are merged: give each its own --id (the "
+                        "default, h<heads>.<host>, differs across hosts)", req.actor,
+                        req.instance, newest)
+        del self._instances[req.actor]  # most recent last: the oldest go first
+        self._instances[req.actor] = (req.instance, newest)
+        while len(self._instances) > MAX_DEDUP_ENTRIES:
+            self._instances.pop(next(iter(self._instances)))
+
     def stored(self, req: InsertRequest) -> None:
+        self._watch_instances(req)
         if req.warmup:
             self.warmup_inserted += req.episodes.n_episodes
         key = (req.actor, req.instance)

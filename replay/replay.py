@@ -374,6 +374,7 @@ class Replay:
             "policy_lag_last": self.lag_last, "policy_lag_max": self.lag_max,
             "policy_lag_mean": self.lag_sum / max(1, self.policy_inserts),
             "samples_by_learner": dict(self.samples_by_learner),
+            "actor_id_collisions": sorted(self.admission.collisions),
         }
 
     def norm_state(self) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from helpers import stop_processes, wait_for
 
+from bher.actor.replica import actor_id
 from bher.common.app.launch import Launcher
 from bher.common.app.trainer import SyncTrainer
 from bher.common.bus import session as bus
@@ -175,7 +176,8 @@ def test_late_actor_gets_current_weights_and_bad_messages_do_not_stop_training(
             with pytest.raises(bus.RemoteError):
                 bus.request(s, keys.insert("x"), payload, timeout=5.0)
         late = _spawn("bher.actor.main", router, tmp_path / "late.log", "--head", "4-7")
-        st = wait_for(lambda: (x := stats()) and x["inserts_by_actor"].get("h4-7", 0) >= 8
+        late_id = actor_id([4, 5, 6, 7])  # the default: heads and host
+        st = wait_for(lambda: (x := stats()) and x["inserts_by_actor"].get(late_id, 0) >= 8
                        and x, 120, "the late actor's episodes")
         assert st["errors_total"] >= 3 and st["errors"].get("malformed", 0) >= 1
         before = st["sampled_batches"]

@@ -193,3 +193,44 @@ def test_a_refill_is_drawn_in_slices_and_every_slice_scored_by_the_refill_s_crit
         assert replay.refilled_version == -1  # begun under the random critic
     finally:
         replay.close()
+
+
+def test_two_processes_under_one_actor_id_are_a_warning_a_restart_is_not(caplog) -> None:
+    import logging
+
+    replay, spec = _replay(1e9)
+
+    def insert(actor: str, instance: str, seq: int) -> None:
+        replay.store(InsertRequest(actor, instance, seq, list(range(K)),
+                                   _episodes(spec, K, seq), 0))
+
+    with caplog.at_level(logging.WARNING, logger="bher.replay"):
+        insert("h0-1.a", "first", 0)
+        insert("h0-1.a", "restarted", 0)  # a restart: a new instance, the old one gone
+        insert("h0-1.a", "restarted", 1)
+        assert not replay.admission.collisions and not caplog.records
+        insert("h0-1.b", "x", 0)  # two processes, one id: their inserts interleave
+        insert("h0-1.b", "y", 0)
+        insert("h0-1.b", "x", 1)
+        insert("h0-1.b", "y", 1)
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == 1 and "'h0-1.b'" in said[0] and "--id" in said[0]
+    assert replay.stats()["actor_id_collisions"] == ["h0-1.b"]
+
+
+def test_default_actor_ids_differ_across_hosts_and_print_id_says_them() -> None:
+    import socket
+    import subprocess
+    import sys
+
+    from bher.actor.replica import actor_id
+    from bher.common.bus.keys import is_name
+
+    hosts = ["node-1", "node-2", "GPU_box.lan", "a" * 80, "héte/x"]
+    ids = [actor_id([0, 1, 2, 3], h) for h in hosts]
+    assert len(set(ids)) == len(ids) and all(is_name(i) and len(i) <= 64 for i in ids)
+    assert ids[0] == "h0-3.node-1" and actor_id([5], "n") == "h5.n"
+    out = subprocess.run([sys.executable, "-m", "bher.actor.main", "--print-id", "--head",
+                          "0-3"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == actor_id([0, 1, 2, 3],
+                                                                   socket.gethostname())

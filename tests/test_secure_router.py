@@ -317,7 +317,8 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
         assert r["success_rate"] != FAKE_SUCCESS
     assert versions and max(versions) < FORGED_VERSION and versions == sorted(versions)
     assert len(evals) >= EPOCHS and FAKE_SUCCESS not in evals, evals
-    assert set(after["inserts_by_actor"]) == {f"h{h}" for h in range(k)}, after
+    ids = after["inserts_by_actor"]  # default ids: h<head>.<host>
+    assert len(ids) == k and {i.split(".")[0] for i in ids} == {f"h{h}" for h in range(k)}, after
     for name in ("replay", "evaluator"):
         assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
     stop_actors(processes, [f"actor-{h}" for h in range(k)])
