@@ -329,6 +329,11 @@ class LearnerServer:
             if time.monotonic() >= next_alive_check:
                 if not self._evaluator_alive():
                     return  # no evaluator: nothing to wait for
+                # a result whose publication this learner missed (its session stalled, the
+                # network dropped it) is still held by the evaluator: ask for what it has
+                self._fetch_evaluations()
+                if not self.book.late(self.epoch, self.eval_lag):
+                    return
                 next_alive_check = time.monotonic() + 5.0
             if not said:
                 log.info("epoch %d done; waiting for the evaluation of epochs %s", self.epoch,
