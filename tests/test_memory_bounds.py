@@ -114,7 +114,11 @@ def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool)
                                    "--no-multicast", "--run", "shm", "--env", "Point2DLargeEnv",
                                    "--no-persist", "--log-level", "ERROR",
                                    *([] if shm else ["--no-shm"])])
-        subprocess.run([sys.executable, "-c", CLIENT, ep], timeout=120, check=True)
+        try:
+            subprocess.run([sys.executable, "-c", CLIENT, ep], timeout=120, check=True)
+        except BaseException:  # no process left behind by a failing test
+            stop_processes([replay, router])
+            raise
         return [replay, router]
 
     stop_processes(start())  # the replay, then the router, stopped as an operator would
