@@ -18,7 +18,6 @@ fed by the loop, never reading the component's state, and stopped by its `close`
 from __future__ import annotations
 
 import copy
-import logging
 import threading
 import time
 from collections.abc import Callable
@@ -30,8 +29,6 @@ import torch
 
 from bher.common.types import Transitions
 from bher.replay.scorer import VarianceScorer, score
-
-log = logging.getLogger("bher.replay")
 
 CHUNK = 8192
 """Rows the caller draws per slice (HandReach: about 5 MB, a few ms)."""
@@ -59,7 +56,6 @@ class Refiller:
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bher-scorer")
         self._reset()
-        self.last_wall_s = 0.0
 
     def _reset(self) -> None:
         self._n = 0  # transitions of the refill under way (0: none)
@@ -152,7 +148,6 @@ class Refiller:
         out = Scored(self._arrays, self._variance, self._version,
                      time.perf_counter() - self._t0)
         self._reset()
-        self.last_wall_s = out.wall_s
         return out
 
     def close(self) -> None:
