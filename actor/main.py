@@ -39,21 +39,21 @@ class ActorArgs(ProcessArgs):
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
-    from bher.actor.service import ActorServer, EvaluatorServer, parse_heads
+    from bher.actor.service import ActorService, EvaluatorService, parse_heads
 
     args = ctx.args
     if args.eval:
-        server: Any = EvaluatorServer(ctx.cfg, ctx.spec, session, ctx.keys,
-                                      ident=args.id or "0")
+        service: Any = EvaluatorService(ctx.cfg, ctx.spec, session, ctx.keys,
+                                        ident=args.id or "0")
     else:
         heads = parse_heads(head_of(args.head, ctx.cfg.agent.heads), ctx.cfg.agent.heads)
         ident = args.id or actor_id(heads)
-        server = ActorServer(ctx.cfg, ctx.spec, session, ctx.keys, heads, ident=ident,
-                             sync=args.sync)
+        service = ActorService(ctx.cfg, ctx.spec, session, ctx.keys, heads, ident=ident,
+                               sync=args.sync)
     try:
-        server.run(stop)
+        service.run(stop)
     finally:
-        server.close()
+        service.close()
 
 
 def _check(args: ActorArgs) -> None:
@@ -94,9 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     if printed is not None:
         return printed
     # Episodes go through the socket even with shared memory on: each sending session makes a
-    # 16 MiB pool that the replay maps, and at 256 actors the replay held 3 GB of them and
-    # stored 40 episodes/s instead of 830 (bench/bench_scale.py, docs/scaling.md). Weights
-    # still reach the actors through the learner's pool.
+    # 16 MiB pool that the replay maps, so hundreds of actors would cost the replay gigabytes
+    # of mappings and most of its insert rate (docs/scaling.md). Weights still reach the
+    # actors through the learner's pool.
     return run_process("bher-actor", parse_args, argv, _start, _check, shm_send=False)
 
 

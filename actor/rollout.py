@@ -12,7 +12,7 @@ are the same bits whichever process plays it and whichever heads share that proc
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
 
 import numpy as np
@@ -36,7 +36,11 @@ def replicas(heads: Sequence[int]) -> list[int]:
     return out
 
 
-class RolloutWorker:
+class Rollouts:
+    """A policy playing whole episodes on n environments at once, row i by head heads[i]:
+    training episodes (`generate`), warm-up episodes (`warmup`) and evaluations (`evaluate`).
+    It runs in its caller's thread; the environments may step in worker processes."""
+
     def __init__(self, envs: Sequence[GoalEnv] | EnvBatch, policy: Policy, heads: Sequence[int],
                  seed: int, role: Role = "explore", slots: RowSlots | None = None) -> None:
         """`heads`: the head of each row; `seed`: the run's seed, from which each row's
@@ -88,9 +92,14 @@ class RolloutWorker:
         for _ in range(rounds):
             yield self.generate(explore=True, random_actions=True)
 
-    def evaluate(self, rollouts: int) -> float:
-        """Noise-free success rate at the last step, over `rollouts` episodes of every row."""
-        return float(np.mean([self.generate(explore=False).success for _ in range(rollouts)]))
+    def evaluate(self, rollouts: int, between: Callable[[], None] = lambda: None) -> float:
+        """Noise-free success rate at the last step, over `rollouts` episodes of every row;
+        `between()` runs after each (the evaluator answers its queries there)."""
+        success = []
+        for _ in range(rollouts):
+            success.append(self.generate(explore=False).success)
+            between()
+        return float(np.mean(success))
 
     def close(self) -> None:
         self.envs.close()

@@ -33,6 +33,23 @@ from bher.common.types import EnvSpec, Episodes
 log = logging.getLogger("bher.actor")
 
 
+class _StopWord:
+    """The run's stop, published on the bus: `is_set` first takes in what arrived (`poll`), so
+    that a stop is seen at once also by a wait that polls nothing else (an insert's retries,
+    `bus.AnyEvent`), in the process's one thread."""
+
+    def __init__(self, client: _WeightsClient) -> None:
+        self.client, self._set = client, threading.Event()
+
+    def set(self) -> None:
+        self._set.set()
+
+    def is_set(self) -> bool:
+        if not self._set.is_set():
+            self.client.poll()
+        return self._set.is_set()
+
+
 class _WeightsClient:
     """The process's policy weights (a `WeightsFollower`) and the run's stop signal."""
 
@@ -47,11 +64,9 @@ class _WeightsClient:
         self.inbox = bus.Inbox(session)
         self.inbox.subscriber("weights", keys.policy_weights, max_item_bytes=weights_bytes_bound(
             policy.actor.state_dict(), policy.norm.state_dict()))
-        # stop is seen at once, also while an insert is being retried (a tiny message, decoded
-        # in the callback; it only sets an Event)
-        self._control = session.declare_subscriber(keys.control, self._on_control)
+        self.inbox.subscriber("control", keys.control, max_item_bytes=bus.SMALL_MESSAGE_BYTES)
         self.token = session.liveliness().declare_token(keys.alive(role, ident))
-        self.stop_requested = threading.Event()
+        self.stop_requested = _StopWord(self)
         self.errors = 0
 
     @property
@@ -62,23 +77,19 @@ class _WeightsClient:
     def received(self) -> int:
         return self.follower.received
 
-    def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            if decode_control(bytes(sample.payload.to_bytes())) == "stop":
-                self.stop_requested.set()
-        except ProtocolError as exc:
-            self.errors += 1
-            log.warning("ignored bad control message: %s", exc)
-
     def poll(self, timeout: float = 0.0) -> None:
         """Take whatever arrived (waiting up to `timeout` for the first item)."""
         item = self.inbox.get(timeout)
         while item is not None:
+            name, payload = item
             try:
-                self.follower.offer(item[1])
+                if name == "weights":
+                    self.follower.offer(payload)
+                elif decode_control(payload) == "stop":
+                    self.stop_requested.set()
             except ProtocolError as exc:
                 self.errors += 1
-                log.warning("ignored bad weights: %s", exc)
+                log.warning("ignored a bad %s message: %s", name, exc)
             item = self.inbox.get(0.0)
 
     def join(self, stop: threading.Event) -> None:
@@ -99,10 +110,10 @@ class _WeightsClient:
 
     def close(self) -> None:
         self.inbox.close()
-        bus.undeclare_all([self._control, self.token])
+        bus.undeclare_all([self.token])
 
 
-class ActorServer:
+class ActorService:
     """Hosts `heads`: one env per head, stepped in lock-step with one batched policy call."""
 
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
@@ -114,13 +125,13 @@ class ActorServer:
         self.cfg, self.keys, self.session, self.heads = cfg, keys, session, heads
         self.ident, self.sync, self.request_timeout_s = ident, sync, request_timeout_s
         # the head of each env (HER-style: one head, 8 envs), each row its head's streams
-        self.worker = make_explorer(cfg, spec, heads)
-        self.rows = self.worker.heads.tolist()
-        self.policy = self.worker.policy
+        self.rollouts = make_explorer(cfg, spec, heads)
+        self.rows = self.rollouts.heads.tolist()
+        self.policy = self.rollouts.policy
         try:
             self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
         except BaseException:
-            self.worker.close()
+            self.rollouts.close()
             raise
         self.pub_metrics = bus.publisher(session, keys.metrics(f"actor-{ident}"))
         # (seq, episodes, weights version, warm-up?), each resent until acknowledged
@@ -160,7 +171,7 @@ class ActorServer:
         episodes of its rows, inserted as warm-up before any policy episode (they need no
         weights, so they overlap the learner's start)."""
         rounds = self.cfg.warmup_rounds()
-        for episodes in self.worker.warmup(rounds):
+        for episodes in self.rollouts.warmup(rounds):
             if self.warmup_done or stop.is_set():
                 return
             self.unacked.append((self.seq, episodes, -1, True))
@@ -184,13 +195,13 @@ class ActorServer:
                 self.weights.poll()
                 version, received = self.policy.version, self.weights.received
                 t0 = time.perf_counter()
-                episodes = self.worker.generate(explore=True)
+                episodes = self.rollouts.generate(explore=True)
                 play_s = time.perf_counter() - t0
                 self.unacked.append((self.seq, episodes, version, False))
                 self.seq += 1
                 waited = self._insert(stop_any)
                 self.pub_metrics.put(encode_metrics(f"actor-{self.ident}", "episodes", {
-                    "episodes": self.inserted, "env_steps": self.worker.steps,
+                    "episodes": self.inserted, "env_steps": self.rollouts.steps,
                     "steps_per_s": episodes.n_episodes * episodes.horizon / play_s,
                     "train_success": float(episodes.success.mean()), "version": version,
                     "insert_wait_s": waited, "refused": self.refused,
@@ -199,16 +210,17 @@ class ActorServer:
                     self.weights.wait_newer(received, stop_any)
         except InterruptedError:
             pass
-        log.info("actor %s stops after %d episodes (%d unacknowledged)", self.ident,
-                 self.inserted, sum(e.n_episodes for _, e, _, _ in self.unacked))
+        log.info("actor %s stops after %d episodes (%d unacknowledged), weights version %d",
+                 self.ident, self.inserted, sum(e.n_episodes for _, e, _, _ in self.unacked),
+                 self.policy.version)
 
     def close(self) -> None:
-        self.worker.close()
+        self.rollouts.close()
         self.weights.close()
         bus.undeclare_all([self.pub_metrics])
 
 
-class EvaluatorServer:
+class EvaluatorService:
     """After each epoch: every head, no noise, n_test_rollouts episodes; success at the end."""
 
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
@@ -216,8 +228,8 @@ class EvaluatorServer:
         self.cfg = cfg
         # env_workers spreads the evaluation's simulators over this process and workers: its
         # 80 episodes an epoch (goal-reaching presets) are more env steps than training's
-        self.worker = make_evaluator(cfg, spec, cfg.env_workers_for(cfg.cycle_episodes()))
-        self.policy = self.worker.policy
+        self.rollouts = make_evaluator(cfg, spec, cfg.env_workers_for(cfg.cycle_episodes()))
+        self.policy = self.rollouts.policy
         try:
             self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
                                           keep_epoch_weights=True)
@@ -225,58 +237,51 @@ class EvaluatorServer:
             self._queries = bus.Inbox(session, maxsize=64)
             self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
         except BaseException:
-            self.worker.close()  # stops any env workers
+            self.rollouts.close()  # stops any env workers
             raise
         # Every result so far, for a learner that missed publications (it was restarting).
         self.results: dict[int, tuple[float, str]] = {}  # epoch: (success, learner instance)
         self.current: int | None = None
-        self._lock = threading.Lock()
-        self._serving = threading.Event()
-        self._server = threading.Thread(target=self._serve, name="evaluations", daemon=True)
-        self._server.start()
 
-    def _serve(self) -> None:
-        """Answer evaluations queries at once, also while an evaluation is running."""
-        while not self._serving.is_set():
-            item = self._queries.get(timeout=0.2)
-            if item is None:
-                continue
-            with self._lock:
-                pending = [w.epoch for w in list(self.weights.epoch_weights)]
-                if self.current is not None:
-                    pending.append(self.current)
-                payload = encode_evaluations(dict(self.results), pending)
+    def serve_queries(self) -> None:
+        """Answer the evaluations queries that arrived: called between episodes, and while
+        no evaluation runs, by the evaluator's one thread."""
+        item = self._queries.get(timeout=0.0)
+        while item is not None:
+            pending = [w.epoch for w in self.weights.epoch_weights]
+            if self.current is not None:
+                pending.append(self.current)
             try:
                 if not bus.refuse_oversized(item[1]):  # the payload is ignored, but bounded
-                    bus.reply(item[1], payload)
-            except Exception as exc:  # a vanished querier must not stop this thread
+                    bus.reply(item[1], encode_evaluations(dict(self.results), pending))
+            except Exception as exc:  # a vanished querier must not stop the evaluator
                 log.warning("could not answer an evaluations query: %s", exc)
+            item = self._queries.get(timeout=0.0)
 
     def run(self, stop: threading.Event) -> None:
         stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
         log.info("evaluator waiting for the end of each epoch")
         while not stop_any.is_set():
-            self.weights.poll(timeout=0.2)
+            self.weights.poll(timeout=0.1)
+            self.serve_queries()
             while self.weights.epoch_weights and not stop_any.is_set():
-                with self._lock:
-                    w = self.weights.epoch_weights.popleft()
-                    self.current = w.epoch
+                w = self.weights.epoch_weights.popleft()
+                self.current = w.epoch
                 self.policy.load_weights(w.params, w.norm, w.version)
                 t0 = time.perf_counter()
-                success = self.worker.evaluate(self.cfg.n_test_rollouts)
-                with self._lock:
-                    self.results[w.epoch] = (success, w.instance)
-                    self.current = None
+                success = self.rollouts.evaluate(self.cfg.n_test_rollouts,
+                                                 between=self.serve_queries)
+                self.results[w.epoch] = (success, w.instance)
+                self.current = None
                 self.pub.put(encode_metrics("evaluator", "eval", {
                     "epoch": w.epoch, "version": w.version, "success_rate": success,
                     "eval_s": time.perf_counter() - t0}))
                 log.info("epoch %d (weights %d): success %.3f", w.epoch, w.version, success)
+                self.weights.poll()
 
     def close(self) -> None:
-        self._serving.set()
-        self._server.join(timeout=2.0)
         self._queries.close()
-        self.worker.close()
+        self.rollouts.close()
         self.weights.close()
         bus.undeclare_all([self.pub])
 

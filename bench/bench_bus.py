@@ -1,25 +1,27 @@
 """The cost of the bus: the replay over Zenoh on loopback, shared memory on and off.
 
 Run by hand:  python bench/bench_bus.py [--inserts 40] [--samples 200] [--updates 60]
+                                       [--settings on-none off-none on-fsync] [--actor-epochs 2]
 
-For each setting a fresh in-process router and a `bher-replay` process (FetchReach, K = 8,
-B = 256, rate limiter opened wide so nothing waits) are started, then this process measures:
+For each setting (`--settings`: shared memory on or off, episode log none or fsynced) a fresh
+in-process router and a `bher-replay` process (FetchReach, K = 8, B = 256, rate limiter opened
+wide so nothing waits) are started, then this process measures:
 - insert throughput: inserts of 8 FetchReach episodes (400 transitions) each, acknowledged;
 - sample latency: one K x B = 8 x 256 minibatch per query, p50 and p99;
 - learner updates/s: sample over the bus + decode + the batched update, against the same
   update loop fed from an in-memory ReplayCore (the ratio is the bus's cost).
-Then a short `bher run --env FetchReach` measures the actors' env steps/s inside the
-distributed run against the raw environment with random actions.
+Then a short `bher run --env FetchReach` (`--actor-epochs`, 0 to skip it) measures the actors'
+env steps/s inside the distributed run against the raw environment with random actions.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -30,13 +32,29 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_batch, encode_insert, encode_sample_request
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.ddpg import MultiHeadDDPG
 from bher.replay.core import ReplayCore
 
 K, B, T, E = 8, 256, 50, 8
+SETTINGS = {"on-none": (True, False), "off-none": (False, False), "on-fsync": (True, True)}
+"""(shared memory, durable episode log) by name."""
+
+
+class _Exited:
+    """A stop event for request_until_served that is set once `proc` has exited, so that a
+    replay that dies at start-up ends the bench instead of being waited for forever."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+
+    def is_set(self) -> bool:
+        return self.proc.poll() is not None
+
+    def wait(self, seconds: float) -> None:
+        time.sleep(seconds)
 
 
 def episodes(spec: EnvSpec, rng: np.random.Generator) -> Episodes:
@@ -59,14 +77,17 @@ def bus_round(shm: bool, persist: bool, spec: EnvSpec,
     session = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                               multicast=False, shm=None if shm else False))
     keys, rng, out = Keys("bench"), np.random.default_rng(0), {}
-    stop = threading.Event()
+    exited = _Exited(replay)
     try:
         payloads = [encode_insert("bench", "b", i, list(range(E)), episodes(spec, rng), 0)
                     for i in range(args.inserts + 2)]
-        bus.request_until_served(session, keys.insert("bench"), payloads[0], 30.0, stop, "replay",
-                                 _quiet())
-        bus.request_until_served(session, keys.insert("bench"), payloads[1], 30.0, stop, "replay",
-                                 _quiet())
+        try:
+            for p in payloads[:2]:
+                bus.request_until_served(session, keys.insert("bench"), p, 30.0, exited,
+                                         "replay", _quiet())
+        except InterruptedError:
+            raise SystemExit(f"bher-replay exited ({replay.returncode}) before it answered: "
+                             f"{shlex.join(cmd)}") from None
         t0, key = time.perf_counter(), keys.insert("bench")
         for p in payloads[2:]:
             assert decode(bus.request(session, key, p, 30.0))["type"] == "insert_ok"
@@ -99,7 +120,7 @@ def bus_round(shm: bool, persist: bool, spec: EnvSpec,
 
 
 def memory_updates(spec: EnvSpec, env, args: argparse.Namespace) -> float:
-    cfg = resolve(build_config("FetchReach", overrides={"batch_size": B}), T)
+    cfg = with_derived(build_config("FetchReach", overrides={"batch_size": B}), T)
     core = ReplayCore(cfg, spec, env.compute_reward, 0)
     rng = np.random.default_rng(0)
     for _ in range(args.inserts + 2):
@@ -144,12 +165,15 @@ def main() -> None:
     p.add_argument("--inserts", type=int, default=40)
     p.add_argument("--samples", type=int, default=200)
     p.add_argument("--updates", type=int, default=60)
-    p.add_argument("--actor-epochs", type=int, default=2)
+    p.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS),
+                   help="the rounds, each named shared memory-episode log")
+    p.add_argument("--actor-epochs", type=int, default=2,
+                   help="epochs of the bher run that measures the actors (0: skip it)")
     args = p.parse_args()
     torch.set_num_threads(1)
     env = make_env("FetchReach")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    settings = [(True, False), (False, False), (True, True)]  # (shm, durable episode log)
+    settings = [SETTINGS[name] for name in args.settings]
     rows = {s: bus_round(*s, spec, args) for s in settings}
     mem = memory_updates(spec, env, args)
     print(f"\nreplay over Zenoh on loopback, FetchReach, K x B = {K} x {B} "
@@ -162,6 +186,8 @@ def main() -> None:
               f"{r['insert_tr_s']:>12.0f} {r['p50_ms']:>14.2f} "
               f"{r['p99_ms']:>14.2f} {r['bus_upd_s']:>10.1f} {mem:>13.1f} "
               f"{r['bus_upd_s'] / mem:>6.2f}")
+    if args.actor_epochs < 1:
+        return
     raw, per_env = actor_round(env, args.actor_epochs)
     print("\nactor env steps/s inside `bher run --env FetchReach` (one actor process, 4 heads "
           "in lock-step), against one raw env with random actions")

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from bher.actor.build import make_evaluator
-from bher.common.config.settings import from_dict, resolve
+from bher.common.config.settings import from_dict, with_derived
 from bher.common.envs.gym_goal import register_robotics
 from bher.common.envs.registry import entry, spec_for
 from bher.learner.build import make_learner
@@ -62,7 +62,7 @@ def success_by_finger(path: str, episodes: int) -> dict[str, list[float]]:
     if cfg.env != "HandReach":
         raise SystemExit(f"{path} is a {cfg.env} run, not HandReach")
     spec = spec_for(cfg.env)
-    cfg = resolve(cfg, spec.horizon)
+    cfg = with_derived(cfg, spec.horizon)
     loop = make_learner(cfg, spec)
     loop.agent.load_state_dict(state["agent"])
     cfg.seed = GOAL_SEED  # the evaluator's env streams: the same for every run's checkpoint

@@ -1,6 +1,7 @@
 """Hardening figures: what no input and no crash may do to a run.
 
 Run by hand:  python bench/bench_hardening.py [--rounds 6] [--fuzz 10000] [--load 2]
+                                             [--no-run]
 
 1. kill -9 rounds: a `bher-replay` with a data directory under three concurrent writers (each
    resends an insert until it is acknowledged, as actors do) is killed with SIGKILL at random
@@ -14,6 +15,8 @@ Run by hand:  python bench/bench_hardening.py [--rounds 6] [--fuzz 10000] [--loa
    inserts (each refused as too large before Python copies it).
 4. Ctrl-C: with `--load` busy processes on the machine, the seconds from SIGINT to the exit of
    `bher run` and all its children.
+
+`--no-run` measures 1 only: 2 to 4 need a `bher run` that trains for two epochs.
 """
 
 from __future__ import annotations
@@ -344,14 +347,19 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=6, help="kill -9 rounds")
     p.add_argument("--fuzz", type=int, default=10_000, help="fuzzed messages per key")
     p.add_argument("--load", type=int, default=2, help="busy processes during Ctrl-C")
+    p.add_argument("--no-run", action="store_true",
+                   help="the kill -9 rounds only (no bher run: no fuzz, memory or Ctrl-C figures)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
         kill = kill_rounds(args.rounds, Path(tmp))
-        fuzz = fuzz_run(args.fuzz, Path(tmp), args.load)
+        fuzz = None if args.no_run else fuzz_run(args.fuzz, Path(tmp), args.load)
     print("| figure | value |\n|---|---|")
     print(f"| kill -9 rounds of the replay (3 writers) | {kill['rounds']} |")
     print(f"| episodes acknowledged / restored / lost | {kill['acked']} / {kill['restored']} / "
           f"{kill['lost']} |")
+    if fuzz is None:
+        print("\nrestored after each round:", kill["restored_per_round"])
+        return 0 if kill["lost"] == 0 else 1
     print(f"| fuzzed messages per key | {min(fuzz['sent_per_key'].values())} at each of "
           f"{len(fuzz['sent_per_key'])} targets ({fuzz['fuzz_s']} s) |")
     print(f"| processes alive after the fuzz | {fuzz['children_alive']} of "

@@ -242,6 +242,11 @@ class _ScheduledEvaluation:
         self.clock, self.result = clock, result
         self.next = spec.eval_every
 
+    @property
+    def policy(self) -> Any:
+        """The inner evaluator's: the trainer loads each version's weights into it."""
+        return self.inner.policy
+
     def evaluate(self, rollouts: int) -> float:
         steps = int(self.explorer.steps)
         if steps < self.next and steps < self.last:
@@ -539,6 +544,8 @@ def main(argv: list[str] | None = None) -> None:
     print(report(results, args, header))
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in results], indent=1))
+    if any(r.error for r in results):
+        sys.exit(1)  # the report lists them; a failed run must not read as a measurement
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ from bher.common.nets.device import precision_context
 from bher.common.types import Batch
 from bher.learner.checkpoint import load_checkpoint_file
 from bher.learner.ddpg import MultiHeadDDPG, _grads
-from bher.replay.relabel import sample_future
 from bher.replay.scorer import score
 
 CPU = torch.device("cpu")
@@ -108,8 +107,7 @@ def run(trainer: SyncTrainer, state: dict, args: argparse.Namespace) -> None:
     print(f"{cfg.env}, epoch {state.get('epoch')}, {replay.inserted} episodes of its policy; "
           f"minibatches of {cfg.agent.heads} x {cfg.batch_size}\n")
 
-    tr = sample_future(replay.original, args.transitions, cfg.replay.replay_k,
-                       replay.reward_fn, replay.rng)
+    tr = replay.draw(args.transitions)
     v32 = score(agent.critic, agent.norm, tr, CPU, "float32")
     v16 = score(agent.critic, agent.norm, tr, CPU, "bfloat16")
     rel = np.abs(v16 - v32) / np.maximum(v32, 1e-12)

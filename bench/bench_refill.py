@@ -32,7 +32,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from bher.common.bus.messages import InsertRequest
-    from bher.common.config.settings import build_config, resolve, rows_for
+    from bher.common.config.settings import build_config, rows_for, with_derived
     from bher.common.envs.registry import make_env, spec_for
     from bher.common.nets.policy import make_critic
     from bher.common.types import Episodes
@@ -40,7 +40,7 @@ def main() -> None:
 
     spec = spec_for(args.env)
     env = make_env(args.env)
-    cfg = resolve(build_config(args.env, overrides={"random_init": 0}), spec.horizon)
+    cfg = with_derived(build_config(args.env, overrides={"random_init": 0}), spec.horizon)
     rng = np.random.default_rng(0)
     rows = rows_for(list(range(cfg.agent.heads)), cfg)
     t = spec.horizon

@@ -15,14 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bher.common.app.trainer import resolve
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
 from bher.common.config import memory
-from bher.common.config.settings import build_config
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env, spec_for
 from bher.common.types import Episodes
-from bher.replay.service import ReplayServer
+from bher.replay.service import ReplayService
 
 
 def rss_mb() -> float:
@@ -54,16 +53,16 @@ def main() -> None:
     args = ap.parse_args()
     env = make_env(args.env)  # for compute_reward
     spec = spec_for(args.env)
-    cfg = resolve(build_config(args.env), spec.horizon)
+    cfg = with_derived(build_config(args.env), spec.horizon)
     t, o, g, a = spec.horizon, spec.obs_dim, spec.goal_dim, spec.act_dim
     router, endpoint = bus.open_router()
     session = bus.open_session(bus.BusOptions(mode="client", connect=[endpoint],
                                               multicast=False))
     data = Path(tempfile.mkdtemp(prefix="bher-memory-"))
 
-    def server(name: str, data_dir: Path) -> ReplayServer:
-        return ReplayServer(cfg, spec, env.compute_reward, session, Keys(name),
-                            tolerance=1e9, data_dir=data_dir, checkpoint_s=1e9)
+    def server(name: str, data_dir: Path) -> ReplayService:
+        return ReplayService(cfg, spec, env.compute_reward, session, Keys(name),
+                             tolerance=1e9, data_dir=data_dir, checkpoint_s=1e9)
 
     first = server("a", data / "a")
     base = rss_mb()

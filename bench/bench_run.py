@@ -2,6 +2,7 @@
 
 Run by hand:  python bench/bench_run.py [--env FetchReach] [--seeds 3] [--epochs 15]
                                         [--actors 2] [--precision float32] [--no-preload]
+                                        [--cycles N] [--test-rollouts N]
 
 Each seed runs `bher train` (the one-process runner, torch's default threads) and then `bher run`
 (router, replay, learner, 2 actors, evaluator as processes, 1 torch thread each), one at a
@@ -12,6 +13,8 @@ what a user waits. "s to the end" adds the stop (checkpoints, bher run's plot).
 `--no-preload` starts each of bher run's processes in its own interpreter instead of forking
 them from bher run's fork server. The table gives per-seed figures, medians and the
 ratio run/train (issue target: <= 1.2) and, for bher run, the CPU seconds of each process.
+`--cycles` and `--test-rollouts` shrink the preset's epoch (n_cycles, n_test_rollouts) for a
+smoke test; the figures above are the preset's.
 """
 
 from __future__ import annotations
@@ -89,7 +92,13 @@ def main() -> None:
     p.add_argument("--sync", action="store_true", help="bher run --sync (lock-step)")
     p.add_argument("--no-preload", action="store_true",
                    help="bher run's processes each in their own interpreter (no fork server)")
+    p.add_argument("--cycles", type=int, default=None,
+                   help="cycles per epoch (n_cycles; default: the preset's)")
+    p.add_argument("--test-rollouts", type=int, default=None,
+                   help="evaluation rollouts per epoch (n_test_rollouts; default: the preset's)")
     args = p.parse_args()
+    shrink = {k: v for k, v in (("n_cycles", args.cycles),
+                                ("n_test_rollouts", args.test_rollouts)) if v is not None}
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_run-") as tmp:
         for seed in range(args.seeds):
@@ -98,7 +107,7 @@ def main() -> None:
                         "preload": not args.no_preload, "overrides": {
                             "epochs": args.epochs, "seed": seed,
                             "out": str(Path(tmp) / f"{how}-{seed}"),
-                            "agent": {"precision": args.precision}}}
+                            "agent": {"precision": args.precision}, **shrink}}
                 reached, wall, total, cpu = timed(how, spec)
                 rows.append((how, seed, reached, wall, total, cpu))
                 print(f"{how} seed {seed}: epoch {reached}, {wall or 0:.1f} s to 0.9, "

@@ -198,12 +198,12 @@ class Learner:
                  update_ms: float = 0.0, prefetch: int = 1) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
-        from bher.common.config.settings import build_config, resolve
+        from bher.common.config.settings import build_config, with_derived
         from bher.common.envs.registry import spec_for
         from bher.learner.build import make_learner
 
         self.cfg, self.spec, self.keys = build_config(env), spec_for(env), Keys("bench")
-        resolve(self.cfg, self.spec.horizon)
+        self.cfg = with_derived(self.cfg, self.spec.horizon)
         self.session = _connect(endpoint, time.time() + 60)
         self.agent = make_learner(self.cfg, self.spec).agent
         self.pub_policy = bus.publisher(self.session, self.keys.policy_weights)

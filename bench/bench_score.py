@@ -2,6 +2,7 @@
 
 Run by hand:  python bench/bench_score.py [--rows 81920] [--threads 0 1] [--repeats 7]
                                           [--chunks 256 1024 4096]
+                                          [--precision float32 bfloat16]
 
 HandReach's dimensions and the preset's network (K = 8, 256 wide): the refill scores
 batch x updates x K = 81 920 transitions per cycle. For each precision and torch thread
@@ -48,6 +49,8 @@ def main() -> None:
                    help="torch threads (0: torch's default)")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--chunks", type=int, nargs="+", default=[256, 1024, 4096])
+    p.add_argument("--precision", nargs="+", default=["float32", "bfloat16"],
+                   choices=("float32", "bfloat16"))
     args = p.parse_args()
     cfg = AgentConfig(heads=8)
     torch.manual_seed(0)
@@ -70,7 +73,7 @@ def main() -> None:
     chunk_cols = " | ".join(f"chunk {c}" for c in args.chunks)
     print(f"| precision | torch threads | plain | {chunk_cols} | ratio (best chunk) |")
     print("|---|---|---|" + "---|" * (len(args.chunks) + 1))
-    for precision in ("float32", "bfloat16"):
+    for precision in args.precision:
         for threads in args.threads:
             torch.set_num_threads(threads or DEFAULT_THREADS)
             with precision_context(cpu, precision):

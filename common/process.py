@@ -1,6 +1,7 @@
 """What every bus process shares: its command line, logging, signals, and the session (the
-process bootstrap, above the transport in `bher.common.bus`: it resolves the configuration and
-the environment's dimensions, and sets torch's threads).
+process bootstrap, above the transport in `bher.common.bus`: it resolves the run with
+`bher.common.config.run.resolve_run`, as `bher train` and `bher run` do, and sets torch's
+threads).
 
 Each entry point (bher-replay, bher-learner, bher-actor) adds its own options and passes a
 `start` function that builds its server from the resolved pieces.
@@ -16,9 +17,9 @@ import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, NamedTuple
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
-import torch
 import tyro
 
 from bher.common.bus import session as bus
@@ -26,18 +27,27 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.parent import PARENT_ENV, watch_parent
 from bher.common.bus.shm import prune_after_exit, prune_orphans
 from bher.common.config.flags import Config, ConfigFile, Flag, NoShm
+from bher.common.config.run import Run, resolve_run
 from bher.common.config.settings import ConfigError, TrainConfig
-from bher.common.config.settings import resolve as resolve_derived
 from bher.common.envs.base import UnknownEnvironmentError
-from bher.common.envs.registry import spec_for
 from bher.common.types import EnvSpec
 
 
-class Context(NamedTuple):
+@dataclass(frozen=True)
+class Context:
+    """What a bus process's `start` gets: its options, its resolved run and its keys."""
+
     args: Any
-    cfg: TrainConfig
-    spec: EnvSpec
+    run: Run
     keys: Keys
+
+    @property
+    def cfg(self) -> TrainConfig:
+        return self.run.cfg
+
+    @property
+    def spec(self) -> EnvSpec:
+        return self.run.spec
 
 
 def _from_env(name: str) -> Callable[[], str | None]:
@@ -116,13 +126,13 @@ def bus_options(args: BusFlags, shm_send: bool | None = None,
                           max_message_bytes=max_message_bytes)
 
 
-def resolve(args: Any) -> Context:
-    """The configuration with its derived values, and the environment's dimensions: known
-    without a simulator for every registry entry, so a learner builds none (an actor builds
-    its own environments, the replay one for its compute_reward)."""
-    cfg = args.cfg
-    spec = spec_for(cfg.env, packages=cfg.env_packages)
-    return Context(args, resolve_derived(cfg, spec.horizon), spec, Keys(args.bus.run))
+def _context(args: Any) -> Context:
+    """The run as every entry point resolves it; a bus process's run directory defaults to
+    runs/<run name> and its torch threads to 1 (many processes share few cores). The
+    environment's dimensions need no simulator for a registry entry, so a learner builds none
+    (an actor builds its own environments, the replay one for its compute_reward)."""
+    run = resolve_run(args.cfg, default_dir=Path("runs") / args.bus.run, default_threads=1)
+    return Context(args, run, Keys(args.bus.run))
 
 
 def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[str] | None,
@@ -148,12 +158,11 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     log = logging.getLogger(f"bher.{name}")
     try:
-        ctx = resolve(args)
+        ctx = _context(args)
     except (ConfigError, UnknownEnvironmentError, ValueError) as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
-    # a bus process defaults to one torch thread: many processes share few cores
-    torch.set_num_threads(ctx.cfg.torch_threads or 1)
+    ctx.run.set_threads()
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import importlib.metadata
 import platform
-import random
 import zlib
 
 import numpy as np
-import torch
 
 LIBRARIES = ("torch", "numpy", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco",
              "eclipse-zenoh")
@@ -23,12 +21,6 @@ def library_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             out[name] = "not installed"
     return out
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 StreamKey = str | int

@@ -8,6 +8,8 @@ served, and none overtakes a parked one), so under `--sync` the learner's k-th u
 the k-th draw whatever W is: B_h does not change within a cycle, and the replay holds a
 request for the next cycle until that cycle's refill is in. A request answered 'busy' (held
 back longer than the replay's park time) or not answered is sent again, behind the others.
+Before each minibatch and while one is awaited, `idle(seconds)` runs: the learner answers its
+own queries there, in its one thread.
 
 W - 1 minibatches may be drawn and never used when the learner stops: a learner that resumes
 from its checkpoint asks for them again, so each restart lets it run up to W - 1 minibatches
@@ -34,6 +36,10 @@ from bher.learner.loop import Sample
 
 log = logging.getLogger("bher.learner")
 
+IDLE_SLICE_S = 0.002
+"""How long `idle` may hold the wait for a minibatch's reply at a time: its reply is taken at
+most this late."""
+
 
 class BusReplay:
     """Sample requests to the replay service, W in flight, resent while it is busy or away
@@ -41,12 +47,13 @@ class BusReplay:
 
     def __init__(self, session: zenoh.Session, keys: Keys, spec: EnvSpec, ident: str,
                  timeout_s: float, stop: Any, version: Callable[[], int] = lambda: -1,
-                 prefetch: int = DEFAULT_PREFETCH) -> None:
+                 prefetch: int = DEFAULT_PREFETCH,
+                 idle: Callable[[float], None] = time.sleep) -> None:
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1 (requests in flight), got {prefetch}")
         self.session, self.keys, self.spec, self.ident = session, keys, spec, ident
         self.timeout_s, self.stop, self.version = timeout_s, stop, version
-        self.prefetch = prefetch
+        self.prefetch, self.idle = prefetch, idle
         self._flight: deque[Any] = deque()  # the replies of each request, oldest first
         self._reason = ""
         self.waited_s = 0.0  # the learner's time blocked on a minibatch, in all
@@ -59,8 +66,16 @@ class BusReplay:
         self._flight.append(replies)
 
     def _first_reply(self, replies: Any) -> dict[str, Any] | None:
-        """The decoded reply, or None when none came (absent, or past the timeout)."""
-        for reply in replies:
+        """The decoded reply, or None when none came (absent, or past the timeout); `idle`
+        runs while it is awaited."""
+        while True:
+            try:
+                reply = replies.try_recv()
+            except zenoh.ZError:  # closed: every reply is in (none, if no replay is up)
+                return None
+            if reply is None:
+                self.idle(IDLE_SLICE_S)
+                continue
             if reply.ok is not None:
                 return decode(bytes(reply.ok.payload.to_bytes()))
             raw = bytes(reply.err.payload.to_bytes())
@@ -77,7 +92,6 @@ class BusReplay:
                 return None
             # e.g. a replay configured with another K
             raise ValueError(f"the replay refused the sample request: {code}: {text}")
-        return None
 
     def _say(self, reason: str) -> None:
         if reason != self._reason:
@@ -85,6 +99,7 @@ class BusReplay:
             self._reason = reason
 
     def sample(self, heads: int, batch_size: int) -> Sample:
+        self.idle(0.0)  # between updates: what arrived meanwhile
         t0 = time.monotonic()
         while not self.stop.is_set():
             while len(self._flight) < self.prefetch:

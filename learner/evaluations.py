@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -21,44 +20,38 @@ Row = dict[str, Any]
 
 
 class EvaluationBook:
-    """Rows of closed epochs waiting for their success rate, and the rates already in. The
-    learner's inbox thread records results while its training thread writes rows: every
-    access to the results goes through one lock."""
+    """Rows of closed epochs waiting for their success rate, and the rates already in (the
+    learner's one thread records the results and writes the rows)."""
 
     def __init__(self, instance: str) -> None:
         self.instance = instance  # this learner process: results for its weights count
         self.pending: dict[int, Row] = {}
         self.results: dict[int, float] = {}
-        self._lock = threading.Lock()
 
     def close_epoch(self, epoch: int, row: Row) -> None:
         self.pending[epoch] = row
 
     def record(self, epoch: int, success_rate: float) -> None:
         """A result the evaluator published (its epoch already checked against the run's)."""
-        with self._lock:
-            self.results[epoch] = success_rate
+        self.results[epoch] = success_rate
 
     def take(self, results: dict[int, tuple[float, str]]) -> None:
         """Results the evaluator answered with (epoch: (rate, learner instance)). One counts
         for an epoch this learner will not train again (its row waits here: closed before the
         checkpoint) or for weights of this learner process; the others are results of
         training that a restart undid."""
-        with self._lock:
-            for epoch, (rate, instance) in results.items():
-                if epoch not in self.results and (epoch in self.pending
-                                                  or instance == self.instance):
-                    self.results[epoch] = rate
+        for epoch, (rate, instance) in results.items():
+            if epoch not in self.results and (epoch in self.pending
+                                              or instance == self.instance):
+                self.results[epoch] = rate
 
     def missing(self) -> set[int]:
         """Epochs whose row waits without a result."""
-        with self._lock:
-            return set(self.pending) - set(self.results)
+        return set(self.pending) - set(self.results)
 
     def late(self, epoch: int, lag: int) -> list[int]:
         """Rows more than `lag` epochs behind `epoch` still without a result."""
-        with self._lock:
-            return [e for e in self.pending if e <= epoch - lag and e not in self.results]
+        return [e for e in self.pending if e <= epoch - lag and e not in self.results]
 
     def ready_rows(self, final: bool = False) -> list[Row]:
         """The rows, in epoch order, whose result is in, each with its `success_rate`; with
@@ -67,8 +60,7 @@ class EvaluationBook:
         out = []
         while self.pending:
             epoch = min(self.pending)
-            with self._lock:
-                success = self.results.get(epoch)
+            success = self.results.get(epoch)
             if success is None and not final:
                 break
             row = self.pending.pop(epoch)
@@ -78,13 +70,11 @@ class EvaluationBook:
 
     def state(self) -> tuple[dict[int, Row], dict[int, float]]:
         """What a checkpoint keeps: the waiting rows and the results."""
-        with self._lock:
-            return dict(self.pending), dict(self.results)
+        return dict(self.pending), dict(self.results)
 
     def load(self, pending: dict[int, Row], results: dict[int, float]) -> None:
-        with self._lock:
-            self.pending = dict(pending)
-            self.results.update(results)
+        self.pending = dict(pending)
+        self.results.update(results)
 
 
 def reconcile_metrics(path: Path, epoch: int, pending: dict[int, Row]) -> dict[int, Row]:

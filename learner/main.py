@@ -42,33 +42,31 @@ class LearnerArgs(ProcessArgs):
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     from bher.common.config.record import prepare_run_dir
-    from bher.common.nets.device import resolve_device
-    from bher.learner.service import LearnerServer
+    from bher.learner.service import LearnerService
 
     args = ctx.args
     if args.prefetch < 1:
         raise ConfigError(f"--prefetch must be >= 1 (requests in flight), got {args.prefetch}")
-    run_dir = Path(ctx.cfg.out or f"runs/{args.bus.run}")
+    run_dir = ctx.run.run_dir
     # a resumed run keeps its record, and so does a run whose launcher wrote the config file
     # this learner reads (bher run)
     own = args.config is not None and Path(args.config).resolve() == (
         run_dir / "config.toml").resolve()
     prepare_run_dir(ctx.cfg, run_dir, keep=args.resume or own)
-    device = resolve_device(ctx.cfg.agent.device)
-    server = LearnerServer(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
-                           device=str(device), eval_wait_s=args.eval_wait,
-                           tensorboard=not args.no_tensorboard,
-                           checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag,
-                           publish_every_s=args.publish_every, prefetch=args.prefetch)
+    service = LearnerService(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
+                             device=str(ctx.run.device), eval_wait_s=args.eval_wait,
+                             tensorboard=not args.no_tensorboard,
+                             checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag,
+                             publish_every_s=args.publish_every, prefetch=args.prefetch)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
-        server.load_checkpoint(checkpoint)
+        service.load_checkpoint(checkpoint)
     try:
-        server.run(stop)
+        service.run(stop)
         if not stop.is_set():
-            server.announce_stop()  # training is over: actors, evaluator and replay may go
+            service.announce_stop()  # training is over: actors, evaluator and replay may go
     finally:
-        server.close()
+        service.close()
 
 
 def parse_args(argv: list[str]) -> LearnerArgs:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,11 +15,17 @@ METRIC_COLUMNS = [
 ]
 
 
-def epoch_line(row: dict[str, Any]) -> str:
-    """The line each runner prints when an epoch's row is complete."""
-    return (f"epoch {row['epoch']}: success {row['success_rate']:.3f}  env steps "
-            f"{row['env_steps']}  updates {row['updates']}  {row['env_steps_per_s']:.0f} "
-            f"steps/s  {row['updates_per_s']:.1f} updates/s")
+_LINE_FIELDS = (("env_steps", "env steps {:.0f}"), ("updates", "updates {:.0f}"),
+                ("env_steps_per_s", "{:.0f} steps/s"), ("updates_per_s", "{:.1f} updates/s"))
+
+
+def epoch_line(row: Mapping[str, Any], *extra: str) -> str:
+    """The one line every runner prints when an epoch's row has its evaluation (`bher train`,
+    the learner's log, `bher run`): its epoch and success, then those of its counters and
+    rates it has, then `extra` (what only that runner knows, e.g. `bher run`'s CPU shares)."""
+    parts = [f"epoch {int(row['epoch'])}: success {float(row['success_rate']):.3f}"]
+    parts += [fmt.format(row[key]) for key, fmt in _LINE_FIELDS if key in row]
+    return "  ".join([*parts, *(e for e in extra if e)])
 
 
 class MetricsLog:

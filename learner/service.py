@@ -10,6 +10,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import torch
 import zenoh
@@ -39,7 +40,7 @@ from bher.learner.publisher import WeightsPublisher
 log = logging.getLogger("bher.learner")
 
 
-class LearnerServer:
+class LearnerService:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
                  eval_wait_s: float = 300.0, request_timeout_s: float = 10.0,
@@ -78,39 +79,39 @@ class LearnerServer:
         self.inbox.subscriber("eval", keys.metrics("evaluator"), max_item_bytes=small)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
-        self._server = threading.Thread(target=self._serve_inbox, name="learner-inbox",
-                                        daemon=True)
-        self._server_stop = threading.Event()
-        self._server.start()
 
-    # -- the side thread: latest weights for late joiners, eval results, stop ----------------
+    # -- the one loop's queries and messages: weights for late joiners, results, stop ---------
 
-    def _serve_inbox(self) -> None:
-        while not self._server_stop.is_set():
-            item = self.inbox.get(timeout=0.1)
-            if item is None:
-                continue
-            name, obj = item
-            try:
-                if name in ("policy", "critic"):
-                    if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
-                        continue
-                    latest = self.publisher.latest  # the newest version encoded
-                    payload = latest[0 if name == "policy" else 1] if latest else None
-                    if payload is None:
-                        bus.reply_error(obj, encode("error", {"code": "not_ready",
-                                                              "error": "no weights yet"}))
-                    else:
-                        bus.reply(obj, payload)
-                elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
-                    _, event, values = decode_metrics(obj, "evaluator")
-                    epoch = int(values["epoch"]) if event == "eval" else 0  # checked by decode
-                    if 1 <= epoch <= self.cfg.epochs:  # bounded: only this run's epochs
-                        self.book.record(epoch, float(values["success_rate"]))
-                elif name == "control" and decode_control(obj) == "stop":
-                    self.stop_requested.set()
-            except Exception as exc:  # no message may stop this thread
-                log.warning("ignored a bad %s message: %s", name, exc)
+    def serve_inbox(self, timeout: float = 0.0) -> None:
+        """Answer what arrived (waiting up to `timeout` for the first item): called by the
+        training loop between updates, and while it waits for a minibatch or an evaluation,
+        so that one thread does all of the learner's work (Sample Factory's event loop)."""
+        item = self.inbox.get(timeout=timeout)
+        while item is not None:
+            self._handle(*item)
+            item = self.inbox.get(timeout=0.0)
+
+    def _handle(self, name: str, obj: Any) -> None:
+        try:
+            if name in ("policy", "critic"):
+                if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
+                    return
+                latest = self.publisher.latest  # the newest version encoded
+                payload = latest[0 if name == "policy" else 1] if latest else None
+                if payload is None:
+                    bus.reply_error(obj, encode("error", {"code": "not_ready",
+                                                          "error": "no weights yet"}))
+                else:
+                    bus.reply(obj, payload)
+            elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
+                _, event, values = decode_metrics(obj, "evaluator")
+                epoch = int(values["epoch"]) if event == "eval" else 0  # checked by decode
+                if 1 <= epoch <= self.cfg.epochs:  # bounded: only this run's epochs
+                    self.book.record(epoch, float(values["success_rate"]))
+            elif name == "control" and decode_control(obj) == "stop":
+                self.stop_requested.set()
+        except Exception as exc:  # no message may stop the learner
+            log.warning("ignored a bad %s message: %s", name, exc)
 
     # -- weights ------------------------------------------------------------------------------
 
@@ -160,7 +161,7 @@ class LearnerServer:
         start = time.perf_counter() - self.wall_offset
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
                            self.request_timeout_s, stop_any, lambda: self.version,
-                           self.prefetch)
+                           self.prefetch, idle=self.serve_inbox)
         lockstep = self._replay_is_lockstep(stop_any)
         self.publisher.every = lockstep  # lock-step: every version goes out, in order
         if self.publish_every_s > 0 and lockstep:
@@ -254,7 +255,7 @@ class LearnerServer:
             if not said:
                 log.info("waiting for the actors' warm-up episodes (%d) in the replay", quota)
                 said = True
-            time.sleep(0.1)
+            self.serve_inbox(0.1)
         if not stop.is_set():
             log.warning("no complete warm-up in the replay after %.0f s; the first weights act "
                         "under the initial normalizer", timeout_s)
@@ -303,14 +304,14 @@ class LearnerServer:
             if pending is not None and not missing & set(pending):
                 # their weights may still be on the way (published, not yet taken in by an
                 # evaluator busy with the epoch before): once evaluated or held, wait on
-                time.sleep(1.0)
+                self.serve_inbox(1.0)
                 again = self._fetch_evaluations()
                 if again is not None and (missing & set(again) or missing - self.book.missing()):
                     continue
                 log.warning("the evaluator holds no weights of epochs %s: they stay without "
                             "a success rate", sorted(self.book.missing()))
                 return
-            time.sleep(0.2)
+            self.serve_inbox(0.2)
 
     def _pace_to_evaluation(self, metrics: MetricsLog, written: list[float],
                             stop: bus.AnyEvent | threading.Event) -> None:
@@ -340,7 +341,7 @@ class LearnerServer:
                          late)
                 said = True
             self._flush(metrics, written)
-            time.sleep(0.05)
+            self.serve_inbox(0.05)
 
     def _evaluator_alive(self) -> bool:
         try:
@@ -391,8 +392,6 @@ class LearnerServer:
                  "loop's longest hand-over %.1f ms, the longest put %.1f ms",
                  self.publisher.sent, self.publisher.dropped, 1e3 * self.publish_s_max,
                  1e3 * self.publisher.put_s_max)
-        self._server_stop.set()
-        self._server.join(timeout=2.0)
         self.inbox.close()
         bus.undeclare_all([self.pub_policy, self.pub_critic, self.pub_metrics,
                            self.pub_control, self.token])

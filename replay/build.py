@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 
 from bher.common.config.settings import TrainConfig
+from bher.common.envs.registry import RewardFn
 from bher.common.types import EnvSpec
 from bher.replay.core import ReplayCore
-from bher.replay.relabel import RewardFn
 from bher.replay.scorer import VarianceScorer
 
 

@@ -11,21 +11,15 @@ from collections.abc import Callable
 import numpy as np
 
 from bher.common.config.settings import TrainConfig
-from bher.common.envs.registry import goal_cell, goal_layout
+from bher.common.envs.registry import RewardFn, goal_cell, goal_layout
 from bher.common.nets.normalizer import Normalizer
 from bher.common.rundir import generator
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
-from bher.replay import cher
 from bher.replay.coverage import GoalCoverage
-from bher.replay.energy import episode_probs, trajectory_energy
 from bher.replay.episodes import EpisodeBuffer
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.relabel import (
-    RewardFn,
-    episode_goals_for_normalizer,
-    sample_future,
-    sample_future_indexed,
-)
+from bher.replay.relabel import Relabeler, episode_goals_for_normalizer
+from bher.replay.samplers import build_samplers, draw_transitions
 
 ScoreFn = Callable[[Transitions], np.ndarray]
 """Variance of Q(o, g, u) across the K critic heads, one per transition."""
@@ -42,10 +36,11 @@ class ReplayCore:
         self.original = EpisodeBuffer(cfg.replay.buffer_size, spec.horizon, spec.obs_dim,
                                       spec.goal_dim, spec.act_dim)
         self.her = HERBuffer(cfg.her_buffer_size(), spec.obs_dim, spec.goal_dim, spec.act_dim)
-        self.relabel_all = cfg.replay.relabel_all
-        self.energy = np.zeros(self.original.capacity)  # HEREBP: per stored episode
-        self.layout = goal_layout(cfg.env, spec.goal_dim)
-        self.sampled = 0  # minibatch draws, for CHER's curriculum
+        rc = cfg.replay
+        # the variant's parts, picked here once: nothing below asks which variant this is
+        self.relabeler = Relabeler.of(rc.goal_selection, rc.replay_k, reward_fn, rc.relabel_all)
+        self.samplers = build_samplers(rc, self.original, self.her, self.relabeler,
+                                       goal_layout(cfg.env, spec.goal_dim), cfg.n_batches)
         # policy episodes in, and the sum of their successes; the warm-up's apart
         self.inserted, self.succeeded = 0, 0.0
         self.warmup_inserted = 0
@@ -69,12 +64,10 @@ class ReplayCore:
             self.succeeded += float(episodes.success.sum())
             self.coverage.add(episodes.ag)
             self.refill_due += episodes.n_episodes * self.cfg.refill() / self.cfg.cycle_episodes()
-        if self.cfg.replay.episode_priority == "energy":
-            r = self.cfg.replay
-            self.energy[slots] = trajectory_energy(episodes.ag, self.layout, r.energy_dt,
-                                                   r.energy_clip)
+        self.samplers.episodes.stored(slots, episodes)
         o, g = episode_goals_for_normalizer(episodes.o, episodes.ag, episodes.g,
-                                            self.cfg.replay.replay_k, self.rng)
+                                            self.cfg.replay.replay_k, self.rng,
+                                            self.relabeler.steps)
         clip = self.cfg.agent.clip_obs
         self.o_stats.update(np.clip(o, -clip, clip))
         self.g_stats.update(np.clip(g, -clip, clip))
@@ -83,8 +76,8 @@ class ReplayCore:
         """Algorithm 1, lines 3-4: n transitions sampled from B_o and relabeled ('future'), to
         be scored and pushed into B_h (`refill`, or a scorer worker and `HERBuffer.push`)."""
         n = self.cfg.refill() if n is None else n
-        return sample_future(self.original, n, self.cfg.replay.replay_k, self.reward_fn,
-                             self.rng, relabel_all=self.relabel_all, episode_p=self._episode_p())
+        return draw_transitions(self.original, n, self.samplers.episodes, self.relabeler,
+                                self.rng)[0]
 
     def refill(self, score: ScoreFn, n: int | None = None) -> Transitions:
         """Algorithm 1, lines 3-7: sample from B_o, relabel, score, push into B_h. The returned
@@ -147,32 +140,9 @@ class ReplayCore:
                 "goal_cells": len(self.coverage),
                 "her_variance_relabeled": rel, "her_variance_original": orig}
 
-    def _episode_p(self) -> np.ndarray | None:
-        if self.cfg.replay.episode_priority != "energy":
-            return None
-        return episode_probs(self.energy[: self.original.size])
-
     def sample(self, heads: int, batch_size: int) -> Batch:
-        """One minibatch per head: by priority from B_h, or CHER's selection from B_o."""
-        rc = self.cfg.replay
-        self.sampled += 1
-        if rc.minibatch == "cher":
-            return self._sample_cher(heads, batch_size)
-        return self.her.sample(heads, batch_size, rc.priority, rc.temperature, rc.priority_eps,
-                               self.sample_rng, weighted=rc.weight_by_priority)
-
-    def _sample_cher(self, heads: int, batch_size: int) -> Batch:
-        rc = self.cfg.replay
-        lam = rc.cher_lambda0 * (1.0 + rc.cher_lambda_growth) ** (self.sampled / self.cfg.n_batches)
-        parts = []
-        for _ in range(heads):
-            tr, ep, t = sample_future_indexed(
-                self.original, rc.cher_candidates * batch_size, rc.replay_k, self.reward_fn,
-                self.sample_rng, self.relabel_all, self._episode_p())
-            idx = cher.select(tr.g, self.original.g[ep, t], batch_size, lam)
-            parts.append(Transitions(*(a[idx] for a in tr)))
-        stacked = Transitions(*(np.stack(arrays) for arrays in zip(*parts, strict=True)))
-        return Batch(stacked, np.ones((heads, batch_size), np.float32))
+        """One minibatch per head, from the variant's minibatch source."""
+        return self.samplers.minibatches.sample(heads, batch_size, self.sample_rng)
 
     # -- checkpoints ---------------------------------------------------------------------------
 
@@ -180,10 +150,11 @@ class ReplayCore:
         return {
             "original": self.original.state_dict(),
             "her": self.her.state_dict(),
-            "energy": self.energy[: self.original.size],
+            "episodes": self.samplers.episodes.state_dict(self.original.size),
+            "minibatches": self.samplers.minibatches.state_dict(),
             "o_stats": self.o_stats.state_dict(), "g_stats": self.g_stats.state_dict(),
             "rng": self.rng.bit_generator.state, "sample_rng": self.sample_rng.bit_generator.state,
-            "sampled": self.sampled, "inserted": self.inserted, "succeeded": self.succeeded,
+            "inserted": self.inserted, "succeeded": self.succeeded,
             "warmup_inserted": self.warmup_inserted,
             "refill_due": self.refill_due, "coverage": self.coverage.state_dict(),
         }
@@ -191,17 +162,14 @@ class ReplayCore:
     def load_state_dict(self, state: dict) -> None:
         self.original.load_state_dict(state["original"])
         self.her.load_state_dict(state["her"])
-        self.energy[: self.original.size] = state["energy"]
+        self.samplers.episodes.load_state_dict(state["episodes"], self.original.size)
+        self.samplers.minibatches.load_state_dict(state["minibatches"])
         self.o_stats.load_state_dict(state["o_stats"])
         self.g_stats.load_state_dict(state["g_stats"])
         self.rng.bit_generator.state = state["rng"]
-        if "sample_rng" in state:  # snapshots from before the two streams: one generator
-            self.sample_rng.bit_generator.state = state["sample_rng"]
-        self.sampled = int(state["sampled"])
-        # snapshots written before the core kept these counters: the service passes its own
-        self.inserted = int(state.get("inserted", self.original.size))
-        self.succeeded = float(state.get("succeeded", 0.0))
-        self.refill_due = float(state.get("refill_due", 0.0))
-        self.warmup_inserted = int(state.get("warmup_inserted", 0))
-        if "coverage" in state:  # replay checkpoints from before the coverage count: none
-            self.coverage.load_state_dict(state["coverage"])
+        self.sample_rng.bit_generator.state = state["sample_rng"]
+        self.inserted = int(state["inserted"])
+        self.succeeded = float(state["succeeded"])
+        self.refill_due = float(state["refill_due"])
+        self.warmup_inserted = int(state["warmup_inserted"])
+        self.coverage.load_state_dict(state["coverage"])

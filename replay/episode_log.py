@@ -287,11 +287,6 @@ class EpisodeLog:
             for offset, payload in self._read(seg, start):
                 yield LogPosition(seg, offset), payload
 
-    def read_from(self, pos: LogPosition) -> Iterator[bytes]:
-        """Every payload appended after `pos`, in order."""
-        for _, payload in self.records_from(pos):
-            yield payload
-
     def describe(self, pos: LogPosition) -> str:
         return f"{self._path(pos.segment)} at byte {pos.offset}"
 

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from bher.common.types import Batch, Transitions
-from bher.replay.priority import cumulative, loss_weights, sample_indices, sampling_probs
+from bher.replay.priority import TransitionPriority, cumulative, loss_weights, sample_indices
 
 
 class HERBuffer:
@@ -109,24 +109,20 @@ class HERBuffer:
         self.size, self.next = n, nxt
         self.changed()
 
-    def probs(self, mode: str, temperature: float, eps: float) -> np.ndarray:
-        return self._distribution(mode, temperature, eps)[0]
-
-    def _distribution(self, mode: str, temperature: float,
-                      eps: float) -> tuple[np.ndarray, np.ndarray]:
+    def distribution(self, priority: TransitionPriority) -> tuple[np.ndarray, np.ndarray]:
         """(probabilities, CDF) over B_h's transitions, recomputed only after a change."""
-        key = ("distribution", mode, temperature, eps)
+        key = ("distribution", priority)
         if key not in self._derived:
-            p = sampling_probs(self.variance[: self.size], mode, temperature, eps)
+            p = priority.probs(self.variance[: self.size])
             self._derived[key] = (p, cumulative(p))
         return self._derived[key]
 
-    def sample(self, heads: int, batch_size: int, mode: str, temperature: float, eps: float,
+    def sample(self, heads: int, batch_size: int, priority: TransitionPriority,
                rng: np.random.Generator, weighted: bool = True) -> Batch:
         """One minibatch per head, each drawn independently by priority: [K, B, ...]."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty HER buffer")
-        p, cdf = self._distribution(mode, temperature, eps)
+        p, cdf = self.distribution(priority)
         idx = sample_indices(p, (heads, batch_size), rng, cdf)
         tr = Transitions(o=self.o[idx], g=self.g[idx], u=self.u[idx], r=self.r[idx],
                          o2=self.o2[idx], relabeled=self.relabeled[idx])

@@ -14,7 +14,7 @@ from bher.common.config.errors import ConfigError
 from bher.common.config.flags import Flag, Sync, Tolerance, parse
 from bher.common.process import Context, ProcessArgs, run_process
 
-DESCRIPTION = ("The BHER replay server: the original buffer B_o, 'future' relabeling, Q-variance "
+DESCRIPTION = ("The BHER replay service: the original buffer B_o, 'future' relabeling, Q-variance "
                "scoring with the learner's critic, the prioritized HER buffer B_h and the "
                "samples-per-insert rate limiter, served over Zenoh.")
 
@@ -45,27 +45,25 @@ class ReplayArgs(ProcessArgs):
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
-    from bher.common.envs.registry import make_env
-    from bher.common.nets.device import resolve_device
-    from bher.replay.service import ReplayServer
+    from bher.common.envs.registry import reward_fn
+    from bher.replay.service import ReplayService
 
     args = ctx.args
     if args.scorer_workers < 0:
         raise ConfigError(f"--scorer-workers must be >= 0, got {args.scorer_workers}")
-    env = make_env(ctx.cfg.env, packages=ctx.cfg.env_packages)  # for compute_reward only
     tolerance = 0.0 if args.sync else args.tolerance
     data_dir = None if args.no_persist else Path(args.data_dir or f"runs/{args.bus.run}/replay")
-    server = ReplayServer(ctx.cfg, ctx.spec, env.compute_reward, session, ctx.keys,
-                          tolerance=tolerance, ident=args.id,
-                          device=str(resolve_device(ctx.cfg.agent.device)),
-                          data_dir=data_dir, checkpoint_s=args.checkpoint_every,
-                          segment_bytes=args.log_segment_bytes,
-                          scorer_workers=args.scorer_workers, strict=args.strict)
+    reward = reward_fn(ctx.cfg.env, packages=ctx.cfg.env_packages)
+    service = ReplayService(ctx.cfg, ctx.spec, reward, session, ctx.keys,
+                            tolerance=tolerance, ident=args.id,
+                            device=str(ctx.run.device),
+                            data_dir=data_dir, checkpoint_s=args.checkpoint_every,
+                            segment_bytes=args.log_segment_bytes,
+                            scorer_workers=args.scorer_workers, strict=args.strict)
     try:
-        server.serve(stop)
+        service.serve(stop)
     finally:
-        server.close()
-        env.close()
+        service.close()
 
 
 def parse_args(argv: list[str]) -> ReplayArgs:

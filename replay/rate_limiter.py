@@ -28,10 +28,6 @@ class RateLimiter:
         if self.tolerance < 0:
             raise ValueError("rate tolerance must be >= 0")
 
-    @property
-    def samples_per_insert(self) -> float:
-        return self.cycle_samples / self.cycle_episodes
-
     def insert_limit(self) -> float:
         """Episodes that may have been inserted, given the samples drawn so far."""
         done_cycles = self.sampled // self.cycle_samples if self.tolerance == 0 else (

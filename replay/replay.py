@@ -1,5 +1,5 @@
 """The replay's rules in one bus-free component, driven alike by `bher train` (in process) and
-by `bher-replay` (`ReplayServer`: decode -> `Replay` -> durability -> reply).
+by `bher-replay` (`ReplayService`: decode -> `Replay` -> durability -> reply).
 
 It holds the core (B_o, B_h, the normalizer), the scorer (the learner's critic as last
 offered), the rate limiter, the lock-step round stage (`--sync`, tolerance 0), admission
@@ -36,13 +36,13 @@ import torch
 
 from bher.common.bus.messages import InsertRequest
 from bher.common.config.settings import TrainConfig, rows_for
+from bher.common.envs.registry import RewardFn
 from bher.common.types import Batch, EnvSpec, Transitions
 from bher.replay import faults
 from bher.replay.admission import Admission
 from bher.replay.build import make_replay
 from bher.replay.rate_limiter import RateLimiter
 from bher.replay.refiller import CHUNK, Refiller
-from bher.replay.relabel import RewardFn
 from bher.replay.staging import RoundStage
 
 log = logging.getLogger("bher.replay")

@@ -10,7 +10,7 @@ acknowledged, and a restart restores everything acknowledged, even after SIGKILL
 
 from __future__ import annotations
 
-import hashlib
+import json
 import logging
 import sys
 import threading
@@ -41,13 +41,13 @@ from bher.common.bus.messages import (
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
 from bher.common.config.settings import TrainConfig
+from bher.common.envs.registry import RewardFn
 from bher.common.process import trim_heap
 from bher.common.types import EnvSpec
 from bher.replay import faults
 from bher.replay.admission import Parked, Parking
 from bher.replay.durability import SAMPLED_RECORD, Durability
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.relabel import RewardFn
 from bher.replay.replay import Admit, Replay
 
 log = logging.getLogger("bher.replay")
@@ -59,7 +59,7 @@ SAMPLE_BATCH_S = 0.002
 """The longest a minibatch's reply waits for more requests to share its fsync."""
 
 
-class ReplayServer:
+class ReplayService:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, reward_fn: RewardFn,
                  session: zenoh.Session, keys: Keys, *, tolerance: float, ident: str = "0",
                  park_s: float = 2.0, device: str = "cpu", stats_every_s: float = 5.0,
@@ -199,8 +199,8 @@ class ReplayServer:
         self._reply_after_sync(query, encode_batch(batch, norm, {**info, "waited_s": waited}))
         return True
 
-    def stats(self, digest: bool = False, norm: bool = False) -> dict[str, Any]:
-        extra: dict[str, Any] = {"original_digest": self.digest()} if digest else {}
+    def stats(self, norm: bool = False) -> dict[str, Any]:
+        extra: dict[str, Any] = {}
         if norm:  # the learner's first weights act under the warm-up's statistics
             extra["norm"] = encode_norm(*self.replay.norm_state())
         return {**extra,
@@ -233,8 +233,7 @@ class ReplayServer:
                 asked = decode(raw, "stats") if raw else {}
             except ProtocolError as exc:
                 return self._fault(item, exc, "stats request")
-            bus.reply(item, encode("stats", self.stats(bool(asked.get("digest")),
-                                                       bool(asked.get("norm")))))
+            bus.reply(item, encode("stats", self.stats(norm=bool(asked.get("norm")))))
         elif name == "insert":
             raw = bus.query_payload(item)
             try:
@@ -345,6 +344,10 @@ class ReplayServer:
                 self.stall_max_s = took
                 self.stall_parts = {k: round(v * 1e3, 1) for k, v in turn.items() if v > 5e-4}
                 self.stall_parts["requests handled"] = handled
+        # what an operator checks after a run (and the multi-host test: no acknowledged insert
+        # lost): the episodes stored from each actor, warm-up included
+        log.info("replay stops: episodes stored by actor %s",
+                 json.dumps(dict(sorted(self.replay.inserts_by_actor.items()))))
 
     def _safe_handle(self, item: tuple[str, Any]) -> None:
         try:
@@ -356,16 +359,6 @@ class ReplayServer:
                 bus.reply_error(item[1], error_reply("internal", repr(exc)[:500]))
 
     # -- durability ---------------------------------------------------------------------------
-
-    def digest(self) -> str:
-        """SHA-256 over the stored episodes, oldest first (tests compare it with what they sent)."""
-        b = self.core.original
-        h = hashlib.sha256()
-        for i in range(b.size):
-            slot = (b.next - b.size + i) % b.capacity
-            for arr in (b.o, b.ag, b.g, b.u):
-                h.update(np.ascontiguousarray(arr[slot]).tobytes())
-        return h.hexdigest()
 
     def _state(self) -> dict[str, Any]:
         return {**self.replay.state_dict(),

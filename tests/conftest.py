@@ -33,3 +33,38 @@ def client(router: str) -> Iterator[Callable[[], zenoh.Session]]:
     finally:
         for s in opened:
             s.close()
+
+
+@pytest.fixture
+def processes(tmp_path):
+    """The compose services' commands as local processes (test_deploy's `Processes`), all
+    stopped after the test, pass or fail."""
+    from test_deploy import Processes
+
+    procs = Processes(tmp_path / "logs")
+    try:
+        yield procs
+    finally:
+        procs.stop()
+
+
+@pytest.fixture
+def network(request):
+    """Hosts as network namespaces (tests/netns.py), named after the test module's PREFIX;
+    the test is skipped where they cannot be made."""
+    from netns import made_network
+
+    with made_network(request.module.PREFIX) as net:
+        yield net
+
+
+@pytest.fixture
+def hosts(tmp_path):
+    """Processes started in those namespaces, all stopped after the test, pass or fail."""
+    from netns import Hosts
+
+    h = Hosts(tmp_path)
+    try:
+        yield h
+    finally:
+        h.stop()

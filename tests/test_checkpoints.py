@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from bher.common.app.trainer import SyncTrainer, resolve
+from bher.common.app.trainer import SyncTrainer
 from bher.common.bus.keys import Keys
-from bher.common.config.settings import AgentConfig, build_config
+from bher.common.config.settings import AgentConfig, build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec
 from bher.learner.checkpoint import load_checkpoint_file
 from bher.learner.ddpg import MultiHeadDDPG
-from bher.replay.service import ReplayServer
+from bher.replay.service import ReplayService
 
 SPEC = EnvSpec(obs_dim=3, goal_dim=2, act_dim=2, max_u=1.0, horizon=50)
 
@@ -94,13 +94,13 @@ def test_learner_resume_from_a_damaged_checkpoint_exits_2_with_one_line(tmp_path
 def test_damaged_replay_checkpoint_is_a_clear_error(tmp_path, client) -> None:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, 50)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": 2}}), 50)
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": 2}}), 50)
     data = tmp_path / "replay"
     data.mkdir()
     (data / "replay.npz").write_bytes(b"PK\x03\x04" + bytes(100))
     with pytest.raises(ValueError, match="replay.npz"):
-        ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1.0,
-                     data_dir=data)
+        ReplayService(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1.0,
+                      data_dir=data)
 
 
 @pytest.mark.parametrize("content", ["random", "npy"])

@@ -26,11 +26,11 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import encode_insert, encode_sample_request
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
 from bher.replay import faults
-from bher.replay.service import ReplayServer
+from bher.replay.service import ReplayService
 
 T, K, WRITERS, WARMUP_INSERTS = 50, 2, 3, 3
 RUN = "crash"
@@ -43,7 +43,7 @@ CLI = ("--agent.heads", str(K), "--random-init", "4", "--tolerance", "1000",
 
 
 def _cfg():
-    return resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    return with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                               "random_init": 4}), T)
 
 
@@ -157,8 +157,8 @@ def test_a_crash_at_each_durability_point_loses_nothing_acknowledged(
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
     with caplog.at_level(logging.WARNING):
-        server = ReplayServer(_cfg(), spec, env.compute_reward, client(), Keys(RUN),
-                              tolerance=1000.0, data_dir=tmp_path / "data")
+        server = ReplayService(_cfg(), spec, env.compute_reward, client(), Keys(RUN),
+                               tolerance=1000.0, data_dir=tmp_path / "data")
     try:
         b = server.core.original
         names = [(int(b.o[i, 0, 0]) // 1000, int(b.o[i, 0, 0]) % 1000, int(b.o[i, 0, 1]))

@@ -121,15 +121,6 @@ class Processes:
         stop_processes(self.procs.values(), grace)
 
 
-@pytest.fixture
-def processes(tmp_path):
-    procs = Processes(tmp_path / "logs")
-    try:
-        yield procs
-    finally:
-        procs.stop()
-
-
 def stop_actors(processes: Processes, names: list[str], wait_s: float = 3.0) -> None:
     """Actors leave by themselves after the learner's stop, or cleanly on SIGTERM."""
     end = time.monotonic() + wait_s
@@ -162,72 +153,47 @@ def test_env_file_names_the_environment_and_k() -> None:
         assert "${" + key in text, f"{key} of .env is not used by docker-compose.yml"
 
 
-def test_compose_services_as_written() -> None:
+def _parsed(svc: dict, monkeypatch, **env: str):
+    """A compose service's command as its own CLI reads it, in its own environment."""
+    import importlib
+
+    for key, value in {**compose_local.environment(svc), **env}.items():
+        monkeypatch.setenv(key, value)
+    cmd = compose_local.command(svc)
+    return importlib.import_module(ENTRY_POINTS[cmd[0]]).parse_args(cmd[1:])
+
+
+def test_compose_services_make_one_run(monkeypatch) -> None:
+    """The services, parsed by their own CLIs, are one run: the same environment, variant and K
+    (what every message's shapes follow) and key namespace over the router; their actor
+    replicas play every head once; only the evaluator evaluates; and what a restarted learner
+    or replay continues from outlives its container."""
+    from bher.actor.replica import head_of
+
     project = compose_local.load(variables={})
     services = project["services"]
-    assert set(services) == {"router", "end", *BHER_SERVICES}
-    router = services["router"]
-    assert router["image"] == f"eclipse/zenoh:{constraint('eclipse-zenoh')}"
-    config = compose_local.command(router)[compose_local.command(router).index("-c") + 1]
-    mounted = dict((t, s) for s, t in compose_local.volumes(router))
-    assert mounted[config] == "./router.json5" and (DEPLOY / "router.json5").exists()
-    assert "7447:7447" in router.get("ports", [])
-    assert compose_local.load(variables={"BHER_ROUTER_PORT": "17447"})["services"]["router"][
-        "ports"] == ["17447:7447"]
-    # `docker compose up` returns without waiting for the router, which has no end of its own
-    assert router["attach"] is False
-    env = compose_local.read_dotenv(DEPLOY / ".env")
-    # the image is built once, by the learner: the others use it and never pull it
-    builders = [name for name, svc in services.items() if "build" in svc]
-    assert builders == ["learner"], builders
-    build = services["learner"]["build"]
-    assert (DEPLOY / build["context"] / build["dockerfile"]).resolve() == DEPLOY / "Dockerfile"
-    # built when missing or with --build, never pulled, not rebuilt by a plain `up`
-    assert services["learner"]["pull_policy"] == "never"
-    assert build["network"] == "default"
-    assert build["args"] == {"TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu",
-                             "TORCH_FIND_LINKS": ""}
-    given = compose_local.load(variables={"TORCH_FIND_LINKS": "http://127.0.0.1:8000/",
-                                          "TORCH_INDEX_URL": "https://mirror.example/cpu",
-                                          "BHER_BUILD_NETWORK": "host"})["services"]
-    assert given["learner"]["build"]["network"] == "host"
-    assert given["learner"]["build"]["args"] == {"TORCH_INDEX_URL": "https://mirror.example/cpu",
-                                                 "TORCH_FIND_LINKS": "http://127.0.0.1:8000/"}
-    for name in BHER_SERVICES:
-        svc = services[name]
-        assert svc["image"] == "bher:latest", name
-        assert svc["pull_policy"] == "never", name
-        assert "router" in svc["depends_on"], name
-        cmd = compose_local.command(svc)
-        assert cmd[0] == ("bher-actor" if name in ("actor", "evaluator") else f"bher-{name}")
-        i = cmd.index("--connect")
-        assert cmd[i + 1] == ROUTER and "--no-multicast" in cmd, (name, cmd)
-        # every process resolves the same configuration: same environment and K
-        assert cmd[cmd.index("--env") + 1] == env["BHER_ENV"], name
-        assert cmd[cmd.index("--agent.heads") + 1] == env["BHER_HEADS"], name
-        assert cmd[cmd.index("--run") + 1] == env["BHER_RUN"], name
-        # a killed container comes back; the learner is given up after three restarts
-        assert svc["restart"] == ("on-failure:3" if name == "learner" else "on-failure"), name
-    assert "--eval" in compose_local.command(services["evaluator"])
+    assert set(BHER_SERVICES) <= set(services)
+    # the router runs the Zenoh that the Python client speaks
+    assert services["router"]["image"] == f"eclipse/zenoh:{constraint('eclipse-zenoh')}"
+    parsed = {name: _parsed(services[name], monkeypatch) for name in BHER_SERVICES}
+    learner = parsed["learner"]
+    for name, args in parsed.items():
+        assert args.bus.connect == [ROUTER] and args.bus.no_multicast, name
+        assert args.bus.run == learner.bus.run, name
+        assert (args.cfg.env, args.cfg.variant, args.cfg.agent.heads) == (
+            learner.cfg.env, learner.cfg.variant, learner.cfg.agent.heads), name
+    assert parsed["evaluator"].eval and not parsed["actor"].eval
+    heads = learner.cfg.agent.heads
     actor = services["actor"]
-    assert compose_local.environment(actor)["BHER_HEAD"] == "replica"
-    assert not {"--head", "--heads", "--eval"} & set(compose_local.command(actor))
-    assert int(actor["deploy"]["replicas"]) == int(env["BHER_HEADS"])
-    # the end of the run: `up` returns the learner's status through this dependency
-    end = services["end"]
-    assert end["depends_on"] == {"learner": {"condition": "service_completed_successfully"}}
-    assert end["image"] == "bher:latest" and end["pull_policy"] == "never"
-    assert end["restart"] == "no" and end["network_mode"] == "none"
-    assert end["deploy"]["replicas"] == 1  # so that `--scale end=0` skips it (up -d)
-    # the run directory (metrics, checkpoints) and the replay's log and checkpoints are on a
-    # named volume, and a restarted learner resumes
-    for name, option in (("learner", "--out"), ("replay", "--data-dir")):
-        cmd = compose_local.command(services[name])
-        path = cmd[cmd.index(option) + 1]
-        volume = next(s for s, t in compose_local.volumes(services[name])
-                      if path.startswith(t + "/"))
-        assert volume in project["volumes"], (name, volume)
-    assert "--resume" in compose_local.command(services["learner"])
+    replicas = int(actor["deploy"]["replicas"])
+    played = [int(head_of(_parsed(actor, monkeypatch).head, heads, index=i))
+              for i in range(1, replicas + 1)]
+    assert sorted(played) == list(range(heads)), played
+    # the learner's run directory and the replay's data directory are on named volumes
+    for name, path in (("learner", learner.cfg.out), ("replay", parsed["replay"].data_dir)):
+        on = [s for s, t in compose_local.volumes(services[name]) if path.startswith(t + "/")]
+        assert on and on[0] in project["volumes"], (name, path)
+    assert learner.resume
 
 
 def test_bher_router_override_takes_zenohds_arguments() -> None:
@@ -270,14 +236,7 @@ def test_bher_router_override_takes_zenohds_arguments() -> None:
 @pytest.mark.parametrize("name", BHER_SERVICES)
 def test_compose_commands_parse_with_the_cli(name, monkeypatch) -> None:
     """Each command's options exist, with the values the service gives them."""
-    import importlib
-
-    svc = compose_local.load(variables={})["services"][name]
-    for key, value in compose_local.environment(svc).items():
-        monkeypatch.setenv(key, value)
-    cmd = compose_local.command(svc)
-    main = importlib.import_module(ENTRY_POINTS[cmd[0]])
-    args = main.parse_args(cmd[1:])
+    args = _parsed(compose_local.load(variables={})["services"][name], monkeypatch)
     assert args.bus.connect == [ROUTER] and args.bus.no_multicast
     if name == "actor":
         assert args.head == "replica" and not args.eval

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from bher.actor.rollout import RolloutWorker
+from bher.actor.rollout import Rollouts
 from bher.common.app.trainer import SyncTrainer
 from bher.common.config.settings import AgentConfig, build_config
 from bher.common.envs.base import env_spec
@@ -41,8 +41,8 @@ def test_worker_envs_play_the_episodes_local_envs_play(pool_name, request) -> No
     torch.manual_seed(0)
     spec = env_spec(make_env("FetchReach"))
     policy = Policy(spec, AgentConfig(heads=3))
-    local = RolloutWorker([make_env("FetchReach") for _ in range(3)], policy, [0, 1, 2], seed=5)
-    remote = RolloutWorker(fetch_workers, policy, [0, 1, 2], seed=5)
+    local = Rollouts([make_env("FetchReach") for _ in range(3)], policy, [0, 1, 2], seed=5)
+    remote = Rollouts(fetch_workers, policy, [0, 1, 2], seed=5)
     for explore, random_actions in ((True, True), (True, False), (False, False)):
         a = local.generate(explore, random_actions)
         b = remote.generate(explore, random_actions)

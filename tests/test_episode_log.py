@@ -25,7 +25,7 @@ def _write(tmp_path, n: int = 200) -> tuple[EpisodeLog, list[int]]:
 
 
 def _ids(log: EpisodeLog) -> list[int]:
-    return [msgpack.unpackb(p)["i"] for p in log.read_from(LogPosition(0, 0))]
+    return [msgpack.unpackb(p)["i"] for _, p in log.records_from(LogPosition(0, 0))]
 
 
 def test_clean_log_reads_back_in_order(tmp_path) -> None:

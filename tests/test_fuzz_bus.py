@@ -24,11 +24,11 @@ from bher.common.bus.messages import (
     encode_sample_request,
     encode_weights,
 )
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
-from bher.learner.service import LearnerServer
-from bher.replay.service import ReplayServer
+from bher.learner.service import LearnerService
+from bher.replay.service import ReplayService
 
 K, T = 2, 50
 KEYS = Keys("fuzz")
@@ -44,23 +44,31 @@ def services(tmp_path_factory):
 
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K,
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K,
                                                                        "hidden": 16}}), T)
     sessions = [session() for _ in range(3)]
-    replay = ReplayServer(cfg, spec, env.compute_reward, sessions[0], KEYS, tolerance=0.0,
-                          park_s=0.05, data_dir=tmp_path_factory.mktemp("data"))
-    learner = LearnerServer(cfg, spec, sessions[1], KEYS, tmp_path_factory.mktemp("run"),
-                            tensorboard=False)
+    replay = ReplayService(cfg, spec, env.compute_reward, sessions[0], KEYS, tolerance=0.0,
+                           park_s=0.05, data_dir=tmp_path_factory.mktemp("data"))
+    learner = LearnerService(cfg, spec, sessions[1], KEYS, tmp_path_factory.mktemp("run"),
+                             tensorboard=False)
     learner.publish_weights()
     stop = threading.Event()
     thread = threading.Thread(target=replay.serve, args=(stop,), daemon=True)
     thread.start()
+
+    def learner_loop() -> None:  # the learner's one loop, idle: it answers its inbox
+        while not stop.is_set():
+            learner.serve_inbox(0.05)
+
+    driver = threading.Thread(target=learner_loop, daemon=True)
+    driver.start()
     end = time.monotonic() + 10
     while replay.scorer.version != 0 and time.monotonic() < end:  # the learner's first critic
         time.sleep(0.05)
     yield replay, learner, sessions[2], spec, thread
     stop.set()
     thread.join(5)
+    driver.join(5)
     replay.close()
     learner.close()
     for s in sessions:
@@ -68,7 +76,7 @@ def services(tmp_path_factory):
     router.close()
 
 
-def _valid_messages(spec: EnvSpec, learner: LearnerServer) -> dict[str, bytes]:
+def _valid_messages(spec: EnvSpec, learner: LearnerService) -> dict[str, bytes]:
     rng = np.random.default_rng(0)
     ep = Episodes(o=rng.normal(size=(1, T + 1, 2)).astype(np.float32),
                   ag=rng.normal(size=(1, T + 1, 2)).astype(np.float32),
@@ -203,10 +211,19 @@ def test_weights_and_evaluations_queries_beyond_64_kib_are_too_large(services) -
     """protocol §2.2: the learner's weights queryables and the evaluator's `evaluations` take at
     most 64 KiB; a bigger query is answered too_large (once answered as any other), and a
     small one is still served."""
-    from bher.actor.service import EvaluatorServer
+    from bher.actor.service import EvaluatorService
 
     replay, learner, s, spec, thread = services
-    evaluator = EvaluatorServer(replay.cfg, spec, s, KEYS)
+    evaluator = EvaluatorService(replay.cfg, spec, s, KEYS)
+    done = threading.Event()
+
+    def evaluator_loop() -> None:  # the evaluator's one loop, with no epoch to evaluate
+        while not done.is_set():
+            evaluator.serve_queries()
+            done.wait(0.02)
+
+    driver = threading.Thread(target=evaluator_loop, daemon=True)
+    driver.start()
     try:
         big = bytes(10 << 20)
         for key in (KEYS.policy_weights, KEYS.critic_weights, KEYS.evaluations):
@@ -216,4 +233,6 @@ def test_weights_and_evaluations_queries_beyond_64_kib_are_too_large(services) -
             small = bus.request(s, key, None, timeout=5.0)
             assert decode(small)["type"] in ("weights", "evaluations"), key
     finally:
+        done.set()
+        driver.join(5)
         evaluator.close()

@@ -1,22 +1,25 @@
 """The documented memory formula matches what the replay and the learner really allocate."""
 
 import numpy as np
+import pytest
 
-from bher.common.app.trainer import resolve
 from bher.common.config import memory
-from bher.common.config.settings import build_config
+from bher.common.config.settings import build_config, with_derived
 from bher.common.types import EnvSpec
 from bher.learner.ddpg import MultiHeadDDPG
 from bher.replay import snapshot
 from bher.replay.core import ReplayCore
 
 
-def test_formula_matches_allocations() -> None:
+@pytest.mark.parametrize("variant", ["bher", "herebp"])
+def test_formula_matches_allocations(variant: str) -> None:
     spec = EnvSpec(obs_dim=10, goal_dim=3, act_dim=4, max_u=1.0, horizon=50)
-    cfg = resolve(build_config("FetchReach", overrides={"replay": {"buffer_size": 100_000}}), 50)
+    cfg = with_derived(build_config("FetchReach", overrides={"replay": {"buffer_size": 100_000},
+                                                        "variant": variant}), 50)
     core = ReplayCore(cfg, spec, lambda a, g: np.zeros(a.shape[:-1]), 0)
     b = core.original
-    real_o = b.o.nbytes + b.ag.nbytes + b.g.nbytes + b.u.nbytes + core.energy.nbytes
+    energy = getattr(core.samplers.episodes, "energy", np.zeros(0))  # HEREBP's only
+    real_o = b.o.nbytes + b.ag.nbytes + b.g.nbytes + b.u.nbytes + energy.nbytes
     assert memory.original_buffer_bytes(cfg, spec) == real_o
     h = core.her
     real_h = sum(getattr(h, n).nbytes for n in ("o", "g", "u", "r", "o2", "relabeled",

@@ -3,6 +3,7 @@ bigger than the largest it takes before reassembling it, so refused inserts cost
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -99,7 +100,7 @@ def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool)
     outlives them): once all have exited, none of their segments is left, with the replay's
     shared memory on or off (at 712cf07 one of 1.3 MB was, with it on); after all of them are
     killed, the next router to start removes what they left."""
-    from bher.common.bus.shm import is_orphan, zenoh_segments
+    from bher.common.bus.shm import SHM_DIR, is_orphan, zenoh_segments
 
     before = zenoh_segments()
 
@@ -126,9 +127,16 @@ def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool)
     for proc in start():  # killed: nobody removes anything
         proc.kill()
         proc.wait(10)
+    # and one segment of a process killed before it could even map it (no lock on it, as the
+    # killed ones' are): so there is always an orphan for the next router to find (whether
+    # Zenoh left one of its own above depends on what its killed processes had mapped)
+    planted = SHM_DIR / f"{os.getpid()}9{time.monotonic_ns() % 10**9}.zenoh"
+    planted.write_bytes(bytes(4096))
+    assert orphans(), "no orphan to remove: the check below would prove nothing"
     again = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
                               _free_endpoint()], stdout=subprocess.DEVNULL)
     try:
         wait_for(lambda: not orphans(), 30, "the next router to remove them")
     finally:
         stop_processes([again])
+        planted.unlink(missing_ok=True)

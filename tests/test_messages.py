@@ -136,8 +136,14 @@ def test_weights_round_trip() -> None:
 
 
 def test_weights_with_a_scalar_parameter() -> None:
+    """A 0-d parameter arrives 0-d with the value sent, not the receiver's own; any other
+    shape is refused."""
     like = {"scale": torch.tensor(1.5)}
-    m.decode_weights(m.encode_weights("policy", 0, 0, like, {}), "policy", like, {})
+    w = m.decode_weights(m.encode_weights("policy", 0, 0, {"scale": torch.tensor(-2.0)}, {}),
+                         "policy", like, {})
+    assert w.params["scale"].shape == () and w.params["scale"].item() == -2.0
+    raises("bad_shape", m.decode_weights,
+           m.encode_weights("policy", 0, 0, {"scale": torch.tensor([1.5])}, {}), "policy", like, {})
 
 
 def case(name: str, payload: bytes, code: str, bug: str = ""):

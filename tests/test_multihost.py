@@ -17,14 +17,10 @@ container name, as Docker's embedded DNS does.
 from __future__ import annotations
 
 import os
-import shutil
 import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from helpers import LoggedProcs, stop_processes
 
 from bher.learner.metrics import read_metrics
 
@@ -36,7 +32,6 @@ HOSTS = {  # namespace suffix -> address
     "learner": f"{SUBNET}.4", "eval": f"{SUBNET}.5", "actor0": f"{SUBNET}.6",
     "actor1": f"{SUBNET}.7", "dns": f"{SUBNET}.8",
 }
-NETNS_ETC = Path("/etc/netns")
 # Docker's embedded DNS, for the PTR queries of the actors: address -> container name
 DNS_SERVER = r"""
 import socket, struct, sys
@@ -61,132 +56,6 @@ while True:
 """
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
-
-
-def _why_no_namespaces() -> str | None:
-    if sys.platform != "linux":
-        return "network namespaces are Linux only"
-    if os.geteuid() != 0:
-        return "making network namespaces needs root (ip netns add)"
-    if shutil.which("ip") is None:
-        return "iproute2's `ip` is not installed"
-    probe = f"{PREFIX}-probe"
-    r = _ip("netns", "add", probe, check=False)
-    if r.returncode != 0:
-        return f"`ip netns add` failed here: {r.stderr.strip()}"
-    try:
-        for args in (("link", "add", "pa", "type", "veth", "peer", "name", "pb"),
-                     ("link", "add", "pbr", "type", "bridge")):
-            r = _ip("-n", probe, *args, check=False)
-            if r.returncode != 0:
-                return f"`ip {' '.join(args)}` failed in a namespace: {r.stderr.strip()}"
-    finally:
-        _ip("netns", "del", probe, check=False)
-    return None
-
-
-class Network:
-    """A switch namespace with a bridge, and hosts linked to it by veth pairs."""
-
-    def __init__(self) -> None:
-        self.namespaces: list[str] = []
-        self.etc_made = not NETNS_ETC.exists()
-        self.links: dict[str, tuple[str, str]] = {}  # host -> (namespace, interface)
-        self.switch = self._add(f"{PREFIX}-sw")
-        self.ns_exec(self.switch, "ip", "link", "add", "br0", "type", "bridge")
-        self.ns_exec(self.switch, "ip", "link", "set", "br0", "up")
-
-    def _add(self, name: str) -> str:
-        _ip("netns", "del", name, check=False)  # a leftover of a killed run with our pid
-        _ip("netns", "add", name)
-        self.namespaces.append(name)
-        _ip("-n", name, "link", "set", "lo", "up")
-        return name
-
-    def ns_exec(self, ns: str, *cmd: str) -> str:
-        return _ip("netns", "exec", ns, *cmd).stdout
-
-    def host(self, name: str, address: str) -> str:
-        ns = self._add(f"{PREFIX}-{name}")
-        i = len(self.namespaces)
-        inside, outside = f"{PREFIX[-6:]}h{i}", f"{PREFIX[-6:]}s{i}"
-        _ip("link", "add", inside, "netns", ns, "type", "veth", "peer", "name", outside,
-            "netns", self.switch)
-        _ip("-n", self.switch, "link", "set", outside, "master", "br0", "up")
-        _ip("-n", ns, "addr", "add", f"{address}/24", "dev", inside)
-        _ip("-n", ns, "link", "set", inside, "up")
-        self.links[name] = (ns, inside)
-        return ns
-
-    def etc(self, host: str, **files: str) -> None:
-        """Files that replace /etc/NAME for the processes of this host (hosts, resolv.conf)."""
-        d = NETNS_ETC / self.links[host][0]
-        d.mkdir(parents=True, exist_ok=True)
-        for name, text in files.items():
-            (d / name.replace("_", ".")).write_text(text)
-
-    def bytes(self, host: str, direction: str) -> int:
-        ns, dev = self.links[host]
-        return int(self.ns_exec(ns, "cat", f"/sys/class/net/{dev}/statistics/{direction}_bytes"))
-
-    def close(self) -> None:
-        for ns in reversed(self.namespaces):  # deleting a namespace deletes its veth ends
-            _ip("netns", "del", ns, check=False)
-            shutil.rmtree(NETNS_ETC / ns, ignore_errors=True)
-        self.namespaces.clear()
-        if self.etc_made:
-            try:
-                NETNS_ETC.rmdir()
-            except OSError:
-                pass
-
-
-@pytest.fixture
-def network():
-    why = _why_no_namespaces()
-    if why:
-        pytest.skip(why)
-    net = Network()
-    try:
-        yield net
-    finally:
-        net.close()
-        left = _ip("netns", "list", check=False).stdout
-        assert PREFIX + "-" not in left, f"namespaces left behind: {left}"
-
-
-class Hosts(LoggedProcs):
-    """Processes started in namespaces, with logs; all stopped in the end, pass or fail."""
-
-    def start(self, name: str, ns: str, args: list[str], **env: str) -> None:
-        environ = {k: v for k, v in os.environ.items() if not k.startswith("BHER_")}
-        environ.update(env)
-        with (self.log_dir / f"{name}.log").open("w") as fh:
-            self.procs[name] = subprocess.Popen(
-                ["ip", "netns", "exec", ns, sys.executable, *args], stdout=fh,
-                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ,
-                cwd=self.log_dir)
-
-    def wait(self, name: str, timeout: float) -> int:
-        try:
-            return self.procs[name].wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"{name} runs after {timeout:.0f} s\n{self.logs()}") from None
-
-    def stop(self, grace: float = 15.0) -> None:
-        # `ip netns exec` execs the command: SIGTERM reaches the process itself
-        stop_processes(self.procs.values(), grace)
-
-
-@pytest.fixture
-def hosts(tmp_path):
-    h = Hosts(tmp_path)
-    try:
-        yield h
-    finally:
-        h.stop()
 
 
 @pytest.mark.slow

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from bher.common.config.settings import AgentConfig
-from bher.common.nets.networks import MultiHeadMLP, q_variance
+from bher.common.nets.networks import InputNorm, MultiHeadMLP, q_variance
 from bher.common.nets.normalizer import Normalizer
 from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec
@@ -119,9 +119,13 @@ def test_normalizer_against_numpy() -> None:
     np.testing.assert_allclose(norm.mean, data.mean(axis=0), rtol=1e-10)
     std = np.maximum(data.std(axis=0), 0.01)
     np.testing.assert_allclose(norm.std, std, rtol=1e-6)
+    # the networks normalize with these statistics (InputNorm): clipped at norm_clip
+    net_norm = InputNorm(4, 2, clip_obs=200.0, norm_clip=5.0)
+    net_norm.set_stats(norm.torch_stats(), Normalizer(2).torch_stats())
     x = rng.normal(3.0, 20.0, size=(50, 4))
-    np.testing.assert_allclose(norm.normalize(x), np.clip((x - data.mean(0)) / std, -5, 5),
-                               rtol=1e-6)
+    got = net_norm(torch.as_tensor(x, dtype=torch.float32), torch.zeros(50, 2))[:, :4]
+    np.testing.assert_allclose(got.numpy(), np.clip((x - data.mean(0)) / std, -5, 5),
+                               rtol=1e-5, atol=1e-5)
     restored = Normalizer(4)
     restored.load_state_dict(norm.state_dict())
     np.testing.assert_array_equal(restored.mean, norm.mean)

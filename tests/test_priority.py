@@ -6,7 +6,14 @@ from scipy import stats
 
 from bher.common.types import Transitions
 from bher.replay.her_buffer import HERBuffer
-from bher.replay.priority import loss_weights, sample_indices, sampling_probs
+from bher.replay.priority import (
+    HighVariance,
+    LowVariance,
+    Uniform,
+    loss_weights,
+    make_priority,
+    sample_indices,
+)
 
 
 def eq2_priority(variance: np.ndarray, temperature: float, eps: float = 1e-6) -> np.ndarray:
@@ -23,34 +30,35 @@ def test_eq2_against_a_hand_computation() -> None:
     expected = np.array([(3 + e) / (5 + 3 * e), (2 + e) / (5 + 3 * e), e / (5 + 3 * e)]) ** 2
     np.testing.assert_allclose(eq2_priority(var, 2.0, e), expected, rtol=1e-12)
     np.testing.assert_allclose(eq2_priority(var, 2.0, e), [0.36, 0.16, 0.0], atol=1e-6)
-    probs = sampling_probs(var, "low-variance", 2.0, e)
+    probs = LowVariance(2.0, e).probs(var)
     np.testing.assert_allclose(probs, expected / expected.sum(), rtol=1e-9)
     np.testing.assert_allclose(probs, [9 / 13, 4 / 13, 0.0], atol=1e-6)
 
 
 def test_high_variance_and_uniform_modes() -> None:
     var = np.array([0.0, 1.0, 3.0])
-    np.testing.assert_allclose(sampling_probs(var, "high-variance", 1.0), [0, 0.25, 0.75],
-                               atol=1e-6)
-    np.testing.assert_allclose(sampling_probs(var, "uniform", 9.0), [1 / 3] * 3)
+    np.testing.assert_allclose(HighVariance(1.0).probs(var), [0, 0.25, 0.75], atol=1e-6)
+    np.testing.assert_allclose(Uniform().probs(var), [1 / 3] * 3)
+    assert make_priority("high-variance", 1.0) == HighVariance(1.0)
+    assert make_priority("uniform", 9.0) == Uniform()
+    assert make_priority("low-variance", 9.0, 1e-3) == LowVariance(9.0, 1e-3)
     with pytest.raises(ValueError, match="low-variance"):
-        sampling_probs(var, "lowest", 1.0)
+        make_priority("lowest", 1.0)
 
 
 def test_temperature_sharpens_and_large_buffers_do_not_underflow() -> None:
     var = np.random.default_rng(0).random(10_000)
     for t in (1.0, 3.0, 9.0):
-        p = sampling_probs(var, "low-variance", t)
+        p = LowVariance(t).probs(var)
         assert np.isfinite(p).all() and abs(p.sum() - 1) < 1e-9
         assert p[np.argmin(var)] == p.max()
-    assert sampling_probs(var, "low-variance", 9.0).max() > sampling_probs(var, "low-variance",
-                                                                           1.0).max()
+    assert LowVariance(9.0).probs(var).max() > LowVariance(1.0).probs(var).max()
 
 
 def test_sampler_frequencies_match_the_priorities() -> None:
     rng = np.random.default_rng(42)
     var = rng.random(20)
-    probs = sampling_probs(var, "low-variance", 3.0)
+    probs = LowVariance(3.0).probs(var)
     n = 200_000
     idx = sample_indices(probs, (n,), rng)
     counts = np.bincount(idx, minlength=probs.size)
@@ -76,13 +84,13 @@ def _transitions(n: int) -> Transitions:
 def test_her_buffer_each_head_its_own_minibatch_and_weights() -> None:
     buf = HERBuffer(100, 1, 1, 1)
     buf.push(_transitions(100), np.linspace(0, 1, 100))
-    batch = buf.sample(8, 64, "low-variance", 9.0, 1e-6, np.random.default_rng(0))
+    batch = buf.sample(8, 64, LowVariance(9.0), np.random.default_rng(0))
     assert batch.transitions.o.shape == (8, 64, 1) and batch.weights.shape == (8, 64)
     ids = batch.transitions.o[..., 0]
     assert not all(np.array_equal(ids[0], ids[k]) for k in range(1, 8))
     assert ids.mean() < 20, "low variance (small ids) must dominate at T=9"
     np.testing.assert_allclose(batch.weights.mean(axis=1), 1.0, rtol=1e-5)
-    high = buf.sample(8, 64, "high-variance", 9.0, 1e-6, np.random.default_rng(0))
+    high = buf.sample(8, 64, HighVariance(9.0), np.random.default_rng(0))
     assert high.transitions.o.mean() > 80
 
 
@@ -107,9 +115,8 @@ def test_her_buffer_draws_by_its_current_variances() -> None:
     buf = HERBuffer(6, 1, 1, 1)
 
     def check() -> None:
-        p = sampling_probs(buf.variance[: buf.size], "low-variance", 3.0, 1e-6)
-        np.testing.assert_array_equal(buf.probs("low-variance", 3.0, 1e-6), p)
-        got = buf.sample(2, 50, "low-variance", 3.0, 1e-6, np.random.default_rng(1))
+        p = LowVariance(3.0).probs(buf.variance[: buf.size])
+        got = buf.sample(2, 50, LowVariance(3.0), np.random.default_rng(1))
         idx = sample_indices(p, (2, 50), np.random.default_rng(1))
         np.testing.assert_array_equal(got.transitions.o, buf.o[idx])
         np.testing.assert_allclose(got.weights, loss_weights(p[idx]))
@@ -133,8 +140,8 @@ def test_a_full_refill_of_her_buffer_takes_the_arrays_and_stays_correct() -> Non
     assert buf.o is tr.o and buf.variance is not var  # taken, and the variances copied
     for name in ("o", "g", "u", "r", "o2", "relabeled", "variance"):
         np.testing.assert_array_equal(getattr(buf, name), getattr(ref, name), err_msg=name)
-    a = buf.sample(2, 16, "low-variance", 2.0, 1e-6, np.random.default_rng(0))
-    b = ref.sample(2, 16, "low-variance", 2.0, 1e-6, np.random.default_rng(0))
+    a = buf.sample(2, 16, LowVariance(2.0), np.random.default_rng(0))
+    b = ref.sample(2, 16, LowVariance(2.0), np.random.default_rng(0))
     np.testing.assert_array_equal(a.transitions.o, b.transitions.o)
     assert buf.variance_by_origin() == ref.variance_by_origin()
     big, other = _transitions(12), HERBuffer(8, 1, 1, 1)

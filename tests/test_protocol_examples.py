@@ -59,8 +59,8 @@ def test_a_bool_is_no_array_marker() -> None:
 
 
 def test_stats_request_size() -> None:
-    assert len(encode("stats", {"digest": True})) == 23
-    assert '`{"v":1,"type":"stats","digest":true}` (23 bytes)' in PAGE
+    assert len(encode("stats", {"norm": True})) == 21
+    assert '`{"v":1,"type":"stats","norm":true}` (21 bytes)' in PAGE
 
 
 def test_insert_round_trip_sizes() -> None:

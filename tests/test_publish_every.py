@@ -14,28 +14,28 @@ from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_sample_request, encode_insert, encode_sample_request
 from bher.common.config.flags import DEFAULT_PREFETCH
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec
-from bher.learner.service import LearnerServer
-from bher.replay.service import ReplayServer
+from bher.learner.service import LearnerService
+from bher.replay.service import ReplayService
 
 EPOCHS, CYCLES = 2, 4
 
 
 def _train(client, tmp_path, tolerance: float,
-           publish_every_s: float) -> tuple[list, dict, LearnerServer]:
+           publish_every_s: float) -> tuple[list, dict, LearnerService]:
     """A learner and a replay on a real router; this test plays the actors (every episode
     in before the learner starts, so that nothing waits for them). Returns the (version,
     epoch) of each policy publication and the replay's stats at the end."""
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={
         "agent": {"heads": K, "hidden": 16}, "epochs": EPOCHS, "n_cycles": CYCLES,
         "n_batches": 2, "random_init": 0}), T)
     keys = Keys("t")
-    replay = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=tolerance,
-                          park_s=0.3)
+    replay = ReplayService(cfg, spec, env.compute_reward, client(), keys, tolerance=tolerance,
+                           park_s=0.3)
     stop = threading.Event()
     thread = threading.Thread(target=replay.serve, args=(stop,), daemon=True)
     thread.start()
@@ -44,8 +44,8 @@ def _train(client, tmp_path, tolerance: float,
     _publish_critic(s, keys, spec, cfg, 0, replay)
     sub = s.declare_subscriber(keys.policy_weights, lambda sample: seen.append(
         decode(sample.payload.to_bytes(), "weights")))
-    learner = LearnerServer(cfg, spec, client(), keys, tmp_path, tensorboard=False,
-                            eval_wait_s=1.0, publish_every_s=publish_every_s)
+    learner = LearnerService(cfg, spec, client(), keys, tmp_path, tensorboard=False,
+                             eval_wait_s=1.0, publish_every_s=publish_every_s)
     try:
         cycles = EPOCHS * CYCLES if tolerance > 0 else 1
         for seq in range(cycles):  # lock-step takes one cycle; it is all the test needs
@@ -99,11 +99,11 @@ def test_sample_requests_carry_the_learner_s_version_or_say_nothing() -> None:
 def test_the_policy_lag_counts_the_learner_s_versions_not_only_the_critic_s(client) -> None:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                              "n_batches": 2}), T)
     keys = Keys("t")
-    replay = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
-                          park_s=0.3)
+    replay = ReplayService(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
+                           park_s=0.3)
     stop = threading.Event()
     thread = threading.Thread(target=replay.serve, args=(stop,), daemon=True)
     thread.start()

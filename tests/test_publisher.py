@@ -57,15 +57,15 @@ def test_a_learner_with_no_replay_anywhere_says_it_waits_for_the_replay(
     import logging
 
     from bher.common.bus.keys import Keys
-    from bher.common.config.settings import build_config, resolve
+    from bher.common.config.settings import build_config, with_derived
     from bher.common.envs.registry import spec_for
-    from bher.learner.service import LearnerServer
+    from bher.learner.service import LearnerService
 
     spec = spec_for("Point2DLargeEnv")
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"hidden": 16}}),
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"hidden": 16}}),
                   spec.horizon)
-    learner = LearnerServer(cfg, spec, client(), Keys("nobody"), tmp_path, tensorboard=False,
-                            request_timeout_s=0.5)
+    learner = LearnerService(cfg, spec, client(), Keys("nobody"), tmp_path, tensorboard=False,
+                             request_timeout_s=0.5)
     stop = threading.Event()
     thread = threading.Thread(target=learner.run, args=(stop,), daemon=True)
     with caplog.at_level(logging.INFO, logger="bher.learner"):

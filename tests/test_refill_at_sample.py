@@ -14,15 +14,15 @@ from test_replay_service import K, T, _ask, _episodes, _publish_critic, _stats
 
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_batch, encode_insert, encode_sample_request
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Transitions
 from bher.replay.core import ReplayCore
-from bher.replay.service import ReplayServer
+from bher.replay.service import ReplayService
 
 
 def _cfg(**overrides):
-    return resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    return with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                              "n_batches": 2, **overrides}), T)
 
 
@@ -77,8 +77,8 @@ def test_an_asynchronous_replay_refills_once_per_critic_version_at_the_learner_s
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
     cfg, keys = _cfg(), Keys("t")
-    server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
-                          park_s=0.3, stats_every_s=0.5, scorer_workers=workers)
+    server = ReplayService(cfg, spec, env.compute_reward, client(), keys, tolerance=1e9,
+                           park_s=0.3, stats_every_s=0.5, scorer_workers=workers)
     refills: list[int] = []  # rows of each refill claimed (inline or in slices, as one)
     inner = server.core.claim_owed
 

@@ -1,11 +1,12 @@
-"""'future' relabeling and the original buffer's wrap-around."""
+"""Hindsight relabeling (its goal-selection strategies) and the original buffer's wrap-around."""
 
 import numpy as np
 import pytest
 
 from bher.common.types import Episodes
 from bher.replay.episodes import EpisodeBuffer
-from bher.replay.relabel import future_p, sample_future
+from bher.replay.relabel import Relabeler, future_p
+from bher.replay.samplers import UniformEpisodes, draw_transitions
 
 T, OD, GD, AD = 5, 3, 2, 2
 
@@ -23,6 +24,12 @@ def make_episodes(first_id: int, n: int) -> Episodes:
     g = np.full((n, T, GD), -100.0, np.float32)  # desired goals never reached
     u = np.zeros((n, T, AD), np.float32)
     return Episodes(o=o, ag=ag.copy(), g=g, u=u, success=np.zeros(n, np.float32))
+
+
+def sample_future(buf: EpisodeBuffer, n: int, k: int, reward_fn, rng: np.random.Generator,
+                  relabel_all: bool = False, strategy: str = "future"):
+    relabeler = Relabeler.of(strategy, k, reward_fn, relabel_all)
+    return draw_transitions(buf, n, UniformEpisodes(), relabeler, rng)[0]
 
 
 def test_future_goals_come_from_later_steps_of_the_same_episode() -> None:
@@ -58,6 +65,24 @@ def test_relabel_all_relabels_every_transition() -> None:
     buf.store(make_episodes(0, 4))
     tr = sample_future(buf, 1000, 4, reward, np.random.default_rng(2), relabel_all=True)
     assert tr.relabeled.all()
+
+
+def test_final_and_episode_strategies_pick_their_achieved_goals() -> None:
+    buf = EpisodeBuffer(T * 10, T, OD, GD, AD)
+    buf.store(make_episodes(0, 10))
+    final = sample_future(buf, 5_000, 4, reward, np.random.default_rng(4), strategy="final")
+    rel = final.relabeled
+    assert np.all(final.g[rel, 0] == final.o[rel, 0]) and np.all(final.g[rel, 1] == T)
+    episode = sample_future(buf, 20_000, 4, reward, np.random.default_rng(5),
+                            strategy="episode")
+    rel = episode.relabeled
+    assert np.all(episode.g[rel, 0] == episode.o[rel, 0]), "goal from another episode"
+    # any step after the first, earlier ones included: not 'future'
+    assert set(np.unique(episode.g[rel, 1])) == set(range(1, T + 1))
+    assert (episode.g[rel, 1] <= episode.o[rel, 1]).any()
+    np.testing.assert_array_equal(episode.r, reward(episode.o2[:, :2], episode.g))
+    with pytest.raises(ValueError, match="future, final, episode"):
+        Relabeler.of("last", 4, reward)
 
 
 def test_episode_buffer_wraps_around_fifo() -> None:

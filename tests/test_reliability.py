@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,11 +14,14 @@ import pytest
 from helpers import stop_processes, wait_for
 
 from bher.common.bus import session as bus
-from bher.common.bus.codec import decode, encode
+from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import encode_insert, encode_sample_request
 from bher.common.bus.shm import is_orphan, zenoh_segments
-from bher.common.types import Episodes
+from bher.common.config.settings import build_config, with_derived
+from bher.common.envs.registry import make_env
+from bher.common.types import EnvSpec, Episodes
+from bher.replay.service import ReplayService
 
 PY = sys.executable
 T = 50
@@ -30,10 +33,9 @@ def spawn(module: str, router: str, log: Path, run: str, *args: str) -> subproce
     return subprocess.Popen(cmd, stdout=log.open("a"), stderr=subprocess.STDOUT)
 
 
-def stats(session, run: str, digest: bool = False) -> dict | None:
-    payload = encode("stats", {"digest": True}) if digest else None
+def stats(session, run: str) -> dict | None:
     try:
-        return decode(bus.request(session, Keys(run).stats, payload, timeout=3.0))
+        return decode(bus.request(session, Keys(run).stats, None, timeout=3.0))
     except (bus.NoReply, bus.RemoteError):
         return None
 
@@ -47,13 +49,22 @@ def episodes(i: int) -> Episodes:
                     success=np.zeros(2, np.float32))
 
 
-def digest_of(eps: list[Episodes]) -> str:
-    h = hashlib.sha256()
-    for ep in eps:
-        for e in range(ep.n_episodes):
-            for arr in (ep.o, ep.ag, ep.g, ep.u):
-                h.update(np.ascontiguousarray(arr[e]).tobytes())
-    return h.hexdigest()
+def assert_restores(data_dir: Path, session, acked: list[Episodes]) -> None:
+    """A replay restored from `data_dir` holds in B_o exactly the acked episodes, in order."""
+    env = make_env("Point2DLargeEnv")
+    spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": 2}}), T)
+    server = ReplayService(cfg, spec, env.compute_reward, session, Keys("restored"),
+                           tolerance=1000.0, data_dir=data_dir)
+    try:
+        b = server.core.original
+        slots = (b.next - b.size + np.arange(b.size)) % b.capacity  # oldest first
+        for name in ("o", "ag", "g", "u"):
+            np.testing.assert_array_equal(
+                getattr(b, name)[slots], np.concatenate([getattr(ep, name) for ep in acked]),
+                err_msg=f"stored episodes' {name} differ from the acked")
+    finally:
+        server.close()
 
 
 @pytest.mark.slow
@@ -79,11 +90,13 @@ def test_replay_sigkill_loses_no_acknowledged_episode(tmp_path, router, client) 
             assert reply["type"] == "batch", reply
         replay.send_signal(signal.SIGKILL)
         replay.wait()
+        # the data directory as the crash left it, restored here: what it holds
+        shutil.copytree(tmp_path / "data", tmp_path / "crashed")
+        assert_restores(tmp_path / "crashed", client(), acked)
         replay = spawn("bher.replay.main", router, tmp_path / "replay.log", run, *args)
-        st = wait_for(lambda: stats(s, run, digest=True), 60, "the restarted replay")
+        st = wait_for(lambda: stats(s, run), 60, "the restarted replay")
         assert st["original_episodes"] == 48 and st["inserted_episodes"] == 48
         assert st["sampled_batches"] == 5
-        assert st["original_digest"] == digest_of(acked), "stored episodes differ from the acked"
         assert st["restored_checkpoint_episodes"] >= 24 and st["restored_log_episodes"] > 0
         # a resend of an acknowledged insert is recognised after the restart too
         again = decode(bus.request(s, Keys(run).insert("t"),
@@ -252,7 +265,7 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
     from types import SimpleNamespace
 
     from bher.learner.evaluations import EvaluationBook
-    from bher.learner.service import LearnerServer
+    from bher.learner.service import LearnerService
 
     row = {"epoch": 30, "env_steps": 60800, "updates": 750, "env_steps_per_s": 1.0,
            "updates_per_s": 1.0}
@@ -260,7 +273,8 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
     book = EvaluationBook("me")
     book.close_epoch(30, dict(row))
     # the bus is what this test stands in for: the evaluator's answers and its liveliness
-    fake = SimpleNamespace(eval_wait_s=30.0, book=book, _evaluator_alive=lambda: True)
+    fake = SimpleNamespace(eval_wait_s=30.0, book=book, _evaluator_alive=lambda: True,
+                           serve_inbox=time.sleep)  # its loop's turn: nothing to answer here
     calls = []
 
     def fetch():
@@ -271,10 +285,10 @@ def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() 
         return held
 
     fake._fetch_evaluations = fetch
-    fake._flush = lambda m, w, final=False: LearnerServer._flush(fake, m, w, final)
+    fake._flush = lambda m, w, final=False: LearnerService._flush(fake, m, w, final)
     rows: list[dict] = []
     written: list[float] = []
-    LearnerServer._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
+    LearnerService._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
                                      th.Event())
     assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not book.pending
 

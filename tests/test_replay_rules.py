@@ -10,7 +10,7 @@ import pytest
 from test_replay_service import K, T, _episodes
 
 from bher.common.bus.messages import InsertRequest
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.nets.policy import make_critic
 from bher.common.types import EnvSpec
@@ -21,7 +21,7 @@ from bher.replay.replay import Admit, Replay
 def _replay(tolerance: float, workers: int = 0) -> tuple[Replay, EnvSpec]:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={
         "agent": {"heads": K}, "n_batches": 2, "random_init": 0}), T)
     return Replay(cfg, spec, env.compute_reward, tolerance=tolerance,
                   scorer_workers=workers), spec
@@ -125,7 +125,7 @@ def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_
     def small() -> tuple[Replay, EnvSpec]:
         env = make_env("Point2DLargeEnv")
         spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-        cfg = resolve(build_config("Point2DLargeEnv", overrides={
+        cfg = with_derived(build_config("Point2DLargeEnv", overrides={
             "agent": {"heads": K}, "n_batches": 2, "random_init": 0,
             "replay": {"buffer_size": 5 * T}}), T)  # B_o: 5 episodes, wrapping
         return Replay(cfg, spec, env.compute_reward, tolerance=1e9), spec

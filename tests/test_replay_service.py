@@ -24,22 +24,22 @@ from bher.common.bus.messages import (
     encode_sample_request,
     insert_bytes_bound,
 )
-from bher.common.config.settings import build_config, resolve
+from bher.common.config.settings import build_config, with_derived
 from bher.common.envs.registry import make_env
 from bher.common.types import EnvSpec, Episodes
-from bher.replay.service import ReplayServer
+from bher.replay.service import ReplayService
 
 K, T = 2, 50
 
 
 @pytest.fixture
-def replay(client) -> Iterator[tuple[ReplayServer, object, EnvSpec]]:
+def replay(client) -> Iterator[tuple[ReplayService, object, EnvSpec]]:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                              "n_batches": 2}), T)
-    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=0.0,
-                          park_s=0.3, stats_every_s=0.5)
+    server = ReplayService(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=0.0,
+                           park_s=0.3, stats_every_s=0.5)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -54,7 +54,7 @@ def replay(client) -> Iterator[tuple[ReplayServer, object, EnvSpec]]:
 
 
 def _publish_critic(session, keys: Keys, spec: EnvSpec, cfg, version: int = 0,
-                    server: ReplayServer | None = None) -> None:
+                    server: ReplayService | None = None) -> None:
     """What the learner publishes after `version` cycles: lock-step refills wait for the
     critic of their cycle's weights. With `server`, wait until it has taken it."""
     from bher.common.bus.messages import encode_weights
@@ -209,11 +209,11 @@ def small_disk(tmp_path) -> Iterator[Path]:
 def test_full_disk_refuses_inserts_keeps_sampling_and_recovers(small_disk, client) -> None:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                              "n_batches": 2}), T)
-    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
-                          park_s=0.3, data_dir=small_disk / "data", checkpoint_s=1000.0,
-                          min_free_bytes=1 << 20)
+    server = ReplayService(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
+                           park_s=0.3, data_dir=small_disk / "data", checkpoint_s=1000.0,
+                           min_free_bytes=1 << 20)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -248,8 +248,8 @@ def test_dedup_table_is_bounded_and_keeps_the_latest_instances(client, monkeypat
     monkeypatch.setattr(admission, "MAX_DEDUP_ENTRIES", 3)
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K}}), T)
-    server = ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0)
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K}}), T)
+    server = ReplayService(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -278,14 +278,14 @@ def test_warm_up_inserts_fill_b_o_outside_the_rate_limiter_up_to_the_run_s_share
     replay remembers how many it holds."""
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={
         "agent": {"heads": K}, "n_batches": 2, "random_init": 4}), T)
     assert cfg.warmup_rounds() * cfg.cycle_episodes() == 4
     keys, data = Keys("t"), tmp_path / "data"
 
     def serve(data_dir=data):
-        server = ReplayServer(cfg, spec, env.compute_reward, client(), keys, tolerance=0.0,
-                              park_s=0.3, stats_every_s=0.5, data_dir=data_dir)
+        server = ReplayService(cfg, spec, env.compute_reward, client(), keys, tolerance=0.0,
+                               park_s=0.3, stats_every_s=0.5, data_dir=data_dir)
         stop = threading.Event()
         thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
         thread.start()
@@ -367,7 +367,7 @@ def test_ids_outside_the_key_alphabet_are_refused_and_store_nothing(replay) -> N
                                                               0))["stored"] == 1
 
 
-def _serve_in_thread(server: ReplayServer):
+def _serve_in_thread(server: ReplayService):
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
     thread.start()
@@ -379,13 +379,13 @@ def _serve_in_thread(server: ReplayServer):
     return close
 
 
-def _point_server(client, data_dir: Path, **kw) -> ReplayServer:
+def _point_server(client, data_dir: Path, **kw) -> ReplayService:
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"agent": {"heads": K},
                                                              "n_batches": 2}), T)
-    return ReplayServer(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
-                        park_s=0.3, data_dir=data_dir, **kw)
+    return ReplayService(cfg, spec, env.compute_reward, client(), Keys("t"), tolerance=1000.0,
+                         park_s=0.3, data_dir=data_dir, **kw)
 
 
 def test_a_replay_stopped_before_its_first_insert_starts_again(client, tmp_path) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from bher.actor.rollout import RolloutWorker
+from bher.actor.rollout import Rollouts
 from bher.common.config.settings import AgentConfig
 from bher.common.envs.base import sparse_reward
 from bher.common.envs.registry import make_env
@@ -152,7 +152,7 @@ def test_a_row_acts_alike_whatever_rows_share_its_process() -> None:
 
 @pytest.mark.parametrize("name", ["Point2DLargeEnv", "SawyerReach"])
 def test_rollout_episodes_as_before(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """RolloutWorker with a fixed seed: the same episodes as with the torch policy."""
+    """Rollouts with a fixed seed: the same episodes as with the torch policy."""
     def run(reference: bool) -> tuple[list[Any], dict[str, Any]]:
         envs = [make_env(name) for _ in range(4)]
         spec = EnvSpec(envs[0].observation_dim, envs[0].goal_dim, envs[0].action_dim,
@@ -160,7 +160,7 @@ def test_rollout_episodes_as_before(name: str, monkeypatch: pytest.MonkeyPatch) 
         policy = _random_policy(6, spec)
         if reference:
             monkeypatch.setattr(policy, "act", lambda *a: _reference_act(policy, *a))
-        worker = RolloutWorker(envs, policy, [2, 0, 0, 7], seed=11)
+        worker = Rollouts(envs, policy, [2, 0, 0, 7], seed=11)
         out = [worker.generate(explore=True), worker.generate(explore=False),
                worker.generate(explore=True, random_actions=True)]
         worker.close()

@@ -48,10 +48,27 @@ from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec, Episodes
 from bher.learner.metrics import read_metrics
 
-ROLES = ("learner", "replay", "actor", "evaluator", "monitor")
+ROLES = ("learner", "replay", "actor", "evaluator", "monitor", "host")
 FORGED_VERSION = 10**9
 FAKE_SUCCESS = 0.987654
 EPOCHS = 15  # long enough (~9 s here) for the attacks (~3 s) to happen while it trains
+
+
+def replay_stats(monitor: zenoh.Session, root: str) -> dict | None:
+    try:
+        return decode(bus.request(monitor, f"{root}/replay/stats", None, timeout=2.0))
+    except (bus.NoReply, bus.RemoteError):
+        return None
+
+
+def wait_until_training(monitor: zenoh.Session, root: str, processes: Processes,
+                        timeout: float = 120.0) -> None:
+    """Until the replay (asked as the monitor) has served a minibatch: the run trains."""
+    end = time.monotonic() + timeout
+    while not ((st := replay_stats(monitor, root)) and st["sampled_batches"] >= 1):
+        assert time.monotonic() < end and processes.procs["learner"].poll() is None, \
+            processes.logs()
+        time.sleep(0.3)
 
 
 @pytest.fixture(scope="module")
@@ -121,15 +138,6 @@ def secure(tmp_path, certs):
         yield sec
     finally:
         sec.close()
-
-
-@pytest.fixture
-def processes(tmp_path):
-    procs = Processes(tmp_path / "logs")
-    try:
-        yield procs
-    finally:
-        procs.stop()
 
 
 def start_router(processes: Processes, secure: Secure) -> None:
@@ -224,17 +232,7 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
            for a in compose_local.command(services["actor"])]
     processes.start("no-credentials", map_paths(local_argv(cmd), mounts), env=bare)
 
-    def stats() -> dict | None:
-        try:
-            return decode(bus.request(monitor, f"{root}/replay/stats", None, timeout=2.0))
-        except (bus.NoReply, bus.RemoteError):
-            return None
-
-    end = time.monotonic() + 120
-    while not ((st := stats()) and st["sampled_batches"] >= 1):
-        assert time.monotonic() < end and processes.procs["learner"].poll() is None, \
-            processes.logs()
-        time.sleep(0.3)
+    wait_until_training(monitor, root, processes)
 
     # -- the attacks, by credentialed clients of the wrong roles -----------------------------
     env = make_env(SHORT["BHER_ENV"])
@@ -298,7 +296,7 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
         else:
             assert got == [], f"{what}: got a reply {got}"
     assert swallowed == [], "a rogue queryable took the place of the replay"
-    after = stats()
+    after = replay_stats(monitor, root)
     assert after is not None, processes.logs()
     assert "intruder" not in after["inserts_by_actor"], after
     # the one bad message that reached the replay is the actor's insert, refused as malformed:

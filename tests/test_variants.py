@@ -1,10 +1,10 @@
-"""What distinguishes each variant: settings, HEREBP's energy, CHER's selection, ablations."""
+"""What distinguishes each variant: how it trains and samples, HEREBP's energy, CHER's
+selection, ablations."""
 
 import numpy as np
 import pytest
 
-from bher.common.app.trainer import resolve
-from bher.common.config.settings import ConfigError, build_config
+from bher.common.config.settings import ConfigError, build_config, with_derived
 from bher.common.config.variants import VARIANTS
 from bher.common.envs.registry import goal_layout
 from bher.common.types import EnvSpec, Episodes
@@ -13,25 +13,58 @@ from bher.replay.core import ReplayCore
 from bher.replay.energy import GRAVITY, episode_probs, trajectory_energy
 
 
-def test_variant_settings() -> None:
-    her = build_config("FetchReach", overrides={"variant": "her"})
-    assert her.agent.heads == 1 and her.cycle_episodes() == 8
-    assert her.replay.priority == "uniform" and not her.replay.weight_by_priority
-    assert build_config("FetchReach", overrides={"variant": "herebp"}).replay.episode_priority \
-        == "energy"
-    assert build_config("FetchReach", overrides={"variant": "cher"}).replay.minibatch == "cher"
-    assert build_config("FetchReach", overrides={"variant": "bher-high-variance"}) \
-        .replay.priority == "high-variance"
-    assert build_config("FetchReach", overrides={"variant": "bher-no-original"}).replay.relabel_all
-    bher = build_config("FetchReach")
-    assert bher.variant == "bher" and bher.agent.heads == 8 and bher.cycle_episodes() == 8
-    # the command line still wins over the variant
+def _drawn(variant: str, env: str = "Point2DLargeEnv") -> tuple:
+    """A minibatch per head of `variant`'s replay over the same four episodes, B_h scored by
+    |o_0| as its Q variance: (config, batch)."""
+    spec = EnvSpec(2, 2, 2, 1.0, 5)
+    rng = np.random.default_rng(0)
+    ep = Episodes(o=rng.normal(size=(4, 6, 2)).astype(np.float32),
+                  ag=rng.normal(size=(4, 6, 2)).astype(np.float32),
+                  g=rng.normal(size=(4, 5, 2)).astype(np.float32),
+                  u=np.zeros((4, 5, 2), np.float32), success=np.zeros(4, np.float32))
+    cfg = with_derived(build_config(env, overrides={"variant": variant}), 5)
+    core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
+    core.insert(ep)
+    core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64), n=2000)
+    return cfg, core.sample(cfg.agent.heads, 256)
+
+
+HER_FAMILY = ("her", "her-8x", "herebp", "cher")
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_each_variant_trains_as_it_says(variant: str) -> None:
+    """The baselines train one head on 8 environments' episodes per cycle, BHER K heads on
+    one each; the unprioritized ones train on unweighted minibatches; `bher-no-original*`
+    trains on relabeled transitions only."""
+    cfg, batch = _drawn(variant)
+    heads = 1 if variant in HER_FAMILY else build_config("Point2DLargeEnv").agent.heads
+    assert cfg.variant == variant and cfg.agent.heads == heads
+    assert cfg.cycle_episodes() == 8  # as much data per cycle, whatever K
+    assert batch.transitions.o.shape[:2] == batch.weights.shape == (heads, 256)
+    unweighted = variant in (*HER_FAMILY, "bher-uniform")
+    assert np.all(batch.weights == 1.0) == unweighted, variant
+    if variant.startswith("bher-no-original"):
+        assert batch.transitions.relabeled.all()
+
+
+def test_variants_draw_low_variance_first_or_high_or_uniformly() -> None:
+    """B_h is sampled low variance first (bher, eq. 2), high variance first
+    (bher-high-variance) or uniformly (bher-uniform, her)."""
+    score = {v: np.abs(_drawn(v)[1].transitions.o[..., 0]).mean()
+             for v in ("bher", "bher-uniform", "her", "bher-high-variance",
+                       "bher-no-original", "bher-no-original-high-variance")}
+    assert score["bher"] < score["bher-uniform"] < score["bher-high-variance"], score
+    assert score["bher"] < score["her"] < score["bher-high-variance"], score
+    assert score["bher-no-original"] < score["bher-no-original-high-variance"], score
+
+
+def test_a_variant_is_a_default_the_command_line_overrides() -> None:
+    assert build_config("FetchReach").variant == "bher"
     assert build_config("FetchReach", overrides={"variant": "her", "agent": {"heads": 2}}) \
         .agent.heads == 2
     with pytest.raises(ConfigError, match="her"):
         build_config("FetchReach", overrides={"variant": "dqn"})
-    assert set(VARIANTS) >= {"bher", "her", "herebp", "cher", "bher-uniform",
-                             "bher-high-variance", "bher-no-original", "her-8x"}
 
 
 def test_her_8x_matches_bhers_updates_per_environment_step() -> None:
@@ -95,7 +128,7 @@ def test_herebp_rotational_energy_and_layouts() -> None:
 
 def test_herebp_draws_energetic_episodes_more_often() -> None:
     spec = EnvSpec(3, 3, 2, 1.0, 4)
-    cfg = resolve(build_config("FetchReach", overrides={"variant": "herebp"}), 4)
+    cfg = with_derived(build_config("FetchReach", overrides={"variant": "herebp"}), 4)
     core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
     ag = np.zeros((2, 5, 3), np.float32)
     ag[1, :, 2] = np.linspace(0, 0.4, 5)  # episode 1 lifts its goal; episode 0 stays put
@@ -131,12 +164,12 @@ def test_no_original_relabels_everything_and_high_variance_samples_high() -> Non
                   g=rng.normal(size=(e, 5, 2)).astype(np.float32),
                   u=np.zeros((e, 5, 2), np.float32), success=np.zeros(e, np.float32))
     for variant, want in (("bher-no-original", 1.0), ("bher", 0.8)):
-        cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": variant}), 5)
+        cfg = with_derived(build_config("Point2DLargeEnv", overrides={"variant": variant}), 5)
         core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
         core.insert(ep)
         tr = core.refill(lambda t: np.abs(t.o[:, 0]).astype(np.float64), n=4000)
         assert tr.relabeled.mean() == pytest.approx(want, abs=0.03)
-    cfg = resolve(build_config("Point2DLargeEnv", overrides={"variant": "bher-high-variance"}),
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={"variant": "bher-high-variance"}),
                   5)
     core = ReplayCore(cfg, spec, lambda a, g: -np.ones(a.shape[:-1], np.float32), 0)
     core.insert(ep)

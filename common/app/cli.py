@@ -66,11 +66,12 @@ def _train(argv: list[str]) -> int:
           f"{cfg.n_cycles} cycles x {cfg.n_batches} updates (batch {cfg.batch_size}), priority "
           f"{cfg.replay.priority} T={cfg.replay.temperature:g}, run dir {cfg.run_dir()}",
           flush=True)
-    from bher.common.nets.device import cpu_flags, resolve_device
+    from bher.common.config.run import resolve_device
+    from bher.common.nets.device import cpu_flags
 
     try:
         device_type = resolve_device(cfg.agent.device).type
-    except ValueError:
+    except ConfigError:
         device_type = ""  # e.g. cuda without a GPU: train() reports it
     note = precision_note(cfg.agent.precision, device_type, cfg.batch_size, cpu_flags())
     if note:

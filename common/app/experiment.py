@@ -97,9 +97,8 @@ class SlurmOptions:
     partition: str = ""
     """sbatch --partition; empty: the cluster's default."""
     time: int = 240
-    """sbatch --time, minutes per cell: size it to the slowest cell (the goal-reaching runs of
-    docs/results.md took at most 10 minutes each on one core; a 100-epoch robotics run takes
-    hours)."""
+    """sbatch --time, minutes per cell: size it to the slowest cell (a goal-reaching run of
+    docs/results.md takes minutes on one core, a 100-epoch robotics run hours)."""
     cpus_per_task: int = 2
     """sbatch --cpus-per-task: 1 is enough for --runner train (one torch thread), give 2 or
     more for --runner run (several processes) or --env-workers."""

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import psutil
-from tqdm import tqdm
 
 from bher.common.app.forkserver import ForkServer, ForkServerError, ServedProcess
+from bher.common.app.progress import EpochProgress
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_metrics, encode_control
@@ -29,7 +29,9 @@ from bher.common.bus.parent import PARENT_ENV
 from bher.common.bus.shm import prune_orphans
 from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.record import prepare_run_dir
+from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig
+from bher.learner.metrics import epoch_line
 
 log = logging.getLogger("bher.run")
 
@@ -160,13 +162,10 @@ class Launcher:
                  progress: bool = True, prefetch: int = DEFAULT_PREFETCH,
                  child_args: list[str] | None = None,
                  until_success: float | None = None, preload: bool = True) -> None:
-        from bher.common.config.settings import resolve
-        from bher.common.envs.registry import spec_for
-
-        # an unknown name fails here, with the known ones; registry entries need no simulator
-        horizon = spec_for(cfg.env, packages=cfg.env_packages).horizon
-        self.cfg = resolve(cfg, horizon)
-        self.run_dir = cfg.run_dir()
+        # an unknown name fails here, before any process starts
+        run = resolve_run(cfg)  # a copy: `cfg` stays the caller's as it was
+        self.cfg, self.run_dir = run.cfg, run.run_dir
+        # recorded: every child reads the run directory from the config.toml it is given
         self.cfg.out = str(self.run_dir)
         self.config_path = prepare_run_dir(self.cfg, self.run_dir)
         (self.run_dir / "logs").mkdir(exist_ok=True)
@@ -252,8 +251,8 @@ class Launcher:
             raise RuntimeError(f"{child.name} exited with code {code} "
                                f"{child.restarts + 1} times; see {child.log_path}")
         child.restarts += 1
-        tqdm.write(f"bher run: {child.name} exited with code {code}; starting it again "
-                   f"({child.restarts}/{self.max_restarts})")
+        EpochProgress.write(f"bher run: {child.name} exited with code {code}; starting it "
+                            f"again ({child.restarts}/{self.max_restarts})")
         self._start(child, ("--resume",) if child.name == "learner" else ())
 
     def run(self) -> RunOutcome:
@@ -317,8 +316,9 @@ class Launcher:
 
     def _watch(self, children: list[Child], inbox: bus.Inbox) -> None:
         learner = next(c for c in children if c.name == "learner")
-        self._bar: Any = None
+        self._bar = EpochProgress(self.cfg.epochs, self.cfg.n_cycles, enabled=self.progress)
         self._epoch_shown = 0
+        self._rows: dict[int, dict[str, Any]] = {}  # epoch: the learner's row, until evaluated
         self._steps: dict[str, tuple[float, float]] = {}  # actor: (steps/s, when received)
         next_log_check = time.monotonic() + 10.0
         next_cpu = time.monotonic()
@@ -350,8 +350,7 @@ class Launcher:
                         log.warning("ignored a metrics message on %s: %s", key, exc)
                     item = inbox.get(0.0)
         finally:
-            if self._bar is not None:
-                self._bar.close()
+            self._bar.close()
 
     def _actor_steps_s(self, fresh_s: float = 10.0) -> float:
         """The actors' summed steps/s, counting only those heard from in the last fresh_s
@@ -365,17 +364,11 @@ class Launcher:
             self._steps[who] = (rate, time.monotonic())
             self.actor_rates.setdefault(who, []).append(rate)
         elif who == "learner" and event == "cycle":
-            epoch = int(values["epoch"])
-            if epoch != self._epoch_shown:
-                if self._bar is not None:
-                    self._bar.close()
-                self._bar = tqdm(total=self.cfg.n_cycles, desc=f"epoch {epoch}/{self.cfg.epochs}",
-                                 unit="cycle", disable=None if self.progress else True,
-                                 leave=False, dynamic_ncols=True)
-                self._epoch_shown = epoch
-            self._bar.update(1)
-            self._bar.set_postfix_str(f"actor steps/s {self._actor_steps_s():.0f}, updates "
-                                      f"{int(values['updates'])}, cpu {self.cpu.line()}")
+            self._epoch_shown = int(values["epoch"])
+            self._bar.cycle(self._epoch_shown, f"actor steps/s {self._actor_steps_s():.0f}, "
+                            f"updates {int(values['updates'])}, cpu {self.cpu.line()}")
+        elif who == "learner" and event == "epoch":  # its row, all but the evaluation's
+            self._rows[int(values["epoch"])] = values
         elif who == "evaluator" and event == "eval":
             epoch, rate = int(values["epoch"]), float(values["success_rate"])
             self.evals[epoch] = rate
@@ -384,9 +377,11 @@ class Launcher:
                 self.stop.set()
             behind = self._epoch_shown > epoch + 1  # the evaluator lags more than one epoch
             lag = f", learner at epoch {self._epoch_shown}" if behind else ""
-            tqdm.write(f"epoch {epoch}: success {rate:.3f}  (evaluated in "
-                       f"{float(values.get('eval_s', 0.0)):.1f} s{lag})  actor steps/s "
-                       f"{self._actor_steps_s():.0f}  cpu {self.cpu.line()}")
+            # the epoch line of metrics.csv's row (bher train's), with the live figures after
+            row = {**self._rows.pop(epoch, {}), "epoch": epoch, "success_rate": rate}
+            self._bar.write(epoch_line(
+                row, f"(evaluated in {float(values.get('eval_s', 0.0)):.1f} s{lag})",
+                f"actor steps/s {self._actor_steps_s():.0f}", f"cpu {self.cpu.line()}"))
 
     def _shutdown(self, children: list[Child], grace_s: float = 10.0) -> None:
         """SIGTERM every child still running (they checkpoint and close), then SIGKILL."""

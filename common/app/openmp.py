@@ -4,9 +4,9 @@ loads.
 torch's CPU kernels run on libgomp's thread team. Between two parallel regions each idle
 thread spins GOMP_SPINCOUNT times before it sleeps (300 000 by default, a few milliseconds).
 While another busy process shares the cores, a spinning thread holds a core that the thread
-it waits for needs. On a 2-core machine, two HandReach trainers at once each took 8x as long
-per epoch as one alone (bench_epoch: 928 s against 116 s), and two `bher train` runs of 4
-cycles 75 s each. With 10 000 spins: 308 s an epoch, and 31 s each (docs/benchmarks.md).
+it waits for needs, so runs that share a machine each run several times slower than alone.
+10 000 spins keep most of the spin's gain for a run alone and cost a shared machine far less
+(docs/benchmarks.md has the figures).
 """
 
 from __future__ import annotations

@@ -17,25 +17,21 @@ and the code's commit), metrics.csv (one row per epoch) and checkpoint.pt (the f
 from __future__ import annotations
 
 import contextlib
-import copy
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import torch
-from tqdm import tqdm
 
 from bher.actor.build import make_evaluator, make_explorer
-from bher.actor.rollout import RolloutWorker
+from bher.actor.rollout import Rollouts
+from bher.common.app.progress import EpochProgress
 from bher.common.bus.messages import InsertRequest
 from bher.common.config.record import prepare_run_dir
-from bher.common.config.settings import TrainConfig, resolve, rows_for
-from bher.common.envs.base import GoalEnv
-from bher.common.envs.batch import EnvBatch, LocalEnvs, WorkerEnvs
-from bher.common.envs.registry import spec_for
-from bher.common.nets.device import resolve_device
+from bher.common.config.run import resolve_run
+from bher.common.config.settings import TrainConfig, rows_for
+from bher.common.envs.registry import reward_fn
 from bher.common.types import Episodes
 from bher.learner.build import make_learner
 from bher.learner.checkpoint import save_checkpoint
@@ -91,15 +87,13 @@ class SyncTrainer:
 
     def __init__(self, cfg: TrainConfig, progress: bool = True, verbose: bool = True,
                  tensorboard: bool = True) -> None:
-        cfg = copy.deepcopy(cfg)
+        run = resolve_run(cfg)  # a copy: `cfg` stays the caller's as it was
         self.progress, self.verbose, self.tensorboard = progress, verbose, tensorboard
-        if cfg.torch_threads:
-            torch.set_num_threads(cfg.torch_threads)
-        self.spec = spec_for(cfg.env, packages=cfg.env_packages)
-        self.cfg = cfg = resolve(cfg, self.spec.horizon)
+        run.set_threads()  # bher train: this process is the run's only one
+        self.cfg = cfg = run.cfg
+        self.spec, self.run_dir, device = run.spec, run.run_dir, run.device
         heads = list(range(cfg.agent.heads))
         self._env_workers = cfg.env_workers_for(cfg.cycle_episodes())
-        device = resolve_device(cfg.agent.device)
         self.learner = make_learner(cfg, self.spec, device)
         self.agent = self.learner.agent
         self.explorer = make_explorer(cfg, self.spec, heads, self._env_workers)
@@ -109,14 +103,13 @@ class SyncTrainer:
             self.explorer.close()
             raise
         try:
-            reward_fn = _reward_env(self.explorer.envs).compute_reward
+            reward = reward_fn(cfg.env, packages=cfg.env_packages)
             # lock-step (tolerance 0): exactly Algorithm 2, as `bher run --sync`
-            self.replay = Replay(cfg, self.spec, reward_fn, tolerance=0, device=device)
+            self.replay = Replay(cfg, self.spec, reward, tolerance=0, device=device)
             self.inserts = Inserts(self.replay, rows_for(heads, cfg))
         except BaseException:  # stop any env worker processes
             self.close()
             raise
-        self.run_dir = cfg.run_dir()
 
     @contextlib.contextmanager
     def _acting(self) -> Iterator[None]:
@@ -130,7 +123,7 @@ class SyncTrainer:
         finally:
             torch.set_num_threads(threads)
 
-    def _publish(self, worker: RolloutWorker) -> None:
+    def _publish(self, worker: Rollouts) -> None:
         """What the learner's publication is on the bus: its weights into a policy."""
         worker.policy.load_weights(self.agent.actor_state(), self.agent.norm_state(),
                                    self.learner.version)
@@ -154,35 +147,27 @@ class SyncTrainer:
         start = time.perf_counter()
         rates: list[float] = []
         replay = InProcessReplay(self.replay, self._play_cycle)
-        bar: tqdm | None = None
+        progress = EpochProgress(cfg.epochs, cfg.n_cycles, enabled=self.progress)
         done = [False]
-
-        def new_bar() -> tqdm:
-            return tqdm(total=cfg.n_cycles, desc=f"epoch {self.learner.epoch + 1}/{cfg.epochs}",
-                        unit="cycle", disable=not self.progress, leave=True,
-                        dynamic_ncols=True)
 
         def on_cycle(closes: bool) -> None:
             self._publish(self.explorer)
-            if bar is not None:
-                bar.update()
+            # the loop counts a closing cycle's epoch as done already
+            progress.cycle(self.learner.epoch + (0 if closes else 1))
 
         def on_epoch(row: dict[str, float]) -> None:
-            nonlocal bar
             # Line 19: every head, noise-free; success at the last step.
             self._publish(self.evaluator)
             with self._acting():
                 row["success_rate"] = float(self.evaluator.evaluate(cfg.n_test_rollouts))
-            if bar is not None:
-                bar.close()
             if self.verbose:
-                tqdm.write(epoch_line(row))
+                progress.write(epoch_line(row))
             metrics.write(row)
             rates.append(row["success_rate"])
             done[0] = until_success is not None and row["success_rate"] >= until_success
             self.learner.restart_clock()  # the evaluation's time is not the next epoch's
             if not done[0] and self.learner.epoch < cfg.epochs:
-                bar = new_bar()
+                progress.open(self.learner.epoch + 1)
 
         try:
             # The authors' random_init: episodes of random actions into B_o before training,
@@ -192,14 +177,13 @@ class SyncTrainer:
             self.agent.set_normalizer(*self.replay.norm_state())
             self._publish(self.explorer)
             self.learner.restart_clock()
-            bar = new_bar()
+            progress.open(self.learner.epoch + 1)
             self.learner.run(replay, on_cycle=on_cycle, on_epoch=on_epoch,
                              stop=lambda: done[0],
                              wall_s=lambda: time.perf_counter() - start)
         finally:
             try:
-                if bar is not None:
-                    bar.close()
+                progress.close()
                 self.close()
             finally:
                 metrics.close()
@@ -213,15 +197,6 @@ class SyncTrainer:
 
     def save_checkpoint(self, path: Path, wall_s: float = 0.0) -> None:
         save_checkpoint(path, self.learner, self.cfg, self.spec, wall_s=wall_s)
-
-
-def _reward_env(batch: EnvBatch) -> GoalEnv:
-    """The environment whose compute_reward (a pure function of the goals) the replay calls:
-    one that the exploring rollout keeps in this process."""
-    env = batch.envs[0] if isinstance(batch, LocalEnvs) else cast(WorkerEnvs, batch).local_env
-    if env is None:
-        raise ValueError("the exploring rollout keeps no environment in this process")
-    return env
 
 
 def train(cfg: TrainConfig, progress: bool = True, verbose: bool = True) -> RunResult:

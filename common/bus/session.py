@@ -173,7 +173,8 @@ class Inbox:
 
     Keys declared `urgent` have a lane of their own that `get` empties first, each lane in
     arrival order: the replay's sample requests then never queue behind hundreds of actors'
-    inserts (bench/bench_scale.py: 380 ms p50 at 256 actors with one lane)."""
+    inserts, which would hold every minibatch, and so the whole run, for hundreds of ms
+    (docs/scaling.md)."""
 
     def __init__(self, session: zenoh.Session, maxsize: int = 1024,
                  max_bytes: int = 512 << 20, max_item_bytes: int = MAX_MESSAGE_BYTES) -> None:

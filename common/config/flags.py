@@ -24,7 +24,12 @@ from bher.common.config.settings import TrainConfig, build_config, validate
 def _flowing(parse_docstrings: Any) -> Any:
     """tyro keeps a line break wherever a field docstring's next line starts with a space, so
     the indented continuation lines of our docstrings would break `--help` mid-sentence: hand
-    it the docstrings dedented (inspect.cleandoc), as Python itself shows them."""
+    it the docstrings dedented (inspect.cleandoc), as Python itself shows them.
+
+    A private function, because tyro (1.0) has no public hook for it: its public help sources
+    (`tyro.conf.arg(help=)`, a field's `metadata["help"]`) would repeat every docstring, and
+    `dataclasses.field(doc=)`, which it dedents first, needs Python 3.14. Without the patch
+    help still works, unflowed; tests/test_config.py fails then."""
 
     @functools.lru_cache(maxsize=1024)
     def parse(obj: object) -> dict[str, str]:

@@ -13,10 +13,12 @@ F32 = 4
 
 
 def original_buffer_bytes(cfg: TrainConfig, spec: EnvSpec) -> int:
-    """B_o: buffer_size // T episodes of (T+1)(obs+goal) + T(goal+act) float32, + energy."""
+    """B_o: buffer_size // T episodes of (T+1)(obs+goal) + T(goal+act) float32, + a float64
+    energy per episode where episodes are drawn by energy (HEREBP)."""
     t, o, g, a = spec.horizon, spec.obs_dim, spec.goal_dim, spec.act_dim
     episodes = max(1, cfg.replay.buffer_size // t)
-    return episodes * (((t + 1) * (o + g) + t * (g + a)) * F32 + 8)
+    energy = 8 if cfg.replay.episode_priority == "energy" else 0
+    return episodes * (((t + 1) * (o + g) + t * (g + a)) * F32 + energy)
 
 
 def her_buffer_bytes(cfg: TrainConfig, spec: EnvSpec) -> int:

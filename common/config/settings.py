@@ -1,4 +1,5 @@
-"""Typed run configuration: dataclasses, per-environment presets, TOML load/save.
+"""Typed run configuration: dataclasses, the precedence of its sources, TOML load/save (the
+per-environment presets are `presets.py`; a run's resolved pieces, `run.py`).
 
 Every field carries a docstring right below it, which tyro shows as its `--help` text
 (`bher.common.config.flags` builds the command lines). Precedence: dataclass default <
@@ -7,6 +8,7 @@ environment preset < variant < TOML file < command line.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import tomllib
@@ -18,8 +20,9 @@ import tomli_w
 import tyro
 
 from bher.common.config.errors import ConfigError
-from bher.common.config.variants import variant_settings
-from bher.common.envs.registry import canonical_name, preset_for
+from bher.common.config.presets import preset_for
+from bher.common.config.variants import Variant, variant_settings
+from bher.common.envs.registry import canonical_name
 
 RECORD_SECTIONS = ("versions", "code")
 """Sections of a run's config.toml that record the run and configure nothing."""
@@ -28,15 +31,11 @@ Priority = Literal["low-variance", "high-variance", "uniform"]
 UpdateMode = Literal["batched", "sequential", "summed"]
 EpisodePriority = Literal["uniform", "energy"]
 MinibatchSelection = Literal["priority", "cher"]
+GoalSelection = Literal["future", "final", "episode"]
 Precision = Literal["float32", "bfloat16"]
 Trunk = Literal["authors", "relu"]
 Init = Literal["xavier", "torch"]
 Device = Literal["auto", "cpu", "cuda"]
-PRIORITY_MODES: tuple[str, ...] = get_args(Priority)
-UPDATE_MODES: tuple[str, ...] = get_args(UpdateMode)
-EPISODE_PRIORITIES: tuple[str, ...] = get_args(EpisodePriority)
-MINIBATCH_SELECTIONS: tuple[str, ...] = get_args(MinibatchSelection)
-PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 
 @dataclass
@@ -115,6 +114,10 @@ class ReplayConfig:
     """Weight each sample's losses by its priority, normalized to mean 1 in its minibatch."""
     relabel_all: bool = False
     """Relabel every transition drawn from B_o (the 'BHER w/o original data' ablation)."""
+    goal_selection: GoalSelection = "future"
+    """Which achieved goal relabels a transition (Andrychowicz et al. 2017): future (of a
+    later step of its episode, the paper's), final (the episode's last) or episode (of any
+    step of its episode)."""
     episode_priority: EpisodePriority = "uniform"
     """How episodes are drawn from B_o: uniform, or energy (HEREBP, Zhao & Tresp 2018)."""
     energy_dt: float = 0.04
@@ -136,10 +139,9 @@ class ReplayConfig:
 class TrainConfig:
     """One training run of Algorithm 2."""
 
-    variant: str = "bher"
-    """Algorithm: bher, bher-uniform, bher-high-variance, bher-no-original,
-    bher-no-original-high-variance, her, herebp, cher, her-8x (her with 8x the updates per
-    cycle; see bher.common.config.variants)."""
+    variant: Variant = "bher"
+    """Algorithm: BHER, its ablations, or a baseline (her-8x: her with 8x the updates per
+    cycle); each is a set of the options below (bher.common.config.variants)."""
     env: str = "Point2DLargeEnv"
     """Environment: a paper name (Point2DLargeEnv, Reacher, FetchReach, SawyerReach, SawyerDoor,
     HandReach, HandManipulatePenRotate), Meta-World's reach-v3 / door-open-v3, or any
@@ -262,8 +264,26 @@ def _coerce(value: Any, kind: Any, name: str) -> Any:
         raise ConfigError(f"{name}: {value!r} is not a valid {kind.__name__}") from None
 
 
+def _check_choices(obj: Any, where: str) -> None:
+    """Every Literal-typed field holds one of its choices (a config built in Python, not
+    parsed, is checked too)."""
+    hints = get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_choices(value, f"{where}{f.name}.")
+            continue
+        kind = hints[f.name]
+        if get_origin(kind) is Annotated:
+            kind = get_args(kind)[0]
+        if get_origin(kind) is Literal and value not in get_args(kind):
+            raise ConfigError(f"{where}{f.name} must be one of {', '.join(get_args(kind))}, "
+                              f"not {value!r}")
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Reject values that cannot train, with a message naming the option."""
+    _check_choices(cfg, "")
     checks = [
         (cfg.epochs >= 1, "epochs must be >= 1"),
         (cfg.n_cycles >= 1, "n_cycles must be >= 1"),
@@ -276,16 +296,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.agent.shared_layers >= 0, "agent.shared_layers must be >= 0"),
         (0.0 <= cfg.agent.gamma < 1.0, "agent.gamma must be in [0, 1)"),
         (0.0 <= cfg.agent.polyak <= 1.0, "agent.polyak must be in [0, 1]"),
-        (cfg.agent.device in ("auto", "cpu", "cuda"), "agent.device must be auto, cpu or cuda"),
-        (cfg.agent.update in UPDATE_MODES,
-         f"agent.update must be one of {', '.join(UPDATE_MODES)}"),
-        (cfg.agent.trunk in ("authors", "relu"), "agent.trunk must be authors or relu"),
-        (cfg.agent.init in ("xavier", "torch"), "agent.init must be xavier or torch"),
-        (cfg.agent.precision in PRECISIONS,
-         f"agent.precision must be one of {', '.join(PRECISIONS)}"),
         (cfg.random_init >= 0, "random_init must be >= 0"),
-        (cfg.replay.priority in PRIORITY_MODES,
-         f"replay.priority must be one of {', '.join(PRIORITY_MODES)}"),
         (cfg.replay.temperature > 0, "replay.temperature must be > 0"),
         (cfg.replay.priority_eps > 0, "replay.priority_eps must be > 0"),
         (cfg.replay.replay_k >= 0, "replay.replay_k must be >= 0"),
@@ -297,10 +308,6 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.rollouts_per_cycle >= 0, "rollouts_per_cycle must be >= 0"),
         (cfg.agent.heads < 1 or cfg.cycle_episodes() % cfg.agent.heads == 0,
          "rollouts_per_cycle must be a multiple of agent.heads (every head plays alike)"),
-        (cfg.replay.episode_priority in EPISODE_PRIORITIES,
-         f"replay.episode_priority must be one of {', '.join(EPISODE_PRIORITIES)}"),
-        (cfg.replay.minibatch in MINIBATCH_SELECTIONS,
-         f"replay.minibatch must be one of {', '.join(MINIBATCH_SELECTIONS)}"),
         (cfg.replay.cher_candidates >= 1, "replay.cher_candidates must be >= 1"),
         (cfg.replay.energy_dt > 0 and cfg.replay.energy_clip > 0,
          "replay.energy_dt and replay.energy_clip must be > 0"),
@@ -316,7 +323,7 @@ def build_config(
     file: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
 ) -> TrainConfig:
-    """Resolve a configuration: defaults, then the env preset, the TOML file, the overrides.
+    """Build a configuration: defaults, then the env preset, the TOML file, the overrides.
 
     `overrides` is nested like the TOML file ({"agent": {"heads": 4}}).
     """
@@ -371,8 +378,11 @@ def rows_for(heads: list[int], cfg: TrainConfig) -> list[int]:
     return [h for h in heads for _ in range(per_head)]
 
 
-def resolve(cfg: TrainConfig, horizon: int) -> TrainConfig:
-    """Replace the 'derived' zeros (gamma, B_h size, refill) by the values used, in place."""
+def with_derived(cfg: TrainConfig, horizon: int) -> TrainConfig:
+    """A copy of `cfg` whose 'derived' zeros (gamma, B_h size, refill) are the values used, as
+    a run records them; `cfg` itself is left as it is. A run gets it from
+    `bher.common.config.run.resolve_run`; this is its part that needs no environment."""
+    cfg = copy.deepcopy(cfg)
     cfg.agent.gamma = cfg.gamma(horizon)
     cfg.replay.her_buffer_size = cfg.her_buffer_size()
     cfg.replay.refill = cfg.refill()

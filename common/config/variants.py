@@ -32,9 +32,12 @@ Temperatures {1, 3, 5, 7, 9} (paper Appendix B) are `--temperature T` on any bhe
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal, get_args
 
 from bher.common.config.errors import ConfigError
+
+Variant = Literal["bher", "bher-uniform", "bher-high-variance", "bher-no-original",
+                  "bher-no-original-high-variance", "her", "her-8x", "herebp", "cher"]
 
 HER_8X_FACTOR = 8
 """`her-8x`'s updates per cycle, in units of the preset's (BHER's K)."""
@@ -59,6 +62,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "herebp": {**_HER, "replay": {**_HER["replay"], "episode_priority": "energy"}},
     "cher": {**_HER, "replay": {**_HER["replay"], "minibatch": "cher"}},
 }
+
+if set(VARIANTS) != set(get_args(Variant)):  # one list: the settings and the typed choice
+    raise AssertionError("VARIANTS and Variant name different variants")
 
 _UPDATE_FACTORS = {"her-8x": HER_8X_FACTOR}
 """Variants whose updates per cycle are a multiple of the preset's (not a fixed number)."""

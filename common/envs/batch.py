@@ -34,7 +34,7 @@ _READY, _ERROR, _RESET, _STEP, _CLOSE = b"K", b"E", b"R", b"S", b"C"
 
 
 class EnvBatch(Protocol):
-    """n environments of one kind, stepped together (what `RolloutWorker` steps)."""
+    """n environments of one kind, stepped together (what `Rollouts` steps)."""
 
     size: int
     max_episode_steps: int

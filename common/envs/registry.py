@@ -2,11 +2,12 @@
 
 An entry says where the environment's class lives (imported only when one is made, so reading
 the registry costs no simulator import), the gymnasium id it wraps if any, its aliases, its
-training preset (the paper's Table 1 settings, applied under the variant, the TOML file and the
-command line) and the layout of its goal vector (for HEREBP's trajectory energy).
+dimensions and the layout of its goal vector (for HEREBP's trajectory energy): facts about the
+environment only. How bher trains on it (its preset) is `bher.common.config.presets`.
 
 Adding an environment: write its `GoalEnv` class in a module of this package (see `base.py` for
-the interface) and add one entry to `ENVS`.
+the interface), add one entry to `ENVS` and, for settings other than `DEFAULT_PRESET`'s, one to
+`bher.common.config.presets.PRESETS`.
 
 Names that are not in the registry go to gymnasium: any registered goal-env id (a Dict
 observation with observation / achieved_goal / desired_goal and `compute_reward`), also in
@@ -18,19 +19,15 @@ that register environments when imported can also be named in the configuration'
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
+import numpy as np
+
 from bher.common.envs.base import DEFAULT_T, GoalEnv, UnknownEnvironmentError, env_spec
 from bher.common.types import EnvSpec
-
-# The paper's Table 1 temperatures with the authors' n_cycles / batch / n_batches.
-# 30 epochs for goal reaching (batch 64), 100 for robotics control (batch 256).
-_GOAL_REACHING = {"epochs": 30, "batch_size": 64, "n_batches": 5}
-_ROBOTICS = {"epochs": 100, "batch_size": 256, "n_batches": 40, "n_cycles": 50}
-DEFAULT_PRESET: dict[str, Any] = {**_ROBOTICS, "replay": {"temperature": 7.0}}
-"""The preset of environments without one of their own (gymnasium ids)."""
 
 
 @dataclass(frozen=True)
@@ -43,8 +40,6 @@ class EnvEntry:
     """The gymnasium id the class wraps (GymGoalEnv's argument), if any."""
     aliases: tuple[str, ...] = ()
     """Other names accepted for it."""
-    preset: dict[str, Any] = field(default_factory=lambda: DEFAULT_PRESET)
-    """Configuration values for this environment (nested like the TOML file)."""
     goal_layout: str = "vector"
     """planar, points3 (3-d points), pose7 (position + quaternion) or vector."""
     paper: bool = True
@@ -60,32 +55,20 @@ class EnvEntry:
 
 ENVS: dict[str, EnvEntry] = {e.name: e for e in (
     EnvEntry("Point2DLargeEnv", "point2d:Point2DLargeEnv", dims=(2, 2, 2, 1.0),
-             aliases=("Point2DLargeEnv-v1",),
-             preset={**_GOAL_REACHING, "n_cycles": 1, "replay": {"temperature": 9.0}},
-             goal_layout="planar", goal_cell=0.1),
+             aliases=("Point2DLargeEnv-v1",), goal_layout="planar", goal_cell=0.1),
     EnvEntry("Reacher", "reacher:ReacherGoalEnv", dims=(8, 2, 2, 1.0), aliases=("Reacher-v5",),
-             preset={**_GOAL_REACHING, "n_cycles": 15, "replay": {"temperature": 9.0}},
              goal_layout="planar", goal_cell=0.002),
     EnvEntry("FetchReach", "gym_goal:GymGoalEnv", dims=(10, 3, 4, 1.0), gym_id="FetchReach-v4",
-             aliases=("FetchReach-v4",),
-             preset={**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 9.0}},
-             goal_layout="points3"),
+             aliases=("FetchReach-v4",), goal_layout="points3"),
     EnvEntry("SawyerReach", "sawyer:SawyerReachXYGoalEnv", dims=(3, 3, 2, 1.0),
-             aliases=("SawyerReachXYEnv-v1",),
-             preset={**_GOAL_REACHING, "n_cycles": 5, "replay": {"temperature": 7.0}},
-             goal_layout="points3", goal_cell=0.006),
-    # Authors: 10-20 cycles of 64 x 5 for SawyerDoor; 100 epochs as a robotics task.
+             aliases=("SawyerReachXYEnv-v1",), goal_layout="points3", goal_cell=0.006),
     EnvEntry("SawyerDoor", "sawyer:SawyerDoorAngleGoalEnv", dims=(4, 1, 3, 1.0),
-             aliases=("SawyerDoorAngle-v1",),
-             preset={"epochs": 100, "batch_size": 64, "n_batches": 5, "n_cycles": 20,
-                     "replay": {"temperature": 1.0}}, goal_cell=0.002),
+             aliases=("SawyerDoorAngle-v1",), goal_cell=0.002),
     EnvEntry("HandReach", "gym_goal:GymGoalEnv", dims=(63, 15, 20, 1.0), gym_id="HandReach-v3",
-             aliases=("HandReach-v3",), preset={**_ROBOTICS, "replay": {"temperature": 7.0}},
-             goal_layout="points3", goal_cell=0.001),
+             aliases=("HandReach-v3",), goal_layout="points3", goal_cell=0.001),
     EnvEntry("HandManipulatePenRotate", "gym_goal:GymGoalEnv", dims=(61, 7, 20, 1.0),
              gym_id="HandManipulatePenRotate-v1", aliases=("HandManipulatePenRotate-v1",),
-             preset={**_ROBOTICS, "replay": {"temperature": 7.0}}, goal_layout="pose7",
-             goal_cell=0.01),
+             goal_layout="pose7", goal_cell=0.01),
     EnvEntry("reach-v3", "sawyer:MetaWorldReachGoalEnv", dims=(36, 3, 4, 1.0),
              goal_layout="points3", paper=False),
     EnvEntry("door-open-v3", "sawyer:MetaWorldDoorGoalEnv", dims=(36, 1, 4, 1.0),
@@ -103,11 +86,6 @@ def canonical_name(name: str) -> str:
 def entry(name: str) -> EnvEntry | None:
     """The registry entry of a name or alias; None for gymnasium ids."""
     return ENVS.get(canonical_name(name))
-
-
-def preset_for(name: str) -> dict[str, Any]:
-    e = entry(name)
-    return e.preset if e is not None else DEFAULT_PRESET
 
 
 def goal_layout(name: str, goal_dim: int) -> str:
@@ -217,3 +195,15 @@ def make_env(name: str, seed: int | None = None, *, max_episode_steps: int = DEF
     if env_id not in gym.registry:
         raise _unknown(name)
     return gym_goal.GymGoalEnv(env_id, seed, max_episode_steps, name=name)
+
+
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""compute_reward(achieved_goal, desired_goal) -> reward, over any leading dims."""
+
+
+def reward_fn(name: str, *, packages: str = "") -> RewardFn:
+    """The reward the replay relabels with: the compute_reward of an environment of its own,
+    made here and used for nothing else (a pure function of the goals, so whichever process
+    holds it and whatever that env's simulator does, the same numbers). The one way every
+    runner finds it: `bher train` and `bher-replay` alike."""
+    return make_env(name, packages=packages).compute_reward

@@ -1,17 +1,9 @@
-"""The torch device a process computes on, from the configured name, and its matmul precision."""
+"""A device's matmul precision and the CPU's features (which device a run computes on is
+resolved with the rest of the run: `bher.common.config.run.resolve_device`)."""
 
 from __future__ import annotations
 
 import torch
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' is CUDA when torch sees a GPU, else the CPU; 'cuda' without one is an error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device cuda requested but torch sees no CUDA device")
-    return torch.device(name)
 
 
 def precision_context(device: torch.device, precision: str) -> torch.autocast:

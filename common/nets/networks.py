@@ -18,9 +18,6 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-TRUNK_STYLES = ("authors", "relu")
-INITS = ("xavier", "torch")
-
 TrunkProbes = list[tuple[torch.Tensor, torch.Tensor]]
 """Per trunk Linear layer, (weight [K, out, in], bias [K, out]) stand-ins whose gradients are
 each head's own gradient of that layer (`MultiHeadMLP.trunk_probes`)."""
@@ -258,7 +255,7 @@ class MultiHeadMLP(nn.Module):
         caller reuses `scratch` (`AllHeadsWeights.scratch`) and `out` from chunk to chunk:
         on this machine a pass over freshly allocated memory costs several times one over
         memory already in use, and a pass over all 81 920 rows more than the matmul before
-        it. 1 024 rows a chunk measured fastest (bench/bench_score.py)."""
+        it. 1 024 rows a chunk is the fastest size (bench/bench_score.py)."""
         k, hidden, n_out = w.out_w.shape
         with torch.autocast(x.device.type, enabled=False):
             z = x.to(w.hidden_w.dtype)

@@ -38,9 +38,6 @@ class Normalizer:
         var = self.sumsq / max(self.count, 1.0) - np.square(self.mean)
         return np.sqrt(np.maximum(self.eps**2, var))
 
-    def normalize(self, x: np.ndarray) -> np.ndarray:
-        return np.clip((x - self.mean) / self.std, -self.clip, self.clip)
-
     def torch_stats(self, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
         return (
             torch.as_tensor(self.mean, dtype=torch.float32, device=device),

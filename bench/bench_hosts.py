@@ -1,0 +1,255 @@
+"""Weights across hosts: bytes on the learner host's link per publication, and fan-out latency.
+
+Hosts are network namespaces on this machine, each linked to a switch by a veth pair (root and
+iproute2 needed). Host A runs a Zenoh router and a publisher of the real policy-weights message
+of --env at --heads (what the learner publishes); each of --remote-hosts hosts runs
+--subscribers sessions subscribed to the weights, as that many actors would be. Two layouts, in
+one run:
+
+- per-host: each remote host runs its own router, joined to A's; its subscribers connect to it.
+  A's router sends each publication once per remote router.
+- direct: the subscribers of every remote host connect to A's router themselves. A's router
+  sends each publication once per subscriber.
+
+Bytes are A's veth link's transmit counter over the publications (the weights, and every other
+byte A sends meanwhile: Zenoh's keep-alives, declarations). Latency is from the put to each
+subscriber's receipt (the namespaces share one clock), over publications x subscribers samples.
+
+    python bench/bench_hosts.py                       # 2 remote hosts x 16 subscribers, 100 puts
+    python bench/bench_hosts.py --remote-hosts 2 --subscribers 128 --publications 100
+    python bench/bench_hosts.py --json                # one JSON line per layout, for the test
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from netns import Network, ip, why_no_namespaces  # noqa: E402
+
+SUBNET = "10.232.0"
+PORT = 7447
+
+# A subscriber host: SUBS client sessions on one endpoint, each following the weights key;
+# each receipt's (publication index, put time, receipt time) goes to stdout at the end.
+SUBSCRIBER = r"""
+import json, sys, threading, time, zenoh
+endpoint, key, subs, expected = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+def session():
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    return zenoh.open(c)
+got, lock, done = [], threading.Lock(), threading.Event()
+def on_sample(sample):
+    now = time.time()
+    i, sent = sample.attachment.to_string().split(",")
+    with lock:
+        got.append((int(i), float(sent), now))
+        if len(got) >= subs * expected:
+            done.set()
+sessions = [session() for _ in range(subs)]
+subscribers = [s.declare_subscriber(key, on_sample) for s in sessions]
+print("ready", flush=True)
+done.wait(float(sys.argv[5]))
+print(json.dumps(got), flush=True)
+for s in sessions:
+    s.close()
+"""
+
+# The publisher on host A: waits for "go" on stdin, puts the payload N times, then reports.
+PUBLISHER = r"""
+import json, sys, time, zenoh
+endpoint, key, path = sys.argv[1:4]
+n, gap = int(sys.argv[4]), float(sys.argv[5])
+payload = open(path, "rb").read()
+c = zenoh.Config()
+c.insert_json5("mode", '"client"')
+c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("transport/shared_memory/enabled", "false")
+s = zenoh.open(c)
+pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+print("ready", flush=True)
+sys.stdin.readline()
+for i in range(n):
+    pub.put(payload, attachment=f"{i},{time.time()!r}")
+    time.sleep(gap)
+print("sent", flush=True)
+sys.stdin.readline()
+s.close()
+"""
+
+
+def weights_payload(env: str, heads: int) -> bytes:
+    """The policy-weights message the learner publishes for this env and K."""
+    from bher.common.bus.messages import encode_weights
+    from bher.common.config.settings import build_config
+    from bher.common.envs.registry import spec_for
+    from bher.learner.ddpg import MultiHeadDDPG
+
+    cfg = build_config(env, overrides={"agent": {"heads": heads}})
+    spec = spec_for(cfg.env)
+    agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon))
+    return encode_weights("policy", 1, 1, agent.actor_state(), agent.norm_state())
+
+
+class Layout:
+    """One layout's processes on the network; stopped and logged in `close`."""
+
+    def __init__(self, net: Network, hosts: dict[str, str], log_dir: Path) -> None:
+        self.net, self.hosts, self.log_dir = net, hosts, log_dir
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, host: str, name: str, *args: str, stdin: bool = False) -> subprocess.Popen:
+        log = (self.log_dir / f"{name}.err").open("w")
+        p = subprocess.Popen(["ip", "netns", "exec", self.hosts[host], sys.executable, *args],
+                             stdout=subprocess.PIPE, stderr=log, text=True,
+                             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL)
+        self.procs.append(p)
+        return p
+
+    def router(self, host: str, *connect: str) -> None:
+        args = ["-m", "bher.common.app.router", "--no-shm", "--listen", f"tcp/0.0.0.0:{PORT}"]
+        for c in connect:
+            args += ["--connect", c]
+        p = self.start(host, f"router-{host}", *args)
+        line = p.stdout.readline() if p.stdout else ""
+        if "routing on" not in line:
+            raise RuntimeError(f"router on {host} did not start: {line!r}")
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse.Namespace,
+            payload_file: Path, key: str, log_dir: Path) -> dict[str, float]:
+    remote = [h for h in addresses if h != "a"]
+    a = f"tcp/{addresses['a']}:{PORT}"
+    run = Layout(net, {h: net.links[h][0] for h in addresses}, log_dir)
+    try:
+        run.router("a")
+        if layout == "per-host":
+            for h in remote:
+                run.router(h, a)
+        endpoint = {h: f"tcp/127.0.0.1:{PORT}" if layout == "per-host" else a for h in remote}
+        subs = [run.start(h, f"subs-{h}-{layout}", "-c", SUBSCRIBER, endpoint[h], key,
+                          str(args.subscribers), str(args.publications), "120")
+                for h in remote]
+        pub = run.start("a", f"pub-{layout}", "-c", PUBLISHER, a, key, str(payload_file),
+                        str(args.publications), str(args.gap), stdin=True)
+        for p in [*subs, pub]:
+            line = p.stdout.readline() if p.stdout else ""
+            if line.strip() != "ready":
+                raise RuntimeError(f"a process did not start ({line!r}); logs in {log_dir}")
+        time.sleep(2.0)  # the subscriptions reach A's router (through the remote routers)
+        before = net.bytes("a", "tx")
+        assert pub.stdin is not None and pub.stdout is not None
+        pub.stdin.write("go\n")
+        pub.stdin.flush()
+        pub.stdout.readline()  # "sent"
+        receipts = []
+        for p in subs:
+            out = p.stdout.readline() if p.stdout else ""
+            receipts += json.loads(out or "[]")
+        sent = net.bytes("a", "tx") - before
+        pub.stdin.write("stop\n")
+        pub.stdin.flush()
+    finally:
+        run.close()
+    n, size = args.publications, payload_file.stat().st_size
+    expected = len(remote) * args.subscribers * n
+    lat = np.array([(r - s) * 1e3 for _, s, r in receipts]) if receipts else np.array([np.nan])
+    return {"layout": layout, "remote_hosts": len(remote), "subscribers": args.subscribers,
+            "publications": n, "payload_bytes": size, "received": len(receipts),
+            "expected": expected, "link_bytes_per_publication": sent / n,
+            "per_payload": sent / n / size, "per_host_payload": sent / n / size / len(remote),
+            "latency_p50_ms": float(np.percentile(lat, 50)),
+            "latency_p99_ms": float(np.percentile(lat, 99)), "latency_max_ms": float(lat.max()),
+            "latency_samples": len(receipts)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--remote-hosts", type=int, default=2, help="hosts of actors (default 2)")
+    p.add_argument("--subscribers", type=int, default=16,
+                   help="subscribers (actors) per remote host (default 16)")
+    p.add_argument("--publications", type=int, default=100, help="puts (default 100)")
+    p.add_argument("--gap", type=float, default=0.2, help="seconds between puts (default 0.2)")
+    p.add_argument("--env", default="FetchReach", help="whose weights (default FetchReach)")
+    p.add_argument("--heads", type=int, default=8, help="K of those weights (default 8)")
+    p.add_argument("--layouts", default="per-host,direct", help="default per-host,direct")
+    p.add_argument("--json", action="store_true", help="one JSON line per layout")
+    args = p.parse_args(argv)
+    if args.remote_hosts < 1 or args.subscribers < 1 or args.publications < 1:
+        p.error("--remote-hosts, --subscribers and --publications must be >= 1")
+    layouts = [x.strip() for x in args.layouts.split(",") if x.strip()]
+    if not layouts or any(x not in ("per-host", "direct") for x in layouts):
+        p.error("--layouts: per-host and/or direct")
+    prefix = f"bh{os.getpid() % 100000}"
+    why = why_no_namespaces(prefix)
+    if why:
+        print(f"bench_hosts: {why}", file=sys.stderr)
+        return 2
+    from bher.common.bus.keys import Keys
+
+    key = Keys("hosts").policy_weights
+    with tempfile.TemporaryDirectory() as tmp:
+        payload_file = Path(tmp) / "weights.bin"
+        payload_file.write_bytes(weights_payload(args.env, args.heads))
+        net = Network(prefix)
+        try:
+            addresses = {"a": f"{SUBNET}.1"}
+            addresses.update({f"h{i}": f"{SUBNET}.{i + 2}" for i in range(args.remote_hosts)})
+            for host, address in addresses.items():
+                net.host(host, address)
+            rows = [measure(net, addresses, layout, args, payload_file, key, Path(tmp))
+                    for layout in layouts]
+        finally:
+            net.close()
+            left = ip("netns", "list", check=False).stdout
+            if prefix + "-" in left:
+                print(f"bench_hosts: namespaces left behind: {left}", file=sys.stderr)
+    if args.json:
+        for row in rows:
+            print(json.dumps(row))
+        return 0
+    print(f"{args.env} policy weights, K={args.heads}: {rows[0]['payload_bytes']:,} bytes; "
+          f"{args.remote_hosts} remote hosts x {args.subscribers} subscribers, "
+          f"{args.publications} publications {args.gap:g} s apart\n")
+    print("| layout | received | bytes on A's link per publication | / payload | "
+          "/ (remote hosts x payload) | latency p50 ms | p99 ms | max ms |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['layout']} | {r['received']} of {r['expected']} | "
+              f"{r['link_bytes_per_publication']:,.0f} | {r['per_payload']:.2f} | "
+              f"{r['per_host_payload']:.2f} | {r['latency_p50_ms']:.1f} | "
+              f"{r['latency_p99_ms']:.1f} | {r['latency_max_ms']:.1f} |")
+    print(f"\n(latency over publications x subscribers receipts: "
+          f"{rows[0]['latency_samples']} samples per layout)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
