@@ -5,7 +5,7 @@ process hosting several heads pays one inference per step, not one per head. The
 environments step here or in worker processes (`bher.common.envs.batch`).
 
 Every row draws from streams of its own, named by its role, head and replica
-(`bher.common.rundir.seed_sequence`): its env's reset seed, its exploration noise, its
+(`bher.common.streams.seed_sequence`): its env's reset seed, its exploration noise, its
 warm-up actions. With the rows' slots in the run's full layout (`RowSlots`), a head's episodes
 are the same bits whichever process plays it and whichever heads share that process.
 """
@@ -20,7 +20,7 @@ import numpy as np
 from bher.common.envs.base import GoalEnv
 from bher.common.envs.batch import EnvBatch, LocalEnvs
 from bher.common.nets.policy import Policy, RowSlots
-from bher.common.rundir import generator, stream_int
+from bher.common.streams import generator, stream_int
 from bher.common.types import Episodes
 
 Role = Literal["explore", "evaluate"]

@@ -141,7 +141,7 @@ def _quiet():
 
 
 def actor_round(env, epochs: int) -> tuple[float, float]:
-    from bher.common.app.launch import Launcher
+    from bher.app.launch import Launcher
 
     rng = np.random.default_rng(0)
     env.reset(seed=0)

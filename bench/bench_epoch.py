@@ -18,7 +18,7 @@ and refills (counted from the layer sizes, as bench_learner counts an update's),
 seconds they take at the rate of a plain [4096, 256] x [256, 256] matmul in the row's
 precision on the row's threads, timed right after the row ("floor"). Rollouts and
 evaluation come on top. Like the bher command, the bench sets GOMP_SPINCOUNT to 10 000
-unless GOMP_SPINCOUNT or OMP_WAIT_POLICY is set (common/app/openmp.py).
+unless GOMP_SPINCOUNT or OMP_WAIT_POLICY is set (app/openmp.py).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import argparse
 import collections
 import tempfile
 
-from bher.common.app.openmp import default_openmp_spin
+from bher.app.openmp import default_openmp_spin
 
 default_openmp_spin()  # as the bher command sets it, before torch loads
 
@@ -35,7 +35,7 @@ import torch  # noqa: E402
 from bench_learner import matmul_peak, score_flops, update_flops  # noqa: E402
 from timing import time_calls  # noqa: E402
 
-from bher.common.app.trainer import SyncTrainer  # noqa: E402
+from bher.app.trainer import SyncTrainer  # noqa: E402
 from bher.common.config.settings import TrainConfig, build_config  # noqa: E402
 from bher.common.types import EnvSpec  # noqa: E402
 

@@ -195,7 +195,7 @@ def _fuzz_payload(template: bytes, rng: random.Random) -> bytes:
 
 def fuzz_run(n: int, tmp: Path, load: int) -> dict[str, Any]:
     out = tmp / "run"
-    proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
+    proc = subprocess.Popen([PY, "-m", "bher.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "100000", "--agent.heads", str(K), "--actors", "1",
                              "--out", str(out), "--no-progress"],
                             stdout=(tmp / "run.log").open("w"), stderr=subprocess.STDOUT,

@@ -122,7 +122,7 @@ class Layout:
         return p
 
     def router(self, host: str, *connect: str) -> None:
-        args = ["-m", "bher.common.app.router", "--no-shm", "--listen", f"tcp/0.0.0.0:{PORT}"]
+        args = ["-m", "bher.app.router", "--no-shm", "--listen", f"tcp/0.0.0.0:{PORT}"]
         for c in connect:
             args += ["--connect", c]
         p = self.start(host, f"router-{host}", *args)

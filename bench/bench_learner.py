@@ -16,7 +16,7 @@ target pass, the critic's forward and backward, the actor's forward, the critic'
 and its input-gradient pass, the actor's backward); "matmul peak" is a plain
 [4096, 256] x [256, 256] float32 matmul timed in the same process, a ceiling for layers this
 wide. Like the bher command, the bench sets GOMP_SPINCOUNT to 10 000 unless GOMP_SPINCOUNT or
-OMP_WAIT_POLICY is set (common/app/openmp.py).
+OMP_WAIT_POLICY is set (app/openmp.py).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import argparse
 import time
 from collections.abc import Callable
 
-from bher.common.app.openmp import default_openmp_spin
+from bher.app.openmp import default_openmp_spin
 
 default_openmp_spin()  # as the bher command sets it, before torch loads
 

@@ -262,7 +262,7 @@ class _ScheduledEvaluation:
 
 def run_bher(spec: RunSpec) -> RunResult:
     _threads()
-    from bher.common.app.trainer import SyncTrainer
+    from bher.app.trainer import SyncTrainer
     from bher.common.config.settings import build_config
 
     result = RunResult(spec.method, spec.seed)

@@ -25,7 +25,7 @@ import tempfile
 import numpy as np
 import torch
 
-from bher.common.app.trainer import SyncTrainer
+from bher.app.trainer import SyncTrainer
 from bher.common.config.settings import from_dict, to_dict
 from bher.common.nets.device import precision_context
 from bher.common.types import Batch

@@ -39,12 +39,12 @@ def child(how: str, cfg_json: str) -> None:
     cfg = build_config(spec["env"], overrides=spec["overrides"])
     cpu: dict[str, float] = {}
     if how == "train":
-        from bher.common.app.trainer import SyncTrainer
+        from bher.app.trainer import SyncTrainer
 
         rates = SyncTrainer(cfg, progress=False, verbose=True,
                             tensorboard=False).run(until_success=0.9).success_rates
     else:
-        from bher.common.app.launch import Launcher
+        from bher.app.launch import Launcher
 
         out = Launcher(cfg, actors=spec["actors"], sync=spec["sync"], progress=False,
                        until_success=0.9, preload=spec["preload"]).run()

@@ -544,7 +544,7 @@ def main() -> None:
     endpoint = bus.free_tcp_endpoint()
     data = tempfile.mkdtemp(prefix="bench-scale-")
     quiet = ["--log-level", "WARNING"]
-    router = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+    router = subprocess.Popen([sys.executable, "-m", "bher.app.router", "--listen",
                                endpoint, *shm_flag])
     replay = monitor = None
     rows = []

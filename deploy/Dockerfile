@@ -39,13 +39,14 @@ subprocess.check_call([sys.executable, '-m', 'pip', 'install', '-c', 'constraint
 # the project itself
 COPY README.md ./
 COPY common ./common
+COPY app ./app
 COPY actor ./actor
 COPY learner ./learner
 COPY replay ./replay
 RUN pip install --no-deps -c constraints.txt . \
     && pip check \
     && python -c "import bher.actor.main, bher.learner.main, bher.replay.main, \
-bher.common.app.router, torch; print('bher image: torch', torch.__version__)"
+bher.app.router, torch; print('bher image: torch', torch.__version__)"
 
 # an unprivileged user; /runs is the run-directory volume (metrics, checkpoints, TensorBoard)
 RUN useradd --create-home --uid 1000 bher && mkdir -p /runs && chown bher:bher /runs

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from bher.common.config.settings import TrainConfig
-from bher.common.rundir import stream_int
+from bher.common.streams import stream_int
 from bher.common.types import EnvSpec
 from bher.learner.ddpg import MultiHeadDDPG
 from bher.learner.loop import LearnerLoop

@@ -13,7 +13,7 @@ import numpy as np
 from bher.common.config.settings import TrainConfig
 from bher.common.envs.registry import RewardFn, goal_cell, goal_layout
 from bher.common.nets.normalizer import Normalizer
-from bher.common.rundir import generator
+from bher.common.streams import generator
 from bher.common.types import Batch, EnvSpec, Episodes, Transitions
 from bher.replay.coverage import GoalCoverage
 from bher.replay.episodes import EpisodeBuffer

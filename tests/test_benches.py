@@ -72,7 +72,7 @@ def test_every_bench_has_a_smoke_test() -> None:
 
 _CHECKPOINTS = """
 import sys
-from bher.common.app.trainer import SyncTrainer
+from bher.app.trainer import SyncTrainer
 from bher.common.config.settings import build_config
 
 for env, extra in (("Point2DLargeEnv", {}), ("HandReach", {"batch_size": 16})):

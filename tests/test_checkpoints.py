@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from bher.common.app.trainer import SyncTrainer
+from bher.app.trainer import SyncTrainer
 from bher.common.bus.keys import Keys
 from bher.common.config.settings import AgentConfig, build_config, with_derived
 from bher.common.envs.registry import make_env

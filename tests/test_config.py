@@ -5,7 +5,7 @@ import inspect
 
 import pytest
 
-from bher.common.app.cli import TrainArgs
+from bher.app.cli import TrainArgs
 from bher.common.config.flags import parse
 from bher.common.config.presets import DEFAULT_PRESET, PRESETS
 from bher.common.config.settings import (

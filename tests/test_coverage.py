@@ -47,7 +47,7 @@ def test_state_round_trips_and_refuses_a_bad_cell() -> None:
 def test_a_run_records_its_goal_coverage_per_epoch(tmp_path) -> None:
     """bher train writes goal_cells (cumulative, never falling) and goal_cells_new per epoch;
     warm-up episodes are not counted, policy episodes are."""
-    from bher.common.app.trainer import SyncTrainer
+    from bher.app.trainer import SyncTrainer
     from bher.common.config.settings import build_config
     from bher.learner.metrics import read_metrics
 
@@ -68,7 +68,7 @@ def test_a_run_records_its_goal_coverage_per_epoch(tmp_path) -> None:
 def test_plot_coverage_tabulates_appendix_d(tmp_path, capsys) -> None:
     """`bher plot --coverage`: bher's runs reach more cells than her's in every epoch, so its
     P(bher > her) CI excludes 0.5 on both scores; runs without the column are left out, said."""
-    from bher.common.app.cli import main
+    from bher.app.cli import main
 
     cells = {"bher": [[10, 30, 50], [12, 33, 52], [11, 29, 49]],
              "her": [[5, 9, 14], [6, 10, 15], [4, 8, 16]]}

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from helpers import stop_processes, wait_for
 
-from bher.common.app.forkserver import ForkServer
+from bher.app.forkserver import ForkServer
 from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 ROUTER = "tcp/router:7447"
 ENTRY_POINTS = {"bher-replay": "bher.replay.main", "bher-learner": "bher.learner.main",
-                "bher-actor": "bher.actor.main", "bher-router": "bher.common.app.router"}
+                "bher-actor": "bher.actor.main", "bher-router": "bher.app.router"}
 BHER_SERVICES = ("replay", "learner", "actor", "evaluator")
 # a short run: what `BHER_ENV=Point2DLargeEnv BHER_HEADS=2 BHER_EPOCHS=1 docker compose up` runs
 SHORT = {"BHER_ENV": "Point2DLargeEnv", "BHER_HEADS": "2", "BHER_EPOCHS": "1",
@@ -199,7 +199,7 @@ def test_compose_services_make_one_run(monkeypatch) -> None:
 def test_bher_router_override_takes_zenohds_arguments() -> None:
     """docker-compose.bher-router.yml runs bher-router from the bher image with the arguments
     of the zenohd service (the same file, the same peers), and leaves at the end of the run."""
-    from bher.common.app import router as router_main
+    from bher.app import router as router_main
 
     base = compose_local.load(variables={})["services"]["router"]
     files = [DEPLOY / "docker-compose.yml", DEPLOY / "docker-compose.bher-router.yml"]
@@ -476,7 +476,7 @@ def test_child_logs_are_capped_and_the_child_keeps_writing(tmp_path) -> None:
     import subprocess
     import sys
 
-    from bher.common.app.launch import cap_log
+    from bher.app.launch import cap_log
 
     path = tmp_path / "learner.log"
     writer = subprocess.Popen(

@@ -10,8 +10,8 @@ import pytest
 from helpers import stop_processes, wait_for
 
 from bher.actor.replica import actor_id
-from bher.common.app.launch import Launcher
-from bher.common.app.trainer import SyncTrainer
+from bher.app.launch import Launcher
+from bher.app.trainer import SyncTrainer
 from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
@@ -85,7 +85,7 @@ def test_distributed_fetch_reach_reaches_0_9(tmp_path) -> None:
 
 
 def test_cpu_share_counts_a_busy_child_and_not_an_idle_one() -> None:
-    from bher.common.app.launch import Child, CpuShare, cpu_seconds
+    from bher.app.launch import Child, CpuShare, cpu_seconds
 
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
@@ -131,7 +131,7 @@ def test_cpu_seconds_count_a_process_s_descendants() -> None:
     import signal
     import time
 
-    from bher.common.app.launch import cpu_seconds
+    from bher.app.launch import cpu_seconds
 
     code = "import subprocess, sys; subprocess.run([sys.executable, '-c', 'while True: pass'])"
     parent = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)

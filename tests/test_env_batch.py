@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from bher.actor.rollout import Rollouts
-from bher.common.app.trainer import SyncTrainer
+from bher.app.trainer import SyncTrainer
 from bher.common.config.settings import AgentConfig, build_config
 from bher.common.envs.base import env_spec
 from bher.common.envs.batch import EnvWorkerError, LocalEnvs, WorkerEnvs, env_batch

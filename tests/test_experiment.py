@@ -2,7 +2,7 @@
 
 import pytest
 
-from bher.common.app.cli import main
+from bher.app.cli import main
 
 SMALL = ["--epochs", "1", "--n-test-rollouts", "1", "--agent.hidden", "16", "--heads", "2",
          "--n-batches", "1"]
@@ -85,7 +85,7 @@ def test_slurm_dry_run_prints_the_job_array(tmp_path, capsys) -> None:
 def test_slurm_array_through_submitits_local_executor(tmp_path) -> None:
     """The Slurm launcher's submission, on submitit's local executor: each cell an array task
     that writes DONE, and a resubmission that runs only the cell that lost it."""
-    from bher.common.app.experiment import SlurmOptions, grid, run_slurm
+    from bher.app.experiment import SlurmOptions, grid, run_slurm
 
     out = tmp_path / "grid"
     runs = grid(["Point2DLargeEnv"], ["bher", "her"], 1, out)
@@ -114,7 +114,7 @@ def test_an_interrupted_cell_starts_again_from_an_empty_directory(tmp_path) -> N
     the old run's 39 600 env steps (seen in a SawyerReach grid). A finished cell is kept."""
     import sys
 
-    from bher.common.app.experiment import DONE, run_cell
+    from bher.app.experiment import DONE, run_cell
 
     cell = tmp_path / "Reacher" / "bher" / "seed0"
     (cell / "replay" / "log").mkdir(parents=True)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from helpers import wait_for
 
-from bher.common.app.forkserver import ForkServer, ForkServerError
+from bher.app.forkserver import ForkServer, ForkServerError
 from bher.common.bus.parent import PARENT_ENV
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux fork server")
@@ -122,7 +122,7 @@ def test_a_dead_server_stops_its_children_and_refuses_new_ones(server, tmp_path)
 
 
 def test_a_bad_request_is_answered_with_an_error_and_changes_nothing(tmp_path) -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "bher.common.app.forkserver", "json"],
+    proc = subprocess.Popen([sys.executable, "-m", "bher.app.forkserver", "json"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                             env={**os.environ, PARENT_ENV: str(os.getpid())})
     try:
@@ -146,7 +146,7 @@ def test_a_bad_request_is_answered_with_an_error_and_changes_nothing(tmp_path) -
 def test_the_launcher_dying_stops_the_server(tmp_path) -> None:
     """kill -9 of the process that made the server: the server stops (parent-death signal)."""
     code = ("import sys, time; from pathlib import Path\n"
-            "from bher.common.app.forkserver import ForkServer\n"
+            "from bher.app.forkserver import ForkServer\n"
             f"fs = ForkServer(['json'], Path({str(tmp_path / 'server.log')!r}))\n"
             "fs.spawn('json.tool', ['--help'], Path(sys.argv[1])).wait(30)\n"
             "print(fs.proc.pid, flush=True); time.sleep(60)\n")
@@ -179,7 +179,7 @@ def test_simulator_imports_are_modules_that_make_env_imports(name: str) -> None:
 
 def test_bher_run_starts_its_children_itself_when_the_fork_server_dies(tmp_path, monkeypatch,
                                                                         caplog) -> None:
-    from bher.common.app.launch import Launcher
+    from bher.app.launch import Launcher
     from bher.common.config.settings import build_config
 
     (tmp_path / "mods").mkdir()

@@ -2,7 +2,7 @@
 
 import pytest
 
-from bher.common.app.trainer import SyncTrainer
+from bher.app.trainer import SyncTrainer
 from bher.common.config.settings import build_config
 
 

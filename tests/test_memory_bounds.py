@@ -109,7 +109,7 @@ def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool)
 
     def start() -> list[subprocess.Popen]:
         ep = _free_endpoint()
-        router = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+        router = subprocess.Popen([sys.executable, "-m", "bher.app.router", "--listen",
                                    ep], stdout=subprocess.DEVNULL)
         replay = subprocess.Popen([sys.executable, "-m", "bher.replay.main", "--connect", ep,
                                    "--no-multicast", "--run", "shm", "--env", "Point2DLargeEnv",
@@ -133,7 +133,7 @@ def test_no_shared_memory_segment_outlives_the_processes_that_made_it(shm: bool)
     planted = SHM_DIR / f"{os.getpid()}9{time.monotonic_ns() % 10**9}.zenoh"
     planted.write_bytes(bytes(4096))
     assert orphans(), "no orphan to remove: the check below would prove nothing"
-    again = subprocess.Popen([sys.executable, "-m", "bher.common.app.router", "--listen",
+    again = subprocess.Popen([sys.executable, "-m", "bher.app.router", "--listen",
                               _free_endpoint()], stdout=subprocess.DEVNULL)
     try:
         wait_for(lambda: not orphans(), 30, "the next router to remove them")

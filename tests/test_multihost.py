@@ -67,7 +67,7 @@ def test_training_crosses_veth_links_between_namespaces(tmp_path, network, hosts
     joined = plain.replace("connect: { endpoints: [] }", f'connect: {{ endpoints: ["{a}"] }}')
     assert joined != plain, "deploy/router.json5 has no `connect: { endpoints: [] }` to fill"
     (tmp_path / "router-b.json5").write_text(joined)
-    router = ["-m", "bher.common.app.router", "--no-shm", "--config"]
+    router = ["-m", "bher.app.router", "--no-shm", "--config"]
     hosts.start("router-a", ns["ra"], [*router, str(ROOT / "deploy" / "router.json5")])
     hosts.wait_log("router-a", "routing on", 30)
     hosts.start("router-b", ns["rb"], [*router, str(tmp_path / "router-b.json5")])

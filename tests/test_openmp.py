@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from bher.common.app.openmp import SPINCOUNT, default_openmp_spin
+from bher.app.openmp import SPINCOUNT, default_openmp_spin
 
 
 def test_sets_the_default_unless_the_user_chose() -> None:
@@ -23,7 +23,7 @@ def _libgomp_settings(extra: dict[str, str]) -> str:
     """What libgomp reports when torch loads it after the bher command's main has run, in a
     fresh interpreter (OMP_DISPLAY_ENV makes libgomp print its settings to stderr)."""
     code = ("import sys\n"
-            "from bher.common.app.cli import main\n"
+            "from bher.app.cli import main\n"
             "assert 'torch' not in sys.modules, 'the bher command imports torch at load'\n"
             "main(['--help'])\n"
             "import torch\n"

@@ -179,7 +179,7 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
 def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) -> None:
     out = tmp_path / "run"
     before = zenoh_segments()
-    proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
+    proc = subprocess.Popen([PY, "-m", "bher.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "200", "--out", str(out), "--no-progress"],
                             stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
     try:
@@ -226,7 +226,7 @@ def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: 
     and the Zenoh shared-memory segments of the run are removed once they all have exited."""
     out = tmp_path / "run"
     before = zenoh_segments()
-    proc = subprocess.Popen([PY, "-m", "bher.common.app.cli", "run", "--env", "Point2DLargeEnv",
+    proc = subprocess.Popen([PY, "-m", "bher.app.cli", "run", "--env", "Point2DLargeEnv",
                              "--epochs", "200", "--out", str(out), "--no-progress"],
                             stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
     try:

@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from helpers import LoggedProcs, stop_processes, wait_for
 
-from bher.common.app import router as router_main
+from bher.app import router as router_main
 from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
@@ -79,9 +79,9 @@ def test_an_insert_through_one_router_reaches_the_replay_behind_the_other(procs)
     a, b = bus.free_tcp_endpoint(), bus.free_tcp_endpoint()
     config = str(ROOT / "deploy" / "router.json5")
     # A: deploy/router.json5 with its listener on a free loopback port; B joins A
-    procs.start("router-a", "bher.common.app.router", "-c", config, "--listen", a, "--no-shm")
+    procs.start("router-a", "bher.app.router", "-c", config, "--listen", a, "--no-shm")
     procs.wait_log("router-a", "routing on", 30)
-    procs.start("router-b", "bher.common.app.router", "-c", config, "--listen", b,
+    procs.start("router-b", "bher.app.router", "-c", config, "--listen", b,
                 "--connect", a, "--no-shm")
     procs.wait_log("router-b", f'joining ["{a}"]', 30)
     procs.start("replay", "bher.replay.main", "--connect", a, "--no-multicast", "--no-shm",
@@ -116,8 +116,8 @@ def test_without_connect_the_routers_do_not_meet(procs) -> None:
     their clients (no multicast scouting in deploy/router.json5)."""
     a, b = bus.free_tcp_endpoint(), bus.free_tcp_endpoint()
     config = str(ROOT / "deploy" / "router.json5")
-    procs.start("router-a", "bher.common.app.router", "-c", config, "--listen", a, "--no-shm")
-    procs.start("router-b", "bher.common.app.router", "-c", config, "--listen", b, "--no-shm")
+    procs.start("router-a", "bher.app.router", "-c", config, "--listen", a, "--no-shm")
+    procs.start("router-b", "bher.app.router", "-c", config, "--listen", b, "--no-shm")
     procs.wait_log("router-a", "routing on", 30)
     procs.wait_log("router-b", "joining []", 30)
     with _client(a) as on_a, _client(b) as on_b:
@@ -175,7 +175,7 @@ def test_a_bad_value_or_endpoint_is_a_clear_error_at_start(capsys) -> None:
 
 def test_exit_with_run_ends_the_router_at_the_runs_stop(procs) -> None:
     a = bus.free_tcp_endpoint()
-    router = procs.start("router", "bher.common.app.router", "--listen", a, "--no-shm",
+    router = procs.start("router", "bher.app.router", "--listen", a, "--no-shm",
                          "--exit-with-run", RUN, "--linger", "0.5")
     procs.wait_log("router", "routing on", 30)
     with _client(a) as s:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from bher.common.app.launch import Launcher
+from bher.app.launch import Launcher
 from bher.common.config.errors import ConfigError
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import build_config

@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from bher.actor.build import make_evaluator
-from bher.common.app.launch import Launcher
-from bher.common.app.trainer import SyncTrainer
+from bher.app.launch import Launcher
+from bher.app.trainer import SyncTrainer
 from bher.common.config.settings import build_config, load_toml
 from bher.common.envs.registry import spec_for
 from bher.learner.build import make_learner

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from rliable import library, metrics
 
-from bher.common.app import stats
-from bher.common.app.cli import main
+from bher.app import stats
+from bher.app.cli import main
 
 EPOCHS = 6
 # success per epoch of each run: bher reaches 0.9 at epochs 2-3, her at 4-6 or never

@@ -58,7 +58,7 @@ def test_weights_cross_the_learners_link_once_per_host() -> None:
 @pytest.mark.slow
 def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network, hosts):
     ns = {h: network.host(h, a) for h, a in ADDRESS.items()}
-    router = ["-m", "bher.common.app.router", "--no-shm", "--listen", "tcp/0.0.0.0:7447"]
+    router = ["-m", "bher.app.router", "--no-shm", "--listen", "tcp/0.0.0.0:7447"]
     to_a = ["--connect", f"tcp/{ADDRESS['a']}:7447"]
     hosts.start("router-a", ns["a"], [*router])
     hosts.wait_log("router-a", "routing on", 30)

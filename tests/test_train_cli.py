@@ -7,7 +7,7 @@ import tomllib
 
 import torch
 
-from bher.common.app.cli import main
+from bher.app.cli import main
 
 SMALL = ["--env", "Point2DLargeEnv", "--epochs", "2", "--heads", "3", "--n-test-rollouts", "2",
          "--agent.hidden", "32", "--no-progress"]
@@ -48,7 +48,7 @@ def test_bad_option_is_a_clear_error(capsys) -> None:
 
 
 def test_console_script_help() -> None:
-    out = subprocess.run([sys.executable, "-m", "bher.common.app.cli", "train", "--help"],
+    out = subprocess.run([sys.executable, "-m", "bher.app.cli", "train", "--help"],
                          capture_output=True, text=True, check=True).stdout
     assert "--priority" in out and "paper eq. 2" in out and "--heads" in out
 
@@ -61,7 +61,7 @@ def test_unknown_environment_is_a_clear_error(capsys, tmp_path) -> None:
 
 
 def test_precision_note_only_for_float32_robotics_runs_on_amx_cpus() -> None:
-    from bher.common.app.cli import precision_note
+    from bher.app.cli import precision_note
 
     amx = {"avx512f", "amx_tile", "amx_bf16"}
     assert precision_note("float32", "cpu", 256, amx) is not None

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from bher.common.config.settings import TrainConfig, save_toml
-from bher.common.rundir import library_versions
+from bher.common.streams import library_versions
 
 COMMIT_ENV = "BHER_COMMIT"
 """Where the code is no git checkout (an image, a wheel): the commit it was built from."""

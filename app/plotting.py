@@ -3,7 +3,7 @@
 A run directory holds config.toml and metrics.csv. Runs are grouped by environment and label
 (the grid's variant directory name, else the configured variant); each group is drawn as the
 mean success rate per epoch over its seeds with a 95% stratified bootstrap confidence band, and
-tabulated with the statistics of `bher.common.app.stats` (rliable).
+tabulated with the statistics of `bher.app.stats` (rliable).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def _band(runs: list[RunData], column: str, reps: int,
     """Epochs, mean over runs and its 95% stratified bootstrap CI (rliable) per epoch of
     `column`; where runs differ in length, each stretch of epochs over the runs that have it.
     Runs with a missing value (NaN) in the column are left out; None if none is left."""
-    from bher.common.app.stats import curve_band
+    from bher.app.stats import curve_band
 
     values = [np.array([row.get(column, np.nan) for row in r.rows], dtype=float) for r in runs]
     values = [v for v in values if v.size and np.all(np.isfinite(v))]
@@ -143,7 +143,7 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
     the `compare` pairs, X:Y or ENV/X:Y) as probabilities of improvement with CIs; with
     `final` > 0 also the final success (mean over the last `final` epochs), in tables of its
     own."""
-    from bher.common.app import stats
+    from bher.app import stats
     from bher.common.config.settings import build_config
 
     seeds = stats.ROBUST_SEEDS if seeds is None else seeds
@@ -186,7 +186,7 @@ def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
     """Markdown for Appendix D (`stats.coverage_tables`) over the runs that recorded their goal
     coverage (runs from before it have no goal_cells column and are left out, and said so);
     the pairs are `compare`'s, else bher, bher-uniform and her against each other."""
-    from bher.common.app import stats
+    from bher.app import stats
 
     curves: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     skipped = 0

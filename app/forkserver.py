@@ -171,7 +171,7 @@ class ForkServer:
         env = {**(os.environ if env is None else env), PARENT_ENV: str(os.getpid())}
         with log_path.open("a") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "bher.common.app.forkserver", "--label", label, *modules],
+                [sys.executable, "-m", "bher.app.forkserver", "--label", label, *modules],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
                 start_new_session=True, env=env)
         assert self.proc.stdin is not None and self.proc.stdout is not None

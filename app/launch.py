@@ -20,8 +20,8 @@ from typing import Any
 
 import psutil
 
-from bher.common.app.forkserver import ForkServer, ForkServerError, ServedProcess
-from bher.common.app.progress import EpochProgress
+from bher.app.forkserver import ForkServer, ForkServerError, ServedProcess
+from bher.app.progress import EpochProgress
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import decode_metrics, encode_control
@@ -305,7 +305,7 @@ class Launcher:
         outcome.returncodes = {c.name: c.proc.returncode if c.proc else None for c in children}
         metrics = self.run_dir / "metrics.csv"
         if metrics.exists():
-            from bher.common.app.plotting import plot_success
+            from bher.app.plotting import plot_success
             from bher.learner.metrics import read_metrics
 
             outcome.success_rates = [r["success_rate"] for r in read_metrics(metrics)]

@@ -55,7 +55,7 @@ def grid(envs: list[str], variants: list[str], seeds: int, out: Path,
 def command(run: GridRun, extra: list[str], runner: str = "train") -> list[str]:
     """The run's command line: `bher train` (one torch thread) or `bher run` (its processes take
     one torch thread each by default)."""
-    cmd = [sys.executable, "-m", "bher.common.app.cli", runner, "--env", run.env, "--variant",
+    cmd = [sys.executable, "-m", "bher.app.cli", runner, "--env", run.env, "--variant",
            run.variant, "--seed", str(run.seed), "--out", str(run.out), "--no-progress"]
     if runner == "train":
         cmd += ["--torch-threads", "1"]

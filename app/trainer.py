@@ -26,7 +26,7 @@ import torch
 
 from bher.actor.build import make_evaluator, make_explorer
 from bher.actor.rollout import Rollouts
-from bher.common.app.progress import EpochProgress
+from bher.app.progress import EpochProgress
 from bher.common.bus.messages import InsertRequest
 from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run

@@ -10,8 +10,8 @@ from typing import Annotated, Literal
 
 import tyro
 
-from bher.common.app.experiment import SlurmOptions
-from bher.common.app.openmp import default_openmp_spin
+from bher.app.experiment import SlurmOptions
+from bher.app.openmp import default_openmp_spin
 from bher.common.config.flags import (
     DEFAULT_PREFETCH,
     Config,
@@ -60,7 +60,7 @@ def precision_note(precision: str, device_type: str, batch_size: int,
 def _train(argv: list[str]) -> int:
     args = parse(TrainArgs, argv, "bher train", TRAIN)
     cfg = args.cfg
-    from bher.common.app.trainer import train
+    from bher.app.trainer import train
 
     print(f"bher train: env {cfg.env}, {cfg.agent.heads} heads, {cfg.epochs} epochs x "
           f"{cfg.n_cycles} cycles x {cfg.n_batches} updates (batch {cfg.batch_size}), priority "
@@ -120,7 +120,7 @@ def _run_in_child(raw: list[str]) -> int:
     # the launcher's descendants become ours if it dies (kill -9): then we can wait for them
     # to exit, and only then are their segments orphans
     subreaper = _become_subreaper()
-    child = subprocess.Popen([sys.executable, "-m", "bher.common.app.cli", *raw], env=env)
+    child = subprocess.Popen([sys.executable, "-m", "bher.app.cli", *raw], env=env)
 
     def forward(signum: int, _frame: object) -> None:
         child.send_signal(signum)  # Ctrl-C and SIGTERM go to the launcher, which stops cleanly
@@ -189,7 +189,7 @@ def _run(argv: list[str]) -> int:
     if args.publish_every < 0 or (args.sync and args.publish_every > 0):
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
-    from bher.common.app.launch import Launcher
+    from bher.app.launch import Launcher
 
     print(f"bher run: env {cfg.env}, {cfg.agent.heads} heads on {args.actors} actor processes, "
           f"{cfg.epochs} epochs, priority {cfg.replay.priority}, "
@@ -266,7 +266,7 @@ def _experiment(argv: list[str]) -> int:
             parse(RunArgs, extra, "bher experiment", "")
         else:
             parse(TrainArgs, extra, "bher experiment", "")
-    from bher.common.app.experiment import (
+    from bher.app.experiment import (
         DONE,
         check_slurm_options,
         command,
@@ -372,7 +372,7 @@ PLOT = ("Success rate per epoch, one line per variant (the mean over seeds, with
 
 def _plot(argv: list[str]) -> int:
     args = tyro.cli(PlotArgs, args=argv, prog="bher plot", description=PLOT)
-    from bher.common.app.plotting import (
+    from bher.app.plotting import (
         coverage_statistics,
         find_runs,
         plot_runs,

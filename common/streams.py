@@ -1,4 +1,5 @@
-"""What every run records and seeds the same way, whichever process writes it."""
+"""Seed streams and library versions: what every run seeds and records the same way, whichever
+process does it (the run directory itself is written by `bher.common.config.record`)."""
 
 from __future__ import annotations
 
