@@ -7,8 +7,10 @@ so every byte between hosts crosses a veth link.
 - The weights cross A's link once per remote host, not once per remote actor
   (bench/bench_hosts.py measures it; here at its smallest).
 - A short FetchReach run trains across the three; host B's router is killed mid-run and
-  started again: its actors reconnect and play newer weights, and every insert an actor saw
-  acknowledged is in the replay.
+  started again: its actors reconnect (with a retry period of 200 ms to 1 s, so that they
+  are back while the run goes on: host C's actors alone could finish it), their inserts are
+  answered again, they play newer weights, and every insert an actor saw acknowledged is in
+  the replay.
 
 Skipped where namespaces cannot be made (not root, no iproute2).
 """
@@ -66,7 +68,7 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
         hosts.start(f"router-{h}", ns[h], [*router, *to_a])
         hosts.wait_log(f"router-{h}", "routing on", 30)
 
-    epochs, cycles = 6, 5
+    epochs, cycles = 8, 5
     common = ["--connect", LOCAL, "--no-multicast", "--no-shm", "--run", "three",
               "--env", "FetchReach", "--agent.heads", "4", "--n-cycles", str(cycles)]
     run_dir = tmp_path / "run"
@@ -76,9 +78,13 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
                                      str(epochs), "--out", str(run_dir), "--no-tensorboard"])
     hosts.start("evaluator", ns["a"], ["-m", "bher.actor.main", "--eval", *common,
                                        "--n-test-rollouts", "2"])
+    retry = tmp_path / "retry.json5"  # Zenoh's client reconnect period, shortened
+    retry.write_text("{ connect: { retry: { period_init_ms: 200, period_max_ms: 1000, "
+                     "period_increase_factor: 2 } } }")
     for h, heads in (("b", (0, 1)), ("c", (2, 3))):
         for head in heads:
             hosts.start(f"actor{head}", ns[h], ["-m", "bher.actor.main", *common,
+                                                "--zenoh-config", str(retry),
                                                 "--head", str(head)])
 
     metrics = run_dir / "metrics.csv"
@@ -89,7 +95,7 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
     wait_for(lambda: epochs_done() >= 2, 300, f"two epochs\n{hosts.logs()}")
     hosts.procs["router-b"].kill()  # host B loses its router: its actors lose the bus
     hosts.procs["router-b"].wait()
-    time.sleep(3.0)
+    time.sleep(0.5)
     hosts.start("router-b", ns["b"], [*router, *to_a])
     hosts.wait_log("router-b", "routing on", 30)
 
@@ -110,5 +116,6 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
         ident, acked, version = m.group(1), int(m.group(2)), int(m.group(4))
         # nothing acknowledged is lost (a resend whose first try was stored counts once)
         assert stored.get(ident, 0) >= acked > 0, (ident, acked, stored)
-        if head in (0, 1):  # B's actors played weights of epoch 4 or later: they came back
+        if head in (0, 1):  # B's actors came back: answered again, and newer weights played
+            assert "replay answered again" in log, (ident, log)
             assert version >= 3 * cycles + 1, (ident, version, log)
