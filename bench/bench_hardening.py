@@ -247,7 +247,7 @@ def fuzz_run(n: int, tmp: Path, load: int) -> dict[str, Any]:
             "policy": (keys.policy_weights, False,
                        encode_weights("policy", 10**6, 0, params["policy"], norm, "fuzz")),
             "critic": (keys.critic_weights, False,
-                       encode_weights("critic", 10**6, 0, params["critic"], norm, "fuzz")),
+                       encode_weights("critic", 10**6, 0, params["critic"], {}, "fuzz")),
             "policy-query": (keys.policy_weights, True, b""),
             "critic-query": (keys.critic_weights, True, b""),
             "control": (keys.control, False, encode_control("stop")),

@@ -245,7 +245,7 @@ class Learner:
 
         def encode() -> list[bytes]:  # as the learner: on the publisher's thread where it has one
             return [encode_weights("policy", version, 0, actor, norm, "bench"),
-                    encode_weights("critic", version, 0, critic, norm, "bench")]
+                    encode_weights("critic", version, 0, critic, {}, "bench")]
 
         self.published[self.version] = time.time()
         if self.publisher is not None:

@@ -57,10 +57,12 @@ class BusReplay:
         self._flight: deque[Any] = deque()  # the replies of each request, oldest first
         self._reason = ""
         self.waited_s = 0.0  # the learner's time blocked on a minibatch, in all
+        self.norm_count = -1  # the observation count of the replay's statistics last taken
 
     def _send(self, heads: int, batch_size: int) -> None:
         # the version lets the replay report the policy lag even when weights go out seldom
-        req = encode_sample_request(self.ident, heads, batch_size, self.version())
+        req = encode_sample_request(self.ident, heads, batch_size, self.version(),
+                                    self.norm_count)
         replies = self.session.get(self.keys.sample, payload=zenoh.ZBytes(req),
                                    timeout=self.timeout_s, congestion_control=bus.BLOCK)
         self._flight.append(replies)
@@ -114,5 +116,8 @@ class BusReplay:
                 self._reason = ""
             batch, norm, info = decode_batch(msg, self.spec, heads, batch_size)
             self.waited_s += time.monotonic() - t0
+            if norm is None:  # unchanged: the learner holds them
+                return Sample(batch, None, None, info)
+            self.norm_count = int(norm["o"]["count"])
             return Sample(batch, norm["o"], norm["g"], info)
         raise InterruptedError("stopped while waiting for the replay")

@@ -23,11 +23,13 @@ from bher.learner.ddpg import MultiHeadDDPG, UpdateStats
 
 
 class Sample(NamedTuple):
-    """One minibatch per head, the replay's input statistics, and its counters."""
+    """One minibatch per head, the replay's input statistics (None where they did not change
+    since the last ones the learner took: they travel one way, only when they change), and
+    its counters."""
 
     batch: Batch
-    o_stats: dict[str, Any]  # Normalizer.state_dict() of the observations
-    g_stats: dict[str, Any]  # ... and of the goals
+    o_stats: dict[str, Any] | None  # Normalizer.state_dict() of the observations
+    g_stats: dict[str, Any] | None  # ... and of the goals
     info: dict[str, float]  # "inserted" and "succeeded" (episodes, cumulative), variances, ...
 
 
@@ -99,7 +101,8 @@ class LearnerLoop:
         cfg, agent = self.cfg, self.agent
         while self.batches_done < cfg.n_batches:
             sample = replay.sample(cfg.agent.heads, cfg.batch_size)
-            agent.set_normalizer(sample.o_stats, sample.g_stats)
+            if sample.o_stats is not None and sample.g_stats is not None:
+                agent.set_normalizer(sample.o_stats, sample.g_stats)
             self._stats.append(agent.update(sample.batch))
             self._info = sample.info
             self.batches_done += 1

@@ -132,8 +132,9 @@ class LearnerService:
         actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
 
         def encode() -> list[bytes]:  # on the publisher's thread
+            # the critic's reader (the replay) holds the statistics: they never go back to it
             return [encode_weights("policy", version, epoch, actor, norm, instance),
-                    encode_weights("critic", version, epoch, critic, norm, instance)]
+                    encode_weights("critic", version, epoch, critic, {}, instance)]
 
         self.publisher.offer(encode)
         self._published_at = time.monotonic()

@@ -80,9 +80,9 @@ class ReplayService:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.core, self.scorer, self.limiter = (self.replay.core, self.replay.scorer,
                                                 self.replay.limiter)
+        # the critic comes without statistics: the scorer normalizes with the replay's own
         self.critic = WeightsFollower(session, keys.critic_weights, "critic",
-                                      self.scorer.critic.state_dict(),
-                                      self.scorer.norm.state_dict(),
+                                      self.scorer.critic.state_dict(), {},
                                       lambda w: self.replay.offer_critic(w.params, w.version))
         self.stats_every_s = stats_every_s
         self.errors: Counter[str] = Counter()
@@ -115,7 +115,7 @@ class ReplayService:
         self.inbox.queryable("sample", keys.sample, small, urgent=True)
         self.inbox.queryable("stats", keys.stats, small, urgent=True)
         self.inbox.subscriber("critic", keys.critic_weights, max_item_bytes=weights_bytes_bound(
-            self.scorer.critic.state_dict(), self.scorer.norm.state_dict()), urgent=True)
+            self.scorer.critic.state_dict(), {}), urgent=True)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small, urgent=True)
         self.metrics_pub = bus.publisher(session, keys.metrics("replay"))
         self.token = session.liveliness().declare_token(keys.alive("replay", ident))
@@ -195,7 +195,9 @@ class ReplayService:
             self.store.append_sampled()
         waited = time.monotonic() - since
         self.wait_s["sample"] += waited
-        norm = encode_norm(*self.replay.norm_state())
+        o, g = self.replay.norm_state()
+        # one way and only when they changed: the learner said which statistics it holds
+        norm = None if int(o["count"]) == req.norm_count else encode_norm(o, g)
         self._reply_after_sync(query, encode_batch(batch, norm, {**info, "waited_s": waited}))
         return True
 

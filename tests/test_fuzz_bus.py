@@ -87,7 +87,7 @@ def _valid_messages(spec: EnvSpec, learner: LearnerService) -> dict[str, bytes]:
     return {
         "insert": encode_insert("f", "i", 0, [0], ep, 0),
         "sample": encode_sample_request("f", K, 8),
-        "critic": encode_weights("critic", 5, 0, a.critic_state(), a.norm_state(), "x"),
+        "critic": encode_weights("critic", 5, 0, a.critic_state(), {}, "x"),
         "eval": encode_metrics("evaluator", "eval", {"epoch": 1, "success_rate": 0.5}),
         "control": encode_control("stop"),
     }

@@ -97,8 +97,10 @@ def test_insert_round_trip() -> None:
 
 
 def test_sample_batch_metrics_control_round_trips() -> None:
-    assert DECODERS["sample"](m.encode_sample_request("l", K, B)) == ("l", K, B, -1)
-    assert DECODERS["sample"](m.encode_sample_request("l", K, B, 7)) == ("l", K, B, 7)
+    assert DECODERS["sample"](m.encode_sample_request("l", K, B)) == ("l", K, B, -1, -1)
+    assert DECODERS["sample"](m.encode_sample_request("l", K, B, 7)) == ("l", K, B, 7, -1)
+    assert DECODERS["sample"](m.encode_sample_request("l", K, B, 7, 640)).norm_count == 640
+    assert "norm_count" not in msgpack.unpackb(m.encode_sample_request("l", K, B, 7))
     assert m.decode_sample_request(m.encode_sample_request("l", K, m.MAX_BATCH), K)[2] == 65536
     batch, norm = batch_parts()
     p = m.encode_batch(batch, norm, {"waited_s": 0.5, "tag": "x"})
@@ -114,6 +116,9 @@ def test_sample_batch_metrics_control_round_trips() -> None:
         assert gnorm[side]["count"] == n
     assert info["waited_s"] == 0.5 and "tag" not in info  # the learner reads numbers only
     assert DECODERS["batch"](batch_msg({"o_count": 0, "g_count": 0.0}))[1]["o"]["count"] == 0
+    # statistics the learner holds are left out: the batch alone, its norm None
+    unchanged = m.encode_batch(batch, None, {"waited_s": 0.5})
+    assert "norm" not in msgpack.unpackb(unchanged) and DECODERS["batch"](unchanged)[1] is None
     values = {"loss": 0.25, "step": 3, "env": "Point2D", "big": -1e300}
     assert DECODERS["metrics"](m.encode_metrics("l", "epoch", values)) == ("l", "epoch", values)
     assert DECODERS["metrics"](m.encode_metrics("a", "e", {}))[2] == {}
@@ -131,8 +136,10 @@ def test_weights_round_trip() -> None:
     NET.load_state_dict(w.params)
     InputNorm(3, 2, 200.0, 5.0).load_state_dict(w.norm)
     w.params["0.bias"] += 1  # a private, writable copy
-    critic = m.encode_weights("critic", 0, 0, PARAMS, NORM)
-    assert m.decode_weights(critic, "critic", PARAMS, NORM).kind == "critic"
+    critic = m.encode_weights("critic", 0, 0, PARAMS, {})  # its reader holds the statistics
+    assert m.decode_weights(critic, "critic", PARAMS, {}).kind == "critic"
+    with pytest.raises(ProtocolError, match="norm names differ"):
+        m.decode_weights(m.encode_weights("critic", 0, 0, PARAMS, NORM), "critic", PARAMS, {})
 
 
 def test_weights_with_a_scalar_parameter() -> None:
@@ -186,12 +193,14 @@ CASES = [
         {"heads": K - 1}, {"heads": K + 1}, {"heads": 0}, {"heads": float(K)},
         {"batch_size": 0}, {"batch_size": -1}, {"batch_size": m.MAX_BATCH + 1},
         {"batch_size": True}, {"batch_size": 5.0}, {"learner": b"l"}, {"learner": DROP},
-        {"heads": DROP}, {"batch_size": DROP}]),
+        {"heads": DROP}, {"batch_size": DROP}, {"norm_count": -1}, {"norm_count": 1.5},
+        {"norm_count": True}, {"norm_count": "3"}]),
     *[case("batch", batch_msg(**{n: np.zeros(bad, F32)}), "bad_shape") for n, s in TR.items()
       for bad in (s[:-1] + (s[-1] + 1,), (K + 1,) + s[1:], s[1:])],
     *[case("batch", batch_msg(**{n: poison(s, np.nan)}), "not_finite") for n, s in TR.items()],
     *[case("batch", batch_msg(**{n: np.zeros(s)}), "bad_array") for n, s in TR.items()],
-    *[case("batch", batch_msg(**{n: DROP}), "missing_field") for n in [*TR, "relabeled", "norm"]],
+    # norm may be left out (the learner holds it)
+    *[case("batch", batch_msg(**{n: DROP}), "missing_field") for n in [*TR, "relabeled"]],
     case("batch", batch_msg(relabeled=np.zeros((K, B), F32)), "bad_array"),
     case("batch", batch_msg(relabeled=np.zeros((K, B - 1), bool)), "bad_shape"),
     case("batch", batch_msg(norm=[1]), "bad_field"),

@@ -84,8 +84,7 @@ def test_training_cycle_sizes() -> None:
     agent = MultiHeadDDPG(FETCH, AgentConfig(heads=8), gamma=0.98)
     policy = encode_weights("policy", 0, 0, agent.actor_state(), agent.norm_state(),
                             "3f2a9c0b1d4e")
-    critic = encode_weights("critic", 0, 0, agent.critic_state(), agent.norm_state(),
-                            "3f2a9c0b1d4e")
+    critic = encode_weights("critic", 0, 0, agent.critic_state(), {}, "3f2a9c0b1d4e")
     flat = " ".join(PAGE.split())
     assert f"`weights/policy` ({_size(len(policy))} bytes)" in flat
     assert f"`weights/critic` ({_size(len(critic))} bytes)" in flat

@@ -58,10 +58,10 @@ def _publish_critic(session, keys: Keys, spec: EnvSpec, cfg, version: int = 0,
     """What the learner publishes after `version` cycles: lock-step refills wait for the
     critic of their cycle's weights. With `server`, wait until it has taken it."""
     from bher.common.bus.messages import encode_weights
-    from bher.common.nets.policy import make_critic, make_norm
+    from bher.common.nets.policy import make_critic
 
     payload = encode_weights("critic", version, 0, make_critic(spec, cfg.agent).state_dict(),
-                             make_norm(spec, cfg.agent).state_dict(), "test-learner")
+                             {}, "test-learner")
     session.put(keys.critic_weights, payload)
     if server is not None:
         # a put from a session opened a moment ago can precede the router's knowledge of the
@@ -102,10 +102,14 @@ def test_insert_sample_and_lock_step_backpressure(replay) -> None:
     # sync: the next cycle's episodes wait until the learner drew this cycle's 2 minibatches
     assert _ask(s, keys.insert("a"), encode_insert("a", "i1", 1, [0, 1], _episodes(spec, 2, 1), 0))[
         "type"] == "busy"
-    for _ in range(2):
-        batch, norm, info = decode_batch(_ask(s, keys.sample, sample_req), spec, K, 16)
-        assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
-        assert norm["o"]["count"] > 0 and info["her_size"] > 0
+    batch, norm, info = decode_batch(_ask(s, keys.sample, sample_req), spec, K, 16)
+    assert batch.transitions.o.shape == (K, 16, spec.obs_dim)
+    assert norm is not None and norm["o"]["count"] > 0 and info["her_size"] > 0
+    # the statistics travel one way, only when they changed: a learner that says it holds
+    # them (their count) gets the minibatch alone
+    held = encode_sample_request("L", K, 16, norm_count=int(norm["o"]["count"]))
+    batch, again, _ = decode_batch(_ask(s, keys.sample, held), spec, K, 16)
+    assert again is None and batch.transitions.o.shape == (K, 16, spec.obs_dim)
     assert _ask(s, keys.sample, sample_req)["type"] == "busy"  # learner may not run ahead
     # cycle 2, played with weights 1: its refill is scored by critic 1
     _publish_critic(s, keys, spec, server.cfg, 1, server)

@@ -97,13 +97,16 @@ class SampleRequest(NamedTuple):
     heads: int
     batch_size: int
     version: int = -1  # the learner's weights version now; -1: not said
+    norm_count: int = -1  # the observation count of the statistics it holds; -1: none
 
 
 def encode_sample_request(learner: str, heads: int, batch_size: int,
-                          version: int = -1) -> bytes:
+                          version: int = -1, norm_count: int = -1) -> bytes:
     msg: dict[str, Any] = {"learner": learner, "heads": heads, "batch_size": batch_size}
     if version >= 0:  # absent otherwise: the request is byte-for-byte what it was
         msg["version"] = version
+    if norm_count >= 0:  # the reply leaves out statistics of this count (those it holds)
+        msg["norm_count"] = norm_count
     return encode("sample", msg)
 
 
@@ -116,7 +119,10 @@ def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
         version = field(msg, "version", int)
         if version < 0:
             raise ProtocolError("bad_field", f"version must be >= 0, got {version}")
-    req = SampleRequest(learner, heads, batch_size, version)
+    norm_count = field(msg, "norm_count", int) if "norm_count" in msg else -1
+    if "norm_count" in msg and norm_count < 0:
+        raise ProtocolError("bad_field", f"norm_count must be >= 0, got {norm_count}")
+    req = SampleRequest(learner, heads, batch_size, version, norm_count)
     if req.heads != n_heads:
         raise ProtocolError("bad_field", f"heads {req.heads}, this replay serves {n_heads}")
     if not 1 <= req.batch_size <= MAX_BATCH:
@@ -127,15 +133,19 @@ def decode_sample_request(payload: bytes, n_heads: int) -> SampleRequest:
 BATCH_ARRAYS = ("o", "g", "u", "r", "o2", "relabeled", "weights", "norm")
 
 
-def encode_batch(batch: Batch, norm: dict[str, Any], info: dict[str, Any]) -> bytes:
+def encode_batch(batch: Batch, norm: dict[str, Any] | None, info: dict[str, Any]) -> bytes:
+    """`norm` None: the learner holds the replay's statistics as they are (one-way, sent only
+    when they changed)."""
     tr = batch.transitions
     return encode("batch", {"o": tr.o, "g": tr.g, "u": tr.u, "r": tr.r, "o2": tr.o2,
                             "relabeled": tr.relabeled, "weights": batch.weights,
-                            "norm": norm, **info})
+                            **({"norm": norm} if norm is not None else {}), **info})
 
 
 def decode_batch(payload: bytes | dict[str, Any], spec: EnvSpec, heads: int,
-                 batch_size: int) -> tuple[Batch, dict[str, Any], dict[str, Any]]:
+                 batch_size: int) -> tuple[Batch, dict[str, Any] | None, dict[str, Any]]:
+    """The minibatch, the replay's input statistics (None: unchanged since the request's
+    `norm_count`) and its counters."""
     msg = decode(payload, "batch")
     k, b = heads, batch_size
     tr = Transitions(o=array(msg, "o", (k, b, spec.obs_dim)),
@@ -144,7 +154,7 @@ def decode_batch(payload: bytes | dict[str, Any], spec: EnvSpec, heads: int,
                      o2=array(msg, "o2", (k, b, spec.obs_dim)),
                      relabeled=array(msg, "relabeled", (k, b), dtype="|b1"))
     weights = array(msg, "weights", (k, b))
-    norm = decode_norm(field(msg, "norm", dict), spec)
+    norm = decode_norm(field(msg, "norm", dict), spec) if "norm" in msg else None
     # the replay's counters: numbers only, and those the learner computes with are checked
     info = {key: v for key, v in msg.items() if key not in BATCH_ARRAYS
             and isinstance(v, int | float) and not isinstance(v, bool)}
