@@ -16,7 +16,8 @@ from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("A BHER actor: plays exploratory episodes for its heads with the learner's latest "
                "weights and inserts them into the replay. With --eval it is the evaluator: after "
-               "each epoch it plays every head without noise and publishes the success rate.")
+               "each epoch it plays every head without noise, writes the success rate to the run "
+               "directory (evaluations.csv, joined into metrics.csv) and publishes it.")
 
 
 @dataclass
@@ -44,7 +45,7 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     args = ctx.args
     if args.eval:
         service: Any = EvaluatorService(ctx.cfg, ctx.spec, session, ctx.keys,
-                                        ident=args.id or "0")
+                                        ctx.run.run_dir, ident=args.id or "0")
     else:
         heads = parse_heads(head_of(args.head, ctx.cfg.agent.heads), ctx.cfg.agent.heads)
         ident = args.id or actor_id(heads)

@@ -94,7 +94,7 @@ class Rollouts:
 
     def evaluate(self, rollouts: int, between: Callable[[], None] = lambda: None) -> float:
         """Noise-free success rate at the last step, over `rollouts` episodes of every row;
-        `between()` runs after each (the evaluator answers its queries there)."""
+        `between()` runs after each (the evaluator's stops there when asked to)."""
         success = []
         for _ in range(rollouts):
             success.append(self.generate(explore=False).success)

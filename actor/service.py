@@ -9,6 +9,8 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -20,13 +22,13 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     Weights,
     decode_control,
-    encode_evaluations,
     encode_insert,
     encode_metrics,
     weights_bytes_bound,
 )
 from bher.common.bus.weights import WeightsFollower
 from bher.common.config.settings import TrainConfig
+from bher.common.metrics import EVALUATION_COLUMNS, EVALUATIONS_CSV, PartLog, epoch_line
 from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec, Episodes
 
@@ -221,10 +223,14 @@ class ActorService:
 
 
 class EvaluatorService:
-    """After each epoch: every head, no noise, n_test_rollouts episodes; success at the end."""
+    """After each epoch: every head, no noise, n_test_rollouts episodes; success at the end.
+    Each result is written where it is made, evaluations.csv in the run directory, and joined
+    into metrics.csv (bher.common.metrics); it is also published for `bher run`'s progress
+    line. The learner neither waits for the results nor paces the evaluator: once training is
+    over (the learner's stop word) the evaluator plays the epochs it still holds, then exits."""
 
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
-                 *, ident: str = "0") -> None:
+                 run_dir: Path, *, ident: str = "0", tensorboard: bool = True) -> None:
         self.cfg = cfg
         # env_workers spreads the evaluation's simulators over this process and workers: its
         # 80 episodes an epoch (goal-reaching presets) are more env steps than training's
@@ -234,53 +240,51 @@ class EvaluatorService:
             self.weights = _WeightsClient(session, keys, self.policy, "evaluator", ident,
                                           keep_epoch_weights=True)
             self.pub = bus.publisher(session, keys.metrics("evaluator"))
-            self._queries = bus.Inbox(session, maxsize=64)
-            self._queries.queryable("evaluations", keys.evaluations, bus.SMALL_MESSAGE_BYTES)
+            # a restarted evaluator adds to the results of the one before
+            self.results = PartLog(run_dir, EVALUATIONS_CSV, EVALUATION_COLUMNS, tensorboard,
+                                   append=True)
         except BaseException:
             self.rollouts.close()  # stops any env workers
             raise
-        # Every result so far, for a learner that missed publications (it was restarting).
-        self.results: dict[int, tuple[float, str]] = {}  # epoch: (success, learner instance)
-        self.current: int | None = None
-
-    def serve_queries(self) -> None:
-        """Answer the evaluations queries that arrived: called between episodes, and while
-        no evaluation runs, by the evaluator's one thread."""
-        item = self._queries.get(timeout=0.0)
-        while item is not None:
-            pending = [w.epoch for w in self.weights.epoch_weights]
-            if self.current is not None:
-                pending.append(self.current)
-            try:
-                if not bus.refuse_oversized(item[1]):  # the payload is ignored, but bounded
-                    bus.reply(item[1], encode_evaluations(dict(self.results), pending))
-            except Exception as exc:  # a vanished querier must not stop the evaluator
-                log.warning("could not answer an evaluations query: %s", exc)
-            item = self._queries.get(timeout=0.0)
+        self.evaluated = 0
 
     def run(self, stop: threading.Event) -> None:
-        stop_any = bus.AnyEvent(stop, self.weights.stop_requested)
         log.info("evaluator waiting for the end of each epoch")
-        while not stop_any.is_set():
-            self.weights.poll(timeout=0.1)
-            self.serve_queries()
-            while self.weights.epoch_weights and not stop_any.is_set():
-                w = self.weights.epoch_weights.popleft()
-                self.current = w.epoch
-                self.policy.load_weights(w.params, w.norm, w.version)
-                t0 = time.perf_counter()
-                success = self.rollouts.evaluate(self.cfg.n_test_rollouts,
-                                                 between=self.serve_queries)
-                self.results[w.epoch] = (success, w.instance)
-                self.current = None
-                self.pub.put(encode_metrics("evaluator", "eval", {
-                    "epoch": w.epoch, "version": w.version, "success_rate": success,
-                    "eval_s": time.perf_counter() - t0}))
-                log.info("epoch %d (weights %d): success %.3f", w.epoch, w.version, success)
-                self.weights.poll()
+
+        def interrupt() -> None:  # between episodes: a signal stops the evaluation at once
+            if stop.is_set():
+                raise InterruptedError
+
+        try:
+            while not stop.is_set():
+                self.weights.poll(timeout=0.1)
+                if self.weights.epoch_weights:
+                    self._evaluate(self.weights.epoch_weights.popleft(), interrupt)
+                elif self.weights.stop_requested.is_set():
+                    # training is over: the last epoch's weights went out before the word;
+                    # take any still on the way, then leave once every one is played
+                    self.weights.poll(timeout=0.5)
+                    if not self.weights.epoch_weights:
+                        log.info("training is over: %d epochs evaluated", self.evaluated)
+                        return
+        except InterruptedError:
+            log.info("evaluator stopped; %d epochs evaluated", self.evaluated)
+
+    def _evaluate(self, w: Weights, between: Callable[[], None]) -> None:
+        self.policy.load_weights(w.params, w.norm, w.version)
+        t0 = time.perf_counter()
+        success = self.rollouts.evaluate(self.cfg.n_test_rollouts, between=between)
+        row = {"epoch": w.epoch, "success_rate": success, "version": w.version,
+               "instance": w.instance, "eval_s": time.perf_counter() - t0}
+        self.results.write(row)
+        self.evaluated += 1
+        self.pub.put(encode_metrics("evaluator", "eval", {
+            k: v for k, v in row.items() if k != "instance"}))
+        log.info("%s", epoch_line({"epoch": w.epoch, "success_rate": success},
+                                  f"(weights {w.version})"))
 
     def close(self) -> None:
-        self._queries.close()
+        self.results.close()
         self.rollouts.close()
         self.weights.close()
         bus.undeclare_all([self.pub])

@@ -31,7 +31,7 @@ from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig
-from bher.learner.metrics import epoch_line
+from bher.common.metrics import epoch_line
 
 log = logging.getLogger("bher.run")
 
@@ -178,6 +178,9 @@ class Launcher:
         self.max_restarts = 3
         self.max_log_bytes = MAX_LOG_BYTES
         self.until_success = until_success  # tests: stop once an evaluation reaches it
+        # once training is over, how long the evaluator may go without a result before it is
+        # stopped (it plays the epochs it holds, at most 64, one evaluation each)
+        self.eval_wait_s = 300.0
         # children forked from one process that imported their libraries once (Linux only:
         # elsewhere fork after those imports is not safe); else each its own interpreter
         self.preload = preload and sys.platform.startswith("linux")
@@ -306,7 +309,7 @@ class Launcher:
         metrics = self.run_dir / "metrics.csv"
         if metrics.exists():
             from bher.app.plotting import plot_success
-            from bher.learner.metrics import read_metrics
+            from bher.common.metrics import read_metrics
 
             outcome.success_rates = [r["success_rate"] for r in read_metrics(metrics)]
             if outcome.success_rates:
@@ -316,6 +319,9 @@ class Launcher:
 
     def _watch(self, children: list[Child], inbox: bus.Inbox) -> None:
         learner = next(c for c in children if c.name == "learner")
+        evaluator = next((c for c in children if c.name == "evaluator"), None)
+        trained = False  # the learner finished its epochs; the evaluator may still be playing
+        self._last_eval = time.monotonic()
         self._bar = EpochProgress(self.cfg.epochs, self.cfg.n_cycles, enabled=self.progress)
         self._epoch_shown = 0
         self._rows: dict[int, dict[str, Any]] = {}  # epoch: the learner's row, until evaluated
@@ -327,12 +333,24 @@ class Launcher:
                 for child in children:
                     code = child.proc.poll() if child.proc else 0
                     if code is not None and code != 0 and code != 2:
+                        if trained:  # a child started now would wait for a stop already said
+                            continue
                         self._supervise(child)  # crashed or killed: start it again
                     elif code == 2:  # a usage or configuration error: restarting cannot help
                         raise RuntimeError(f"{child.name} refused to start; see "
                                            f"{child.log_path}")
                 if learner.proc is not None and learner.proc.poll() == 0:
-                    break
+                    # training is over: the evaluator plays the epochs it still holds (the
+                    # learner did not wait for them) and exits
+                    if not trained:
+                        trained, self._last_eval = True, time.monotonic()
+                    if evaluator is None or evaluator.proc is None or \
+                            evaluator.proc.poll() is not None:
+                        break
+                    if time.monotonic() - self._last_eval > self.eval_wait_s:
+                        EpochProgress.write(f"bher run: no evaluation in {self.eval_wait_s:.0f} "
+                                            "s since training ended; stopping the evaluator")
+                        break
                 if time.monotonic() >= next_cpu:
                     self.cpu.sample(children)
                     next_cpu = time.monotonic() + 2.0
@@ -372,6 +390,7 @@ class Launcher:
         elif who == "evaluator" and event == "eval":
             epoch, rate = int(values["epoch"]), float(values["success_rate"])
             self.evals[epoch] = rate
+            self._last_eval = time.monotonic()
             self.learner_epoch_at_eval[epoch] = self._epoch_shown
             if self.until_success is not None and rate >= self.until_success:
                 self.stop.set()

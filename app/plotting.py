@@ -34,7 +34,7 @@ def find_runs(dirs: list[Path]) -> list[RunData]:
     from more than one grid (OUT of OUT/<env>/<label>/seed<k>), each grid's runs are labelled
     GRID/label, so that they are not pooled."""
     from bher.common.envs.registry import canonical_name
-    from bher.learner.metrics import read_metrics
+    from bher.common.metrics import read_metrics
 
     out: list[RunData] = []
     for d in dirs:
@@ -239,7 +239,7 @@ def premise_table(runs: list[RunData]) -> str:
 
 
 def plot_success(metrics_csv: Path, out: Path, title: str = "") -> Path:
-    from bher.learner.metrics import read_metrics
+    from bher.common.metrics import read_metrics
 
     rows = read_metrics(metrics_csv)
     fig, ax = plt.subplots(figsize=(6, 4))

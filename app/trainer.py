@@ -32,12 +32,12 @@ from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig, rows_for
 from bher.common.envs.registry import reward_fn
+from bher.common.metrics import MetricsLog, epoch_line
 from bher.common.types import Episodes
 from bher.learner.build import make_learner
 from bher.learner.checkpoint import save_checkpoint
 from bher.learner.ddpg import MultiHeadDDPG
 from bher.learner.loop import Sample
-from bher.learner.metrics import MetricsLog, epoch_line
 from bher.replay.replay import Admit, Replay
 
 

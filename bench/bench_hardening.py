@@ -227,7 +227,8 @@ def fuzz_run(n: int, tmp: Path, load: int) -> dict[str, Any]:
                 elif kind == "sample":
                     decode_sample_request(payload, K)
                 elif kind in ("policy", "critic"):
-                    decode_weights(payload, kind, params[kind], norm)
+                    decode_weights(payload, kind, params[kind],
+                                   norm if kind == "policy" else {})
                 elif kind == "control":
                     decode_control(payload)
                 elif kind.startswith("metrics"):
@@ -243,7 +244,6 @@ def fuzz_run(n: int, tmp: Path, load: int) -> dict[str, Any]:
                        encode_insert("fuzz", "f", 0, [0, 1], ep, 0)),
             "sample": (keys.sample, True, encode_sample_request("fuzz", K, 64)),
             "stats": (keys.stats, True, encode("stats", {"digest": False})),
-            "evaluations": (keys.evaluations, True, encode("stats", {})),
             "policy": (keys.policy_weights, False,
                        encode_weights("policy", 10**6, 0, params["policy"], norm, "fuzz")),
             "critic": (keys.critic_weights, False,

@@ -90,7 +90,10 @@ services:
       - ${BHER_HEADS}
 
   evaluator:
-    <<: *tls
+    volumes:
+      - runs:/runs
+      - ./client-tls.json5:/etc/bher/client-tls.json5:ro
+      - ./certs/ca.pem:/etc/bher/certs/ca.pem:ro
     environment:
       BHER_ZENOH_USER: evaluator
       BHER_ZENOH_PASSWORD: ${BHER_PASSWORD_EVALUATOR:?run gen-certs.sh and pass --env-file certs/secure.env}
@@ -110,3 +113,5 @@ services:
       - ${BHER_HEADS}
       - --n-test-rollouts
       - ${BHER_TEST_ROLLOUTS}
+      - --out
+      - /runs/${BHER_RUN}

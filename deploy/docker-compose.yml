@@ -5,14 +5,14 @@
 #   cd deploy && docker compose up --build --scale actor=8
 #
 # returns by itself at the end of the run: with status 0 once the learner has finished its
-# epochs (the `end` service waits for that), non-zero when the learner failed (it gave up after
+# epochs and the evaluator has evaluated them (the `end` service waits for both), non-zero when the learner failed (it gave up after
 # its restarts, or never started). The router is not attached (`attach: false`): the command
 # returns without it; `docker compose down` removes it with the rest (the bher router of
 # docker-compose.bher-router.yml leaves by itself). For a long run in the background:
 #
 #   docker compose up -d --build --scale actor=8 --scale end=0 && docker compose logs -f
 #
-# (`--scale end=0`: `up -d` would otherwise wait for the learner to finish before returning).
+# (`--scale end=0`: `up -d` would otherwise wait for the run to finish before returning).
 #
 # Variables come from .env (the environment name, K, epochs, run name); the shell overrides
 # them. The image is built once, by the learner service (the others use it as it is), with the
@@ -20,8 +20,9 @@
 # BHER_BUILD_NETWORK from the shell (see README.md). Every client connects to the router by its
 # service name: multicast scouting does not cross the Docker bridge. Each actor replica plays
 # head (replica index - 1) mod K (BHER_HEAD=replica; see README.md). The `runs` volume holds the
-# run directory /runs/<run>: the learner's metrics.csv, checkpoint.pt and TensorBoard events,
-# the replay's episode log and checkpoints (replay/); a restarted learner (--resume) or replay
+# run directory /runs/<run>: the learner's rows (learner.csv) and checkpoint.pt, the
+# evaluator's results (evaluations.csv), their join metrics.csv, TensorBoard events, and the
+# replay's episode log and checkpoints (replay/); a restarted learner (--resume) or replay
 # continues from there. tests/test_deploy.py starts every command below as written, so this
 # file cannot drift from the CLI; tests/test_docker_cluster.py runs it with Docker.
 name: bher
@@ -133,9 +134,15 @@ services:
       - ${BHER_HEADS}
       - --n-test-rollouts
       - ${BHER_TEST_ROLLOUTS}
+      # its results go beside the learner's rows, joined there into metrics.csv
+      - --out
+      - /runs/${BHER_RUN}
+    volumes:
+      - runs:/runs
 
   # the end of the run, for `docker compose up`: it starts once the learner has exited with
-  # status 0 (its epochs done) and says so; a learner that failed makes `up` return non-zero
+  # status 0 (its epochs done) and the evaluator after it (the epochs it still held played)
+  # and says so; a learner that failed makes `up` return non-zero
   end:
     image: bher:latest
     pull_policy: never
@@ -146,7 +153,9 @@ services:
     depends_on:
       learner:
         condition: service_completed_successfully
-    command: ["python", "-c", "print('bher: the learner finished its epochs; the run is over')"]
+      evaluator:
+        condition: service_completed_successfully
+    command: ["python", "-c", "print('bher: the epochs are trained and evaluated; the run is over')"]
 
 volumes:
   runs:

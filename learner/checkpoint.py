@@ -2,15 +2,14 @@
 
 It holds everything to continue exactly: networks, targets, every optimizer, the normalizer,
 the loop's counters (version, updates, the cycle's position), the resolved configuration and
-the environment's dimensions; the distributed learner adds its pending metrics rows and
-evaluations. Tensors and plain values only, so it loads with `weights_only=True` (nothing is
-unpickled). Written to a temporary file and renamed: a reader never sees half a checkpoint.
+the environment's dimensions. Tensors and plain values only, so it loads with
+`weights_only=True` (nothing is unpickled). Written to a temporary file and renamed: a reader
+never sees half a checkpoint.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -20,10 +19,9 @@ from bher.learner.loop import LearnerLoop
 
 
 def save_checkpoint(path: Path, loop: LearnerLoop, cfg: TrainConfig, spec: EnvSpec, *,
-                    wall_s: float, pending: dict[int, dict[str, Any]] | None = None,
-                    evals: dict[int, float] | None = None) -> Path:
+                    wall_s: float) -> Path:
     state = {**loop.state_dict(), "config": to_dict(cfg), "spec": spec._asdict(),
-             "pending": pending or {}, "evals": evals or {}, "wall_s": wall_s,
+             "wall_s": wall_s,
              "torch_rng": torch.get_rng_state()}
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)

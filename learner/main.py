@@ -16,23 +16,17 @@ from bher.common.process import Context, ProcessArgs, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
                "updates all K heads in one batched step, publishes weights every cycle, owns "
-               "epochs, writes metrics.csv and checkpoints.")
+               "epochs, writes its part of metrics.csv and checkpoints.")
 
 
 @dataclass
 class LearnerArgs(ProcessArgs):
     id: str = "0"
     """This learner's id in liveliness tokens."""
-    eval_wait: float = 300.0
-    """Seconds to wait for the last epoch's evaluation before exiting."""
     no_tensorboard: Annotated[bool, Flag] = False
     """metrics.csv only."""
     resume: Annotated[bool, Flag] = False
     """Continue from the run directory's checkpoint.pt (if there is one)."""
-    eval_lag: Annotated[int, tyro.conf.arg(metavar="EPOCHS")] = 1
-    """Start an epoch only once every epoch but the last EPOCHS has its evaluation (while an
-    evaluator is alive; at most --eval-wait seconds), so that on shared cores training does not
-    take the CPU the evaluator needs; -1: never wait."""
     publish_every: PublishEvery = 0.0
     prefetch: Prefetch = DEFAULT_PREFETCH
     checkpoint_every: Annotated[int, tyro.conf.arg(metavar="UPDATES")] = 1000
@@ -54,9 +48,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
         run_dir / "config.toml").resolve()
     prepare_run_dir(ctx.cfg, run_dir, keep=args.resume or own)
     service = LearnerService(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
-                             device=str(ctx.run.device), eval_wait_s=args.eval_wait,
-                             tensorboard=not args.no_tensorboard,
-                             checkpoint_every=args.checkpoint_every, eval_lag=args.eval_lag,
+                             device=str(ctx.run.device), tensorboard=not args.no_tensorboard,
+                             checkpoint_every=args.checkpoint_every,
                              publish_every_s=args.publish_every, prefetch=args.prefetch)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
@@ -74,8 +67,8 @@ def parse_args(argv: list[str]) -> LearnerArgs:
 
 
 def max_message(ctx: Context) -> int:
-    """The largest message the learner takes: a minibatch reply (its queries and the
-    evaluator's metrics are small)."""
+    """The largest message the learner takes: a minibatch reply (its queries and the control
+    word are small)."""
     from bher.common.bus.messages import batch_bytes_bound
 
     return batch_bytes_bound(ctx.spec, ctx.cfg.agent.heads, ctx.cfg.batch_size)

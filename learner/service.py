@@ -1,6 +1,7 @@
 """The learner on the bus: asks the replay for one minibatch per head, updates all heads, publishes
-weights every cycle (and answers late joiners with the latest), owns epochs, metrics and
-checkpoints.
+weights every cycle (and answers late joiners with the latest), owns epochs and checkpoints,
+and writes its part of each epoch's row (learner.csv, joined into metrics.csv with the
+evaluator's results: bher.common.metrics) without waiting for the evaluation.
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     decode_control,
-    decode_evaluations,
-    decode_metrics,
     decode_norm,
     encode_control,
     encode_metrics,
@@ -29,12 +28,18 @@ from bher.common.bus.messages import (
 )
 from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.settings import TrainConfig
+from bher.common.metrics import (
+    LEARNER_COLUMNS,
+    LEARNER_CSV,
+    PartLog,
+    epoch_line,
+    join_metrics,
+    keep_rows_through,
+)
 from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
 from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
-from bher.learner.evaluations import EvaluationBook, reconcile_metrics
-from bher.learner.metrics import MetricsLog, epoch_line
 from bher.learner.publisher import WeightsPublisher
 
 log = logging.getLogger("bher.learner")
@@ -43,14 +48,12 @@ log = logging.getLogger("bher.learner")
 class LearnerService:
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
-                 eval_wait_s: float = 300.0, request_timeout_s: float = 10.0,
-                 tensorboard: bool = True, checkpoint_every: int = 1000,
-                 eval_lag: int = 1, publish_every_s: float = 0.0,
+                 request_timeout_s: float = 10.0, tensorboard: bool = True,
+                 checkpoint_every: int = 1000, publish_every_s: float = 0.0,
                  prefetch: int = DEFAULT_PREFETCH) -> None:
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
-        self.eval_wait_s, self.request_timeout_s = eval_wait_s, request_timeout_s
-        self.eval_lag = eval_lag
+        self.request_timeout_s = request_timeout_s
         self.prefetch = prefetch  # minibatch requests in flight (learner/bus_replay.py)
         # asynchronous runs may bound the weights traffic: at most one publication this often
         self.publish_every_s = publish_every_s
@@ -62,7 +65,6 @@ class LearnerService:
         self.resumed = False
         self.checkpoint_every = checkpoint_every
         self.instance = uuid.uuid4().hex[:12]
-        self.book = EvaluationBook(self.instance)  # epoch rows waiting for their evaluation
         self.stop_requested = threading.Event()
         self.pub_policy = bus.publisher(session, keys.policy_weights)
         self.pub_critic = bus.publisher(session, keys.critic_weights)
@@ -72,20 +74,19 @@ class LearnerService:
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
-        small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; metrics and control little
+        small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; control little
         self.inbox = bus.Inbox(session)
         self.inbox.queryable("policy", keys.policy_weights, small)
         self.inbox.queryable("critic", keys.critic_weights, small)
-        self.inbox.subscriber("eval", keys.metrics("evaluator"), max_item_bytes=small)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
 
-    # -- the one loop's queries and messages: weights for late joiners, results, stop ---------
+    # -- the one loop's queries and messages: weights for late joiners, stop -----------------
 
     def serve_inbox(self, timeout: float = 0.0) -> None:
         """Answer what arrived (waiting up to `timeout` for the first item): called by the
-        training loop between updates, and while it waits for a minibatch or an evaluation,
-        so that one thread does all of the learner's work (Sample Factory's event loop)."""
+        training loop between updates, and while it waits for a minibatch, so that one
+        thread does all of the learner's work (Sample Factory's event loop)."""
         item = self.inbox.get(timeout=timeout)
         while item is not None:
             self._handle(*item)
@@ -103,11 +104,6 @@ class LearnerService:
                                                           "error": "no weights yet"}))
                 else:
                     bus.reply(obj, payload)
-            elif name == "eval":  # subscribed on metrics/evaluator: the key is the sender
-                _, event, values = decode_metrics(obj, "evaluator")
-                epoch = int(values["epoch"]) if event == "eval" else 0  # checked by decode
-                if 1 <= epoch <= self.cfg.epochs:  # bounded: only this run's epochs
-                    self.book.record(epoch, float(values["success_rate"]))
             elif name == "control" and decode_control(obj) == "stop":
                 self.stop_requested.set()
         except Exception as exc:  # no message may stop the learner
@@ -151,14 +147,14 @@ class LearnerService:
         """Completed epochs."""
         return self.loop.epoch
 
-    def run(self, stop: threading.Event) -> list[float]:
-        """Train up to cfg.epochs epochs (continuing a resumed run); returns the success rate
-        of each epoch written. Leaves a checkpoint however it ends."""
+    def run(self, stop: threading.Event) -> None:
+        """Train up to cfg.epochs epochs (continuing a resumed run), writing each epoch's part
+        of its row as the epoch closes; the evaluator writes the success rates. Leaves a
+        checkpoint however it ends."""
         cfg = self.cfg
-        total = cfg.epochs * cfg.n_cycles
         stop_any = bus.AnyEvent(stop, self.stop_requested)
-        metrics = MetricsLog(self.run_dir, self.tensorboard, append=self.resumed)
-        written: list[float] = []
+        rows = PartLog(self.run_dir, LEARNER_CSV, LEARNER_COLUMNS, self.tensorboard,
+                       append=self.resumed)
         start = time.perf_counter() - self.wall_offset
         replay = BusReplay(self.session, self.keys, self.spec, self.ident,
                            self.request_timeout_s, stop_any, lambda: self.version,
@@ -172,8 +168,6 @@ class LearnerService:
         if self.version == 0:
             self._await_warmup(stop_any)
         self.publish_weights()
-        if self.resumed:  # evaluations published while this learner was down
-            self._fetch_evaluations()
         log.info("learner publishing weights on %s; training %d epochs x %d cycles x %d "
                  "updates%s", self.keys.policy_weights, cfg.epochs, cfg.n_cycles, cfg.n_batches,
                  f" from epoch {self.epoch}, version {self.version}" if self.resumed else "")
@@ -190,39 +184,29 @@ class LearnerService:
                 "epoch": self.epoch + (0 if closes else 1),
                 "cycle": (self.version - 1) % cfg.n_cycles + 1, "version": self.version,
                 "updates": self.agent.updates}))
-            if not closes:
-                self._flush(metrics, written)  # rows whose evaluation is in
-                if self.agent.updates - last_ckpt[0] >= self.checkpoint_every:
-                    checkpoint()
+            if not closes and self.agent.updates - last_ckpt[0] >= self.checkpoint_every:
+                checkpoint()
 
         def on_epoch(row: dict[str, float]) -> None:
-            self.book.close_epoch(self.epoch, row)
-            self.pub_metrics.put(encode_metrics("learner", "epoch", {
-                k: v for k, v in row.items() if k != "success_rate"}))
-            if self.version < total:
-                self._pace_to_evaluation(metrics, written, stop_any)
-            self._flush(metrics, written)
+            # the row before the checkpoint: a crash between the two leaves a row that the
+            # resumed learner drops (keep_rows_through) and writes again
+            part = {k: v for k, v in row.items() if k != "success_rate"}  # the evaluator's
+            rows.write({**part, "instance": self.instance})
+            self.pub_metrics.put(encode_metrics("learner", "epoch", part))
+            log.info("%s", epoch_line(part))
             checkpoint()
 
-        finished = False
         try:
             self.loop.run(replay, on_cycle=on_cycle, on_epoch=on_epoch, stop=stop_any.is_set,
                           wall_s=lambda: time.perf_counter() - start)
-            finished = self.version >= total
-            if finished:
-                self._await_evaluations(metrics, written, stop)
         except InterruptedError:
             pass
         finally:
-            self._flush(metrics, written)
-            self.save_checkpoint(start)  # holds the rows still waiting for an evaluation
-            if finished:
-                self._flush(metrics, written, final=True)
-            else:
+            self.save_checkpoint(start)
+            if self.version < cfg.epochs * cfg.n_cycles:
                 log.info("learner stopped at epoch %d, version %d (checkpoint saved)",
                          self.epoch, self.version)
-            metrics.close()
-        return written
+            rows.close()
 
     def _await_warmup(self, stop: bus.AnyEvent, timeout_s: float = 600.0) -> None:
         """Before the first weights of a lock-step run: wait for the replay to hold the run's
@@ -270,103 +254,11 @@ class LearnerService:
             return False
         return bool(msg.get("lockstep"))
 
-    def _fetch_evaluations(self) -> list[int] | None:
-        """Ask the evaluator for every result it has and take those this run needs
-        (`EvaluationBook.take`): evaluations published while this learner was down are
-        otherwise lost. Returns the evaluator's pending epochs, or None when no evaluator
-        answered."""
-        try:
-            payload = bus.request(self.session, self.keys.evaluations, None, timeout=2.0)
-            results, pending = decode_evaluations(payload, self.cfg.epochs)
-        except (bus.NoReply, bus.RemoteError, ProtocolError) as exc:
-            log.debug("no evaluations from the evaluator: %s", exc)
-            return None
-        self.book.take(results)
-        return pending
-
-    def _await_evaluations(self, metrics: MetricsLog, written: list[float],
-                           stop: threading.Event) -> None:
-        """At the end: write the rows as their evaluations come, for as long as one can still
-        come (an evaluator is up and holds those epochs' weights), at most eval_wait_s."""
-        deadline = time.monotonic() + self.eval_wait_s
-        while self.book.pending and not stop.is_set() and time.monotonic() < deadline:
-            self._flush(metrics, written)
-            if not self.book.pending:
-                return
-            pending = self._fetch_evaluations()
-            self._flush(metrics, written)
-            missing = self.book.missing()
-            if not missing:
-                continue
-            if pending is None and not self._evaluator_alive():
-                log.warning("no evaluator: epochs %s stay without a success rate",
-                            sorted(missing))
-                return
-            if pending is not None and not missing & set(pending):
-                # their weights may still be on the way (published, not yet taken in by an
-                # evaluator busy with the epoch before): once evaluated or held, wait on
-                self.serve_inbox(1.0)
-                again = self._fetch_evaluations()
-                if again is not None and (missing & set(again) or missing - self.book.missing()):
-                    continue
-                log.warning("the evaluator holds no weights of epochs %s: they stay without "
-                            "a success rate", sorted(self.book.missing()))
-                return
-            self.serve_inbox(0.2)
-
-    def _pace_to_evaluation(self, metrics: MetricsLog, written: list[float],
-                            stop: bus.AnyEvent | threading.Event) -> None:
-        """Before the next epoch: wait until every epoch but the last `eval_lag` has its
-        evaluation, while an evaluator is alive (at most eval_wait_s). On shared cores a
-        learner and actors that race ahead take the CPU the evaluator needs: the success
-        rates, and the run's end, then trail training by many epochs."""
-        if self.eval_lag < 0:
-            return
-        deadline = time.monotonic() + self.eval_wait_s
-        next_alive_check, said = 0.0, False
-        while not stop.is_set() and time.monotonic() < deadline:
-            late = self.book.late(self.epoch, self.eval_lag)
-            if not late:
-                return
-            if time.monotonic() >= next_alive_check:
-                if not self._evaluator_alive():
-                    return  # no evaluator: nothing to wait for
-                # a result whose publication this learner missed (its session stalled, the
-                # network dropped it) is still held by the evaluator: ask for what it has
-                self._fetch_evaluations()
-                if not self.book.late(self.epoch, self.eval_lag):
-                    return
-                next_alive_check = time.monotonic() + 5.0
-            if not said:
-                log.info("epoch %d done; waiting for the evaluation of epochs %s", self.epoch,
-                         late)
-                said = True
-            self._flush(metrics, written)
-            self.serve_inbox(0.05)
-
-    def _evaluator_alive(self) -> bool:
-        try:
-            replies = list(self.session.liveliness().get(self.keys.all_alive("evaluator"),
-                                                         timeout=1.0))
-        except Exception:
-            return False
-        return any(r.ok is not None for r in replies)
-
-    def _flush(self, metrics: MetricsLog, written: list[float], final: bool = False) -> None:
-        """Write the epoch rows, in order, whose evaluations are in (with `final`, all of them,
-        NaN where none came); waiting for more is `_await_evaluations`'s job."""
-        for row in self.book.ready_rows(final):
-            metrics.write(row)
-            written.append(row["success_rate"])
-            log.info("%s", epoch_line(row))
-
     def save_checkpoint(self, start: float | None = None) -> Path:
-        """The learner's checkpoint (learner/checkpoint.py) with the rows still waiting for an
-        evaluation and the evaluations already in."""
+        """The learner's checkpoint (learner/checkpoint.py)."""
         wall = time.perf_counter() - start if start is not None else self.wall_offset
-        pending, evals = self.book.state()
         return save_checkpoint(self.run_dir / "checkpoint.pt", self.loop, self.cfg, self.spec,
-                               wall_s=wall, pending=pending, evals=evals)
+                               wall_s=wall)
 
     def load_checkpoint(self, path: Path) -> None:
         state = load_checkpoint_file(path, self.agent.device)
@@ -376,9 +268,9 @@ class LearnerService:
         self.loop.load_state_dict(state)
         self.wall_offset = float(state["wall_s"])
         torch.set_rng_state(state["torch_rng"])
-        # rows metrics.csv already has (written after the checkpoint) are not written again
-        self.book.load(reconcile_metrics(self.run_dir / "metrics.csv", self.epoch,
-                                         dict(state["pending"])), state["evals"])
+        # rows written after the checkpoint belong to epochs that will be trained again
+        keep_rows_through(self.run_dir / LEARNER_CSV, self.epoch)
+        join_metrics(self.run_dir)
         self.resumed = True
         log.info("resumed from %s: epoch %d, version %d, %d updates", path, self.epoch,
                  self.version, self.agent.updates)

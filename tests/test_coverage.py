@@ -49,7 +49,7 @@ def test_a_run_records_its_goal_coverage_per_epoch(tmp_path) -> None:
     warm-up episodes are not counted, policy episodes are."""
     from bher.app.trainer import SyncTrainer
     from bher.common.config.settings import build_config
-    from bher.learner.metrics import read_metrics
+    from bher.common.metrics import read_metrics
 
     cfg = build_config("Point2DLargeEnv", overrides={
         "epochs": 3, "n_cycles": 2, "n_batches": 2, "n_test_rollouts": 1, "seed": 3,

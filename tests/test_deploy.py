@@ -25,7 +25,7 @@ import pytest
 import zenoh
 from helpers import stop_processes
 
-from bher.learner.metrics import read_metrics
+from bher.common.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -189,8 +189,11 @@ def test_compose_services_make_one_run(monkeypatch) -> None:
     played = [int(head_of(_parsed(actor, monkeypatch).head, heads, index=i))
               for i in range(1, replicas + 1)]
     assert sorted(played) == list(range(heads)), played
-    # the learner's run directory and the replay's data directory are on named volumes
-    for name, path in (("learner", learner.cfg.out), ("replay", parsed["replay"].data_dir)):
+    # the learner's and the evaluator's run directory (one: metrics.csv joins their rows) and
+    # the replay's data directory are on named volumes
+    assert parsed["evaluator"].cfg.out == learner.cfg.out
+    for name, path in (("learner", learner.cfg.out), ("evaluator", parsed["evaluator"].cfg.out),
+                       ("replay", parsed["replay"].data_dir)):
         on = [s for s, t in compose_local.volumes(services[name]) if path.startswith(t + "/")]
         assert on and on[0] in project["volumes"], (name, path)
     assert learner.resume
@@ -451,6 +454,8 @@ def test_compose_cluster_trains_through_a_first_epoch(tmp_path, router, processe
         env = clean_env(**{**compose_local.environment(svc), **extra})
         processes.start(name, argv, env=env, cwd=tmp_path)
     assert processes.wait("learner", timeout=240) == 0, processes.logs()
+    # the evaluator plays the epochs it still holds once training is over, then exits
+    assert processes.wait("evaluator", timeout=120) == 0, processes.logs()
     run_dir = volume_root / "runs" / SHORT["BHER_RUN"]
     rows = read_metrics(run_dir / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == [1], processes.logs()
@@ -459,9 +464,8 @@ def test_compose_cluster_trains_through_a_first_epoch(tmp_path, router, processe
     assert 0.0 <= rows[0]["success_rate"] <= 1.0
     assert (run_dir / "checkpoint.pt").exists()
     assert (run_dir / "replay").is_dir(), "the replay kept nothing on the runs volume"
-    # the learner announced the end: the replay and the evaluator leave by themselves
-    for name in ("replay", "evaluator"):
-        assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
+    # the learner announced the end: the replay leaves by itself
+    assert processes.wait("replay", timeout=60) == 0, f"replay\n{processes.logs()}"
     # an actor that was waiting for the replay's answer when the stop came does not see it
     # (actor/service.py reads the control channel only between episodes) and waits for the
     # replay that has gone: `docker compose down` (SIGTERM) stops it cleanly
@@ -540,11 +544,8 @@ def test_every_key_has_an_acl_rule_for_each_role_that_uses_it() -> None:
         "metrics": [("learner", "put", k.metrics("learner")),
                     ("replay", "put", k.metrics("replay")),
                     ("actor", "put", k.metrics("actor-0-3")),
-                    ("evaluator", "put", k.metrics("evaluator")),
-                    ("learner", "declare_subscriber", k.metrics("evaluator"))],
+                    ("evaluator", "put", k.metrics("evaluator"))],
         "all_metrics": [("monitor", "declare_subscriber", k.all_metrics)],
-        "evaluations": [("evaluator", "declare_queryable", k.evaluations),
-                        ("learner", "query", k.evaluations)],
         "control": [("learner", "put", k.control), ("monitor", "put", k.control),
                     *((r, "declare_subscriber", k.control) for r in roles)],
         "alive": [(r, "liveliness_token", k.alive(r, "0"))

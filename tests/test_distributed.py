@@ -16,7 +16,7 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import decode
 from bher.common.bus.keys import Keys
 from bher.common.config.settings import build_config
-from bher.learner.metrics import read_metrics
+from bher.common.metrics import read_metrics
 
 
 def _launch(env: str, out: Path, *, sync: bool, epochs: int, until: float | None = 0.9,
@@ -75,13 +75,16 @@ def test_distributed_and_synchronous_runs_are_comparable(tmp_path) -> None:
 @pytest.mark.slow
 def test_distributed_fetch_reach_reaches_0_9(tmp_path) -> None:
     """... and with the paper's 10 evaluation rollouts (80 episodes per epoch, twice an
-    epoch's training episodes) the learner waits for the evaluation instead of racing ahead:
-    when epoch e's result arrives the learner is at most in epoch e + 2 (it was at e + 4
-    before it waited, on 2 cores)."""
+    epoch's training episodes), which the learner does not wait for: every row the learner
+    closed is in metrics.csv, and each evaluation that came is joined to its own epoch's row
+    whatever epoch the learner was in by then."""
     out = _launch("FetchReach", tmp_path / "run", sync=False, epochs=10)
     assert max(out.evals.values()) >= 0.9, out.evals
-    lag = {e: out.learner_epoch_at_eval[e] - e for e in out.evals}
-    assert max(lag.values()) <= 2, lag
+    rows = {int(r["epoch"]): r for r in read_metrics(tmp_path / "run" / "metrics.csv")}
+    assert sorted(rows) == list(range(1, len(rows) + 1)) and len(rows) >= max(out.evals)
+    for epoch, rate in out.evals.items():
+        assert rows[epoch]["success_rate"] == pytest.approx(rate, abs=1e-6), (epoch, rows)
+    assert all(rows[e]["updates"] == e * rows[1]["updates"] for e in rows)
 
 
 def test_cpu_share_counts_a_busy_child_and_not_an_idle_one() -> None:

@@ -235,7 +235,7 @@ def test_compose_up_trains_and_returns_by_itself(cluster) -> None:
     cluster.figures.update(up_s=round(time.monotonic() - start, 1), up_rc=rc, epochs=epochs)
     log = cluster.up_log()
     assert rc == 0, log[-5000:]
-    assert "the learner finished its epochs" in log, log[-3000:]
+    assert "the epochs are trained and evaluated" in log, log[-3000:]
     rows = _metrics(cluster)
     assert [int(r["epoch"]) for r in rows] == list(range(1, epochs + 1)), rows
     for r in rows:
@@ -415,7 +415,7 @@ def test_compose_up_returns_non_zero_when_the_learner_fails(cluster) -> None:
     log = cluster.up_log()
     assert rc != 0, log[-3000:]
     assert "service \"learner\" didn't complete successfully: exit 2" in log, log[-3000:]
-    assert "the learner finished its epochs" not in log
+    assert "the epochs are trained and evaluated" not in log
     learner = cluster.inspect(f"{cluster.project}-learner-1")
     cluster.figures["learner_restarts"] = int(learner["RestartCount"])
     assert learner["State"]["Status"] == "exited" and learner["State"]["ExitCode"] == 2

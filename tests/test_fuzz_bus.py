@@ -3,7 +3,6 @@ and the learner crash nothing, store nothing, and are counted."""
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 
@@ -20,7 +19,6 @@ from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     encode_control,
     encode_insert,
-    encode_metrics,
     encode_sample_request,
     encode_weights,
 )
@@ -88,7 +86,6 @@ def _valid_messages(spec: EnvSpec, learner: LearnerService) -> dict[str, bytes]:
         "insert": encode_insert("f", "i", 0, [0], ep, 0),
         "sample": encode_sample_request("f", K, 8),
         "critic": encode_weights("critic", 5, 0, a.critic_state(), {}, "x"),
-        "eval": encode_metrics("evaluator", "eval", {"epoch": 1, "success_rate": 0.5}),
         "control": encode_control("stop"),
     }
 
@@ -123,7 +120,6 @@ def _still_valid(kind: str, payload: bytes, spec: EnvSpec, learner) -> bool:
     from bher.common.bus.messages import (
         decode_control,
         decode_insert,
-        decode_metrics,
         decode_sample_request,
         decode_weights,
     )
@@ -134,12 +130,7 @@ def _still_valid(kind: str, payload: bytes, spec: EnvSpec, learner) -> bool:
         elif kind == "sample":
             decode_sample_request(payload, K)
         elif kind == "critic":
-            decode_weights(payload, "critic", learner.agent.critic_state(),
-                           learner.agent.norm_state())
-        elif kind == "eval":
-            # the learner names the sender by the key: a mutated `who` does not matter
-            _, event, values = decode_metrics(payload, "evaluator")
-            return event == "eval"
+            decode_weights(payload, "critic", learner.agent.critic_state(), {})
         else:
             decode_control(payload)
         return True
@@ -167,8 +158,7 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
         except bus.RemoteError:
             pass
     else:
-        key = {"critic": KEYS.critic_weights, "eval": KEYS.metrics("evaluator"),
-               "control": KEYS.control}[kind]
+        key = {"critic": KEYS.critic_weights, "control": KEYS.control}[kind]
         s.put(key, payload)
         time.sleep(0.05)
     # the learner's weights queryables ignore payloads but must still answer
@@ -179,7 +169,6 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
     # the only critic the replay took is the learner's own first publication (version 0)
     assert st_["critic_version"] == 0 and st_["sampled_batches"] == 0
     assert not replay.stopped.is_set() and not learner.stop_requested.is_set()
-    assert not learner.book.results
     if kind in ("insert", "sample", "critic"):
         wait = time.monotonic() + 2
         while replay.stats()["errors_total"] <= errors_before and time.monotonic() < wait:
@@ -187,52 +176,14 @@ def test_fuzzed_messages_change_nothing(services, data) -> None:
         assert replay.stats()["errors_total"] > errors_before, "fault not counted"
 
 
-@pytest.mark.slow
-def test_learner_survives_metrics_it_cannot_use(services) -> None:
-    """epoch inf once killed the learner's inbox thread (OverflowError): every one of these is
-    ignored, and a good evaluation sent after them is still taken."""
+def test_weights_queries_beyond_64_kib_are_too_large(services) -> None:
+    """protocol §2.2: the learner's weights queryables take at most 64 KiB; a bigger query is
+    answered too_large (once answered as any other), and a small one is still served."""
     replay, learner, s, spec, thread = services
-    bad = [{"epoch": math.inf, "success_rate": 0.5}, {"epoch": 2**63, "success_rate": 0.5},
-           {"epoch": 1, "success_rate": math.nan}, {"epoch": 1, "success_rate": 7.0},
-           {"epoch": "1", "success_rate": 0.5}, {"success_rate": 0.5}]
-    for values in bad:
-        s.put(KEYS.metrics("evaluator"), encode_metrics("evaluator", "eval", values))
-    s.put(KEYS.metrics("evaluator"), encode_metrics("evaluator", "eval",
-                                                    {"epoch": 1, "success_rate": 0.25}))
-    deadline = time.monotonic() + 5
-    while not learner.book.results and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert learner.book.results == {1: 0.25}
-    assert decode(bus.request(s, KEYS.policy_weights, None, timeout=5.0))["type"] == "weights"
-    learner.book.results.clear()  # the fixture is shared with the fuzz test
-
-
-def test_weights_and_evaluations_queries_beyond_64_kib_are_too_large(services) -> None:
-    """protocol §2.2: the learner's weights queryables and the evaluator's `evaluations` take at
-    most 64 KiB; a bigger query is answered too_large (once answered as any other), and a
-    small one is still served."""
-    from bher.actor.service import EvaluatorService
-
-    replay, learner, s, spec, thread = services
-    evaluator = EvaluatorService(replay.cfg, spec, s, KEYS)
-    done = threading.Event()
-
-    def evaluator_loop() -> None:  # the evaluator's one loop, with no epoch to evaluate
-        while not done.is_set():
-            evaluator.serve_queries()
-            done.wait(0.02)
-
-    driver = threading.Thread(target=evaluator_loop, daemon=True)
-    driver.start()
-    try:
-        big = bytes(10 << 20)
-        for key in (KEYS.policy_weights, KEYS.critic_weights, KEYS.evaluations):
-            with pytest.raises(bus.RemoteError) as info:
-                bus.request(s, key, big, timeout=5.0)
-            assert info.value.code == "too_large", key
-            small = bus.request(s, key, None, timeout=5.0)
-            assert decode(small)["type"] in ("weights", "evaluations"), key
-    finally:
-        done.set()
-        driver.join(5)
-        evaluator.close()
+    big = bytes(10 << 20)
+    for key in (KEYS.policy_weights, KEYS.critic_weights):
+        with pytest.raises(bus.RemoteError) as info:
+            bus.request(s, key, big, timeout=5.0)
+        assert info.value.code == "too_large", key
+        small = bus.request(s, key, None, timeout=5.0)
+        assert decode(small)["type"] == "weights", key

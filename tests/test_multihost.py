@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from bher.learner.metrics import read_metrics
+from bher.common.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBNET = "10.231.0"
@@ -93,12 +93,13 @@ def test_training_crosses_veth_links_between_namespaces(tmp_path, network, hosts
                                            "--epochs", "1", "--out", str(run_dir),
                                            "--no-tensorboard"])
     hosts.start("evaluator", ns["eval"], ["-m", "bher.actor.main", "--eval", *bus_args(a),
-                                          "--n-test-rollouts", "5"])
+                                          "--n-test-rollouts", "5", "--out", str(run_dir)])
     for actor, endpoint in (("actor0", a), ("actor1", b)):
         hosts.start(actor, ns[actor], ["-m", "bher.actor.main", *bus_args(endpoint)],
                     BHER_HEAD="replica")
 
     assert hosts.wait("learner", timeout=240) == 0, hosts.logs()
+    assert hosts.wait("evaluator", timeout=120) == 0, hosts.logs()  # its last epochs, then out
     rows = read_metrics(run_dir / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == [1], hosts.logs()
     assert rows[0]["updates"] > 0 and 0.0 <= rows[0]["success_rate"] <= 1.0, rows

@@ -33,7 +33,7 @@ def test_the_learner_and_the_evaluator_start_no_thread_but_the_publisher(client,
         "agent": {"heads": 2, "hidden": 16}, "n_test_rollouts": 1}), spec.horizon)
     before = _threads()
     learner = LearnerService(cfg, spec, client(), KEYS, tmp_path, tensorboard=False)
-    evaluator = EvaluatorService(cfg, spec, client(), KEYS)
+    evaluator = EvaluatorService(cfg, spec, client(), KEYS, tmp_path, tensorboard=False)
     try:
         assert _threads() - before == {"bher-publish"}
         learner.publish_weights()
@@ -47,12 +47,6 @@ def test_the_learner_and_the_evaluator_start_no_thread_but_the_publisher(client,
         got = [r for r in replies if r.ok is not None]
         assert len(got) == 1 and decode(bytes(got[0].ok.payload.to_bytes()))["version"] == 0
         assert time.monotonic() - t0 < 4.0
-        replies = asker.get(KEYS.evaluations, timeout=5.0)
-        time.sleep(0.3)
-        evaluator.serve_queries()  # and one turn of the evaluator's
-        got = [r for r in replies if r.ok is not None]
-        assert len(got) == 1 and decode(bytes(got[0].ok.payload.to_bytes()))["type"] \
-            == "evaluations"
         # the run's stop, published on the bus, is taken in by the loops that poll
         bus.publisher(asker, KEYS.control).put(encode_control("stop"))
         deadline = time.monotonic() + 5.0

@@ -23,10 +23,11 @@ from bher.replay.service import ReplayService
 EPOCHS, CYCLES = 2, 4
 
 
-def _train(client, tmp_path, tolerance: float,
-           publish_every_s: float) -> tuple[list, dict, LearnerService]:
+def _train(client, tmp_path, tolerance: float, publish_every_s: float,
+           evaluator_token: bool = False) -> tuple[list, dict, LearnerService]:
     """A learner and a replay on a real router; this test plays the actors (every episode
-    in before the learner starts, so that nothing waits for them). Returns the (version,
+    in before the learner starts, so that nothing waits for them), and with
+    `evaluator_token` an evaluator that is alive and never evaluates. Returns the (version,
     epoch) of each policy publication and the replay's stats at the end."""
     env = make_env("Point2DLargeEnv")
     spec = EnvSpec(env.observation_dim, env.goal_dim, env.action_dim, env.max_u, T)
@@ -45,7 +46,9 @@ def _train(client, tmp_path, tolerance: float,
     sub = s.declare_subscriber(keys.policy_weights, lambda sample: seen.append(
         decode(sample.payload.to_bytes(), "weights")))
     learner = LearnerService(cfg, spec, client(), keys, tmp_path, tensorboard=False,
-                             eval_wait_s=1.0, publish_every_s=publish_every_s)
+                             publish_every_s=publish_every_s)
+    token = s.liveliness().declare_token(keys.alive("evaluator", "0")) if evaluator_token \
+        else None
     try:
         cycles = EPOCHS * CYCLES if tolerance > 0 else 1
         for seq in range(cycles):  # lock-step takes one cycle; it is all the test needs
@@ -57,6 +60,8 @@ def _train(client, tmp_path, tolerance: float,
         time.sleep(0.5)  # the last publication's way to the subscriber
         return [(int(m["version"]), int(m["epoch"])) for m in seen], _stats(s), learner
     finally:
+        if token is not None:
+            token.undeclare()
         sub.undeclare()
         learner.close()
         stop.set()
@@ -123,3 +128,36 @@ def test_the_policy_lag_counts_the_learner_s_versions_not_only_the_critic_s(clie
         stop.set()
         thread.join(timeout=5)
         replay.close()
+
+
+def test_the_learner_neither_waits_for_nor_paces_the_evaluator(client, tmp_path) -> None:
+    """An evaluator is alive and never evaluates: the learner trains its epochs anyway and
+    writes its part of every row; metrics.csv has them all, without a success rate until
+    the evaluator writes one, which is joined by epoch and learner process. (The learner once
+    waited up to --eval-wait, 300 s, before each epoch and at the end.)"""
+    from bher.common.metrics import (
+        EVALUATION_COLUMNS,
+        EVALUATIONS_CSV,
+        PartLog,
+        read_metrics,
+        read_rows,
+    )
+
+    t0 = time.monotonic()
+    _, _, learner = _train(client, tmp_path, 1e9, publish_every_s=0.0, evaluator_token=True)
+    assert time.monotonic() - t0 < 120.0, "the learner waited for the evaluator"
+    parts = read_rows(tmp_path / "learner.csv")
+    assert [int(r["epoch"]) for r in parts] == [1, 2]
+    assert {r["instance"] for r in parts} == {learner.instance}
+    rows = read_metrics(tmp_path / "metrics.csv")
+    assert [r["epoch"] for r in rows] == [1.0, 2.0]
+    assert all(r["success_rate"] != r["success_rate"] for r in rows)  # NaN: not evaluated
+    assert rows[1]["updates"] == 2 * CYCLES * 2 and rows[1]["env_steps"] > 0
+    evaluations = PartLog(tmp_path, EVALUATIONS_CSV, EVALUATION_COLUMNS, tensorboard=False)
+    evaluations.write({"epoch": 2, "success_rate": 0.75, "version": 2 * CYCLES,
+                       "instance": learner.instance, "eval_s": 0.1})
+    evaluations.write({"epoch": 1, "success_rate": 0.5, "version": CYCLES,
+                       "instance": "another-learner", "eval_s": 0.1})  # a restart undid it
+    evaluations.close()
+    rates = [r["success_rate"] for r in read_metrics(tmp_path / "metrics.csv")]
+    assert rates[0] != rates[0] and rates[1] == 0.75

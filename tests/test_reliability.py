@@ -122,7 +122,8 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
                          *learner_args),
         "actor": spawn("bher.actor.main", router, tmp_path / "actor.log", run, "--head",
                        "0-1", *cfg),
-        "eval": spawn("bher.actor.main", router, tmp_path / "eval.log", run, "--eval", *cfg),
+        "eval": spawn("bher.actor.main", router, tmp_path / "eval.log", run, "--eval",
+                      "--out", str(out), *cfg),
     }
     try:
         def sampled() -> int:
@@ -157,8 +158,9 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
         saved = torch.load(out / "checkpoint.pt", weights_only=True)
         procs["learner"] = spawn("bher.learner.main", router, tmp_path / "learner.log", run,
                                  *learner_args, "--resume")
-        # well inside the default 300 s evaluation wait: nothing waits for what cannot come
         assert procs["learner"].wait(timeout=150) == 0
+        # the evaluator plays the epochs it still holds once training is over, then exits
+        assert procs["eval"].wait(timeout=150) == 0
         log = (tmp_path / "learner.log").read_text()
         assert f"version {saved['version']}" in log.split("resumed from", 1)[1].splitlines()[0]
         assert saved["version"] > 0
@@ -167,10 +169,11 @@ def test_each_component_killed_and_restarted_training_goes_on(tmp_path, router, 
         rows = [int(line.split(",")[0]) for line in
                 (out / "metrics.csv").read_text().splitlines()[1:]]
         assert rows == sorted(set(rows)) and rows[-1] == epochs, rows  # continued, once each
-        # evaluations that arrived after the last checkpoint came back from the evaluator
+        # every row has the evaluation of its epoch's weights by the learner process that
+        # wrote it: those of the epochs the restart trained again are the resumed one's
         rates = [line.split(",")[3] for line in
                  (out / "metrics.csv").read_text().splitlines()[1:]]
-        assert "nan" not in [r.lower() for r in rates], rates
+        assert "" not in rates and "nan" not in [r.lower() for r in rates], rates
     finally:
         stop_processes(list(procs.values()))
 
@@ -197,20 +200,6 @@ def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) ->
     assert not left.strip(), f"processes left: {left}"
     orphans = [p for p in zenoh_segments() - before if is_orphan(p)]
     assert not orphans, f"shared-memory segments left: {orphans}"
-
-
-def test_resume_reconciles_metrics_written_after_the_checkpoint(tmp_path) -> None:
-    """Rows written after the checkpoint (epoch 7 here) are not duplicated, and rows of
-    epochs that will be trained again (8) are dropped."""
-    from bher.learner.evaluations import reconcile_metrics
-
-    (tmp_path / "metrics.csv").write_text("epoch,env_steps\n" + "".join(
-        f"{e},{e * 400}\n" for e in range(1, 9)))
-    pending = reconcile_metrics(tmp_path / "metrics.csv", 7,
-                                {6: {"epoch": 6}, 7: {"epoch": 7}, 8: {"epoch": 8}})
-    rows = (tmp_path / "metrics.csv").read_text().splitlines()
-    assert [r.split(",")[0] for r in rows] == ["epoch", "1", "2", "3", "4", "5", "6", "7"]
-    assert pending == {8: {"epoch": 8}}  # written already: 6 and 7; 8 waits again
 
 
 def _run_tree(out: Path) -> list[int]:
@@ -254,43 +243,6 @@ def test_kill_9_of_bher_run_or_its_launcher_leaves_no_process(tmp_path, victim: 
         wait_for(lambda: not orphans(), 20, "the run's shared-memory segments to go")
     except AssertionError:
         raise AssertionError(f"shared-memory segments left: {orphans()}") from None
-
-
-def test_the_last_epoch_waits_for_weights_still_on_their_way_to_the_evaluator() -> None:
-    """At the end the learner asks which epochs the evaluator holds. Epoch 30's weights were
-    published while the evaluator was busy with epoch 29, so its first answer names none;
-    a second, a second later, names epoch 30 (now being evaluated): the learner waits for
-    that result instead of writing the row without one (a race seen in bher run)."""
-    import threading as th
-    from types import SimpleNamespace
-
-    from bher.learner.evaluations import EvaluationBook
-    from bher.learner.service import LearnerService
-
-    row = {"epoch": 30, "env_steps": 60800, "updates": 750, "env_steps_per_s": 1.0,
-           "updates_per_s": 1.0}
-    answers = iter([[], [30], [30], []])  # what the evaluator holds, query by query
-    book = EvaluationBook("me")
-    book.close_epoch(30, dict(row))
-    # the bus is what this test stands in for: the evaluator's answers and its liveliness
-    fake = SimpleNamespace(eval_wait_s=30.0, book=book, _evaluator_alive=lambda: True,
-                           serve_inbox=time.sleep)  # its loop's turn: nothing to answer here
-    calls = []
-
-    def fetch():
-        calls.append(1)
-        held = next(answers)
-        if len(calls) == 4:  # the evaluation of epoch 30 arrives
-            book.take({30: (1.0, "me")})
-        return held
-
-    fake._fetch_evaluations = fetch
-    fake._flush = lambda m, w, final=False: LearnerService._flush(fake, m, w, final)
-    rows: list[dict] = []
-    written: list[float] = []
-    LearnerService._await_evaluations(fake, SimpleNamespace(write=rows.append), written,
-                                     th.Event())
-    assert written == [1.0] and rows[0]["success_rate"] == 1.0 and not book.pending
 
 
 def test_a_query_nobody_answers_in_time_is_no_reply_not_a_refusal(client) -> None:

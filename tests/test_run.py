@@ -15,8 +15,8 @@ from bher.common.config.run import resolve_run
 from bher.common.config.settings import build_config
 from bher.common.envs.base import UnknownEnvironmentError
 from bher.common.envs.registry import spec_for
+from bher.common.metrics import epoch_line
 from bher.learner.build import make_learner
-from bher.learner.metrics import epoch_line
 
 
 def test_a_run_fills_the_derived_values_in_a_copy() -> None:

@@ -54,9 +54,9 @@ from bher.common.bus.codec import decode
 from bher.common.bus.messages import encode_control, encode_sample_request, encode_weights
 from bher.common.config.settings import build_config
 from bher.common.envs.registry import make_env
+from bher.common.metrics import read_metrics
 from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec
-from bher.learner.metrics import read_metrics
 
 HOST = "hostb"
 EPOCHS = 10  # long enough for the attacks (~3 s) to happen while it trains
@@ -344,13 +344,14 @@ def test_actors_behind_a_secured_host_router_train_and_host_credentials_cannot_a
     # -- the run goes on, its actors behind B -----------------------------------------------
     assert processes.wait("learner", timeout=300) == 0, processes.logs()
     assert attacked_while_training, f"the run ended before the attacks: raise EPOCHS ({EPOCHS})"
+    # the evaluator plays the epochs it still holds once training is over, then exits
+    assert processes.wait("evaluator", timeout=120) == 0, processes.logs()
     rows = read_metrics(volume_root / "runs" / run / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == list(range(1, EPOCHS + 1)), processes.logs()
     assert all(not math.isnan(r["success_rate"]) for r in rows), rows
     for where, seen in versions.items():
         assert seen and max(seen) < FORGED_VERSION and seen == sorted(seen), (where, seen)
-    for name in ("replay", "evaluator"):
-        assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
+    assert processes.wait("replay", timeout=60) == 0, f"replay\n{processes.logs()}"
     stored = re.search(r"episodes stored by actor (\{.*\})", processes.log("replay"))
     assert stored, processes.log("replay")
     ids = json.loads(stored.group(1))  # every actor's inserts came through B

@@ -44,9 +44,9 @@ from bher.common.bus.messages import (
 )
 from bher.common.config.settings import build_config
 from bher.common.envs.registry import make_env
+from bher.common.metrics import read_metrics
 from bher.common.nets.policy import Policy
 from bher.common.types import EnvSpec, Episodes
-from bher.learner.metrics import read_metrics
 
 ROLES = ("learner", "replay", "actor", "evaluator", "monitor", "host")
 FORGED_VERSION = 10**9
@@ -308,6 +308,8 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     assert "cannot open the Zenoh session" in processes.log("no-credentials")
     assert processes.wait("learner", timeout=300) == 0, processes.logs()
     assert attacked_while_training, f"the run ended before the attacks: raise EPOCHS ({EPOCHS})"
+    # the evaluator plays the epochs it still holds once training is over, then exits
+    assert processes.wait("evaluator", timeout=120) == 0, processes.logs()
     rows = read_metrics(volume_root / "runs" / run / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == list(range(1, EPOCHS + 1)), processes.logs()
     for r in rows:
@@ -317,8 +319,7 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     assert len(evals) >= EPOCHS and FAKE_SUCCESS not in evals, evals
     ids = after["inserts_by_actor"]  # default ids: h<head>.<host>
     assert len(ids) == k and {i.split(".")[0] for i in ids} == {f"h{h}" for h in range(k)}, after
-    for name in ("replay", "evaluator"):
-        assert processes.wait(name, timeout=60) == 0, f"{name}\n{processes.logs()}"
+    assert processes.wait("replay", timeout=60) == 0, f"replay\n{processes.logs()}"
     stop_actors(processes, [f"actor-{h}" for h in range(k)])
     bus.undeclare_all([watch, mon, *entities])
 

@@ -29,7 +29,7 @@ import pytest
 from helpers import wait_for
 from netns import why_no_namespaces
 
-from bher.learner.metrics import read_metrics
+from bher.common.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = f"bh3{os.getpid() % 10000}"
@@ -77,7 +77,7 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
     hosts.start("learner", ns["a"], ["-m", "bher.learner.main", *common, "--epochs",
                                      str(epochs), "--out", str(run_dir), "--no-tensorboard"])
     hosts.start("evaluator", ns["a"], ["-m", "bher.actor.main", "--eval", *common,
-                                       "--n-test-rollouts", "2"])
+                                       "--n-test-rollouts", "2", "--out", str(run_dir)])
     retry = tmp_path / "retry.json5"  # Zenoh's client reconnect period, shortened
     retry.write_text("{ connect: { retry: { period_init_ms: 200, period_max_ms: 1000, "
                      "period_increase_factor: 2 } } }")
@@ -100,11 +100,13 @@ def test_training_across_three_hosts_survives_a_router_restart(tmp_path, network
     hosts.wait_log("router-b", "routing on", 30)
 
     assert hosts.wait("learner", timeout=600) == 0, hosts.logs()
+    # the evaluator plays the epochs it still holds once training is over, then exits
+    assert hosts.wait("evaluator", timeout=120) == 0, hosts.logs()
     rows = read_metrics(metrics)
     assert [int(r["epoch"]) for r in rows] == list(range(1, epochs + 1)), rows
     # a random or frozen FetchReach policy succeeds in a few percent of episodes
     assert max(r["success_rate"] for r in rows) >= 0.5, rows
-    for name in ("replay", "evaluator", "actor0", "actor1", "actor2", "actor3"):
+    for name in ("replay", "actor0", "actor1", "actor2", "actor3"):
         hosts.wait(name, timeout=60)
     stored = json.loads(re.search(r"episodes stored by actor (\{.*\})",
                                   hosts.log("replay")).group(1))

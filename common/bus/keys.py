@@ -6,9 +6,8 @@
 | replay/sample                    | queryable            | replay (the learner queries)      |
 | replay/stats                     | queryable            | replay (anyone)                   |
 | weights/policy                   | publisher, queryable | learner: actor network + normalizer |
-| weights/critic                   | publisher, queryable | learner: critic network + normalizer |
+| weights/critic                   | publisher, queryable | learner: critic network           |
 | metrics/<who>                    | publisher            | every component; `bher run` gathers |
-| evaluations                      | queryable            | evaluator: every result so far    |
 | control                          | publisher            | learner or `bher run`: stop       |
 | alive/<role>/<id>                | liveliness token     | every component                   |
 """
@@ -79,10 +78,6 @@ class Keys:
     @property
     def all_metrics(self) -> str:
         return f"{self.root}/metrics/*"
-
-    @property
-    def evaluations(self) -> str:
-        return f"{self.root}/evaluations"
 
     @property
     def control(self) -> str:

@@ -274,36 +274,6 @@ def decode_metrics(payload: bytes,
     return who, event, values
 
 
-def encode_evaluations(results: dict[int, tuple[float, str]], pending: list[int]) -> bytes:
-    """The evaluator's results so far ([epoch, success_rate, learner instance of the weights]
-    triples) and the epochs whose weights it holds but has not evaluated yet."""
-    return encode("evaluations", {
-        "results": [[e, r, inst] for e, (r, inst) in sorted(results.items())],
-        "pending": sorted(pending)})
-
-
-def decode_evaluations(payload: bytes,
-                       max_epoch: int) -> tuple[dict[int, tuple[float, str]], list[int]]:
-    msg = decode(payload, "evaluations")
-    results, pending = field(msg, "results", list), field(msg, "pending", list)
-    if len(results) > max_epoch or len(pending) > max_epoch:
-        raise ProtocolError("bad_field", f"more than {max_epoch} epochs")
-    out: dict[int, tuple[float, str]] = {}
-    for triple in results:
-        ok = (isinstance(triple, list) and len(triple) == 3 and type(triple[0]) is int
-              and 1 <= triple[0] <= max_epoch and isinstance(triple[1], int | float)
-              and not isinstance(triple[1], bool) and 0.0 <= triple[1] <= 1.0
-              and isinstance(triple[2], str) and len(triple[2]) <= 64)
-        if not ok:
-            raise ProtocolError("bad_field", f"result {triple!r} is not [epoch, success_rate, "
-                                f"instance] with 1 <= epoch <= {max_epoch} and 0 <= "
-                                "success_rate <= 1")
-        out[triple[0]] = (float(triple[1]), triple[2])
-    if not all(type(e) is int and 1 <= e <= max_epoch for e in pending):
-        raise ProtocolError("bad_field", f"pending epochs must be ints in [1, {max_epoch}]")
-    return out, list(pending)
-
-
 def encode_control(command: str) -> bytes:
     return encode("control", {"command": command})
 
