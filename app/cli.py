@@ -96,6 +96,10 @@ class RunArgs:
     no_preload: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Start each process in its own interpreter instead of forking it from a process that
     imported torch, Zenoh and the simulator once (Linux); slower to start."""
+    training_nice: Annotated[int, tyro.conf.arg(metavar="N")] = 10
+    """CPU priority of the replay, the learner and the actors, N below the evaluator's (0-19;
+    0: the same). Nothing waits for the evaluation: on shared cores, training at the same
+    priority takes the CPU it needs, and the success rates trail training by epochs."""
 
 
 RUN = ("Run BHER as a distributed service on this machine: an in-process Zenoh router on a free "
@@ -186,6 +190,8 @@ def _run(argv: list[str]) -> int:
         raise ConfigError("--tolerance must be >= 0")
     if args.prefetch < 1:
         raise ConfigError(f"--prefetch must be >= 1, got {args.prefetch}")
+    if not 0 <= args.training_nice <= 19:
+        raise ConfigError(f"--training-nice must be in [0, 19], got {args.training_nice}")
     if args.publish_every < 0 or (args.sync and args.publish_every > 0):
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
@@ -197,7 +203,7 @@ def _run(argv: list[str]) -> int:
           f"run dir {cfg.run_dir()}", flush=True)
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
                         publish_every=args.publish_every, shm=not args.no_shm,
-                        prefetch=args.prefetch,
+                        prefetch=args.prefetch, training_nice=args.training_nice,
                         progress=not args.no_progress, preload=not args.no_preload)
     try:
         outcome = launcher.run()

@@ -161,7 +161,10 @@ class Launcher:
                  tolerance: float = 1.0, publish_every: float = 0.0, shm: bool = True,
                  progress: bool = True, prefetch: int = DEFAULT_PREFETCH,
                  child_args: list[str] | None = None,
-                 until_success: float | None = None, preload: bool = True) -> None:
+                 until_success: float | None = None, preload: bool = True,
+                 training_nice: int = 10) -> None:
+        if not 0 <= training_nice <= 19:  # before the run directory is made
+            raise ValueError(f"training_nice must be in [0, 19], got {training_nice}")
         # an unknown name fails here, before any process starts
         run = resolve_run(cfg)  # a copy: `cfg` stays the caller's as it was
         self.cfg, self.run_dir = run.cfg, run.run_dir
@@ -178,6 +181,10 @@ class Launcher:
         self.max_restarts = 3
         self.max_log_bytes = MAX_LOG_BYTES
         self.until_success = until_success  # tests: stop once an evaluation reaches it
+        # the replay, the learner and the actors run below the evaluator's CPU priority: the
+        # learner does not wait for the evaluation, and on shared cores training would starve
+        # it (the success rates, and with until_success the run's end, trailing by epochs)
+        self.training_nice = training_nice
         # once training is over, how long the evaluator may go without a result before it is
         # stopped (it plays the epochs it holds, at most 64, one evaluation each)
         self.eval_wait_s = 300.0
@@ -199,6 +206,9 @@ class Launcher:
             common.append("--no-shm")
         sync = ["--sync"] if self.sync else []
         py = [sys.executable, "-m"]
+        evaluator = common  # the evaluator at the launcher's own priority, the others below
+        if self.training_nice:
+            common = [*common, "--nice", str(self.training_nice)]
         children = [
             Child("replay", [*py, "bher.replay.main", *common, *sync,
                              "--tolerance", str(self.tolerance),
@@ -207,7 +217,7 @@ class Launcher:
                               "--prefetch", str(self.prefetch),
                               *(["--publish-every", str(self.publish_every)]
                                 if self.publish_every > 0 else [])]),
-            Child("evaluator", [*py, "bher.actor.main", *common, "--eval"]),
+            Child("evaluator", [*py, "bher.actor.main", *evaluator, "--eval"]),
         ]
         for heads in split_heads(self.cfg.agent.heads, self.actors):
             spec = f"{heads[0]}-{heads[-1]}"

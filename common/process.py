@@ -96,6 +96,23 @@ class ProcessArgs:
     cfg: Config
     bus: Bus = field(default_factory=BusFlags)
     config: ConfigFile = None
+    nice: Annotated[int, tyro.conf.arg(metavar="N")] = 0
+    """Lower this process's CPU priority by N (0-19, as `nice -n N`) before it starts any
+    thread. `bher run` starts the replay, the learner and the actors at 10 and the evaluator at
+    0: nothing waits for the evaluation, and on shared cores it goes first."""
+
+
+def lower_priority(nice: int) -> None:
+    """This process's CPU priority `nice` below the default, before it starts any thread (the
+    threads a process starts inherit its priority). Where the kernel groups the processes of
+    a session (autogroup: each `bher run` child has a session of its own) a process's nice
+    only ranks it within its group, and the groups share the CPU equally whatever their
+    members' nice: the group's own nice is lowered too."""
+    os.nice(nice)
+    try:
+        Path("/proc/self/autogroup").write_text(f"{nice}\n")
+    except OSError:  # no autogroup (not Linux, or the kernel has none): the nice is enough
+        pass
 
 
 def trim_heap() -> None:
@@ -149,11 +166,15 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
     """
     try:
         args: Any = parse_args(sys.argv[1:] if argv is None else argv)
+        if not 0 <= args.nice <= 19:
+            raise ValueError(f"--nice must be in [0, 19], got {args.nice}")
         if check is not None:
             check(args)
     except (ConfigError, ValueError) as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
+    if args.nice:
+        lower_priority(args.nice)
     logging.basicConfig(level=args.bus.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     log = logging.getLogger(f"bher.{name}")
