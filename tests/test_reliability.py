@@ -202,6 +202,44 @@ def test_ctrl_c_stops_everything_leaves_a_checkpoint_and_no_orphans(tmp_path) ->
     assert not orphans, f"shared-memory segments left: {orphans}"
 
 
+@pytest.mark.slow
+def test_a_run_frozen_past_zenoh_s_lease_goes_on(tmp_path) -> None:
+    """Every process of a run (the launcher and its router included) frozen with SIGSTOP for
+    longer than Zenoh's session lease (10 s), twice: the sessions are dropped and opened again,
+    and training and evaluation go on. (A Reacher run at 16609aa frozen ~90 s twice stalled:
+    docs/operations.md.)"""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([PY, "-m", "bher.app.cli", "run", "--env", "Point2DLargeEnv",
+                             "--epochs", "400", "--out", str(out), "--no-progress"],
+                            stdout=(tmp_path / "run.log").open("w"), stderr=subprocess.STDOUT)
+
+    def rows(name: str) -> int:
+        path = out / name
+        return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
+
+    try:
+        wait_for(lambda: rows("evaluations.csv") >= 2, 180, "two evaluated epochs")
+        for _ in range(2):
+            tree = _run_tree(out)
+            for pid in tree:
+                subprocess.run(["kill", "-STOP", str(pid)])
+            time.sleep(15.0)
+            for pid in tree:
+                subprocess.run(["kill", "-CONT", str(pid)])
+            trained, evaluated = rows("learner.csv"), rows("evaluations.csv")
+            wait_for(lambda t=trained, e=evaluated: rows("learner.csv") >= t + 3
+                     and rows("evaluations.csv") >= e + 3, 180,
+                     f"training after the freeze\n{(tmp_path / 'run.log').read_text()[-3000:]}")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in _run_tree(out):
+            subprocess.run(["kill", "-CONT", str(pid)])
+            subprocess.run(["kill", "-9", str(pid)])
+
+
 def _run_tree(out: Path) -> list[int]:
     """Pids of the processes working for the run in `out` (launcher and children)."""
     found = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout
