@@ -247,6 +247,7 @@ class EvaluatorService:
             self.rollouts.close()  # stops any env workers
             raise
         self.evaluated = 0
+        self.last_done = False  # the run's last epoch evaluated: nothing more will come
 
     def run(self, stop: threading.Event) -> None:
         log.info("evaluator waiting for the end of each epoch")
@@ -260,9 +261,11 @@ class EvaluatorService:
                 self.weights.poll(timeout=0.1)
                 if self.weights.epoch_weights:
                     self._evaluate(self.weights.epoch_weights.popleft(), interrupt)
-                elif self.weights.stop_requested.is_set():
-                    # training is over: the last epoch's weights went out before the word;
-                    # take any still on the way, then leave once every one is played
+                elif self.weights.stop_requested.is_set() or self.last_done:
+                    # training is over (the learner's word, or the run's last epoch played:
+                    # an evaluator that missed the word leaves too): the last epoch's weights
+                    # went out before the word; take any still on the way, then leave once
+                    # every one is played
                     self.weights.poll(timeout=0.5)
                     if not self.weights.epoch_weights:
                         log.info("training is over: %d epochs evaluated", self.evaluated)
@@ -278,6 +281,7 @@ class EvaluatorService:
                "instance": w.instance, "eval_s": time.perf_counter() - t0}
         self.results.write(row)
         self.evaluated += 1
+        self.last_done = self.last_done or w.epoch >= self.cfg.epochs
         self.pub.put(encode_metrics("evaluator", "eval", {
             k: v for k, v in row.items() if k != "instance"}))
         log.info("%s", epoch_line({"epoch": w.epoch, "success_rate": success},

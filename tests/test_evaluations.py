@@ -191,6 +191,45 @@ def test_the_evaluator_plays_the_epochs_it_holds_after_the_stop_then_exits(clien
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
 
 
+def test_an_evaluator_that_missed_the_stop_leaves_after_the_run_s_last_epoch(client,
+                                                                             tmp_path) -> None:
+    """No stop word reaches it (it was reconnecting when it went out): once it has played the
+    run's last epoch it exits anyway, so that `docker compose up`, which waits for it, ends."""
+    import torch
+
+    from bher.actor.service import EvaluatorService
+    from bher.common.bus import session as bus
+    from bher.common.bus.keys import Keys
+    from bher.common.bus.messages import encode_weights
+    from bher.common.config.settings import build_config, with_derived
+    from bher.common.envs.registry import spec_for
+    from bher.learner.ddpg import MultiHeadDDPG
+
+    keys = Keys("nostop")
+    spec = spec_for("Point2DLargeEnv")
+    cfg = with_derived(build_config("Point2DLargeEnv", overrides={
+        "agent": {"heads": 2, "hidden": 16}, "n_test_rollouts": 1, "epochs": 2}), spec.horizon)
+    torch.manual_seed(0)
+    agent = MultiHeadDDPG(spec, cfg.agent, gamma=cfg.agent.gamma)
+    evaluator = EvaluatorService(cfg, spec, client(), keys, tmp_path, tensorboard=False)
+    pub = bus.publisher(client(), keys.policy_weights)
+    errors: list[BaseException] = []
+    loop = threading.Thread(target=lambda: _run(evaluator, errors))
+    try:
+        time.sleep(0.3)
+        loop.start()
+        pub.put(encode_weights("policy", 5, 1, agent.actor_state(), agent.norm_state(), "L"))
+        time.sleep(1.0)
+        assert loop.is_alive(), "the evaluator left before the run's last epoch"
+        pub.put(encode_weights("policy", 10, 2, agent.actor_state(), agent.norm_state(), "L"))
+        loop.join(timeout=60)
+        assert not loop.is_alive() and not errors, errors
+    finally:
+        bus.undeclare_all([pub])
+        evaluator.close()
+    assert [r["epoch"] for r in read_rows(tmp_path / EVALUATIONS_CSV)] == ["1", "2"]
+
+
 def _run(evaluator, errors: list) -> None:
     try:
         evaluator.run(threading.Event())
