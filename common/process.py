@@ -97,9 +97,9 @@ class ProcessArgs:
     bus: Bus = field(default_factory=BusFlags)
     config: ConfigFile = None
     nice: Annotated[int, tyro.conf.arg(metavar="N")] = 0
-    """Lower this process's CPU priority by N (0-19, as `nice -n N`) before it starts any
-    thread. `bher run` starts the replay, the learner and the actors at 10 and the evaluator at
-    0: nothing waits for the evaluation, and on shared cores it goes first."""
+    """Lower this process's CPU priority by N (from 0 to 19, as `nice -n N`) before it starts
+    any thread. `bher run` starts the replay, the learner and the actors at 10 and the
+    evaluator at none: nothing waits for the evaluation, and on shared cores it goes first."""
 
 
 def lower_priority(nice: int) -> None:
