@@ -97,8 +97,8 @@ class RunArgs:
     """Start each process in its own interpreter instead of forking it from a process that
     imported torch, Zenoh and the simulator once (Linux); slower to start."""
     training_nice: Annotated[int, tyro.conf.arg(metavar="N")] = 10
-    """CPU priority of the replay, the learner and the actors, N below the evaluator's
-    (between 0, the same priority, and 19). Nothing waits for the evaluation: on shared cores,
+    """CPU priority of the replay, the learner and the actors, N below the evaluator's, from
+    zero (the same priority) to 19. Nothing waits for the evaluation: on shared cores,
     training at the same priority takes the CPU it needs, and the success rates trail it."""
 
 
