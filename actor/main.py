@@ -35,6 +35,9 @@ class ActorArgs(ProcessArgs):
     """This actor's id (its insert key and liveliness token; the replay counts and
     deduplicates per id). Default: its heads and this host's name, h<first>-<last>.<host>
     (h<k>.<host> for one head), unique across hosts; the evaluator's default is 0."""
+    whole_weights: Annotated[bool, Flag] = False
+    """Fetch the whole policy (every head) with each publication, instead of its trunk and the
+    heads this actor plays (weights/policy/<part>; the same numbers, fewer bytes)."""
     print_id: Annotated[bool, Flag] = False
     """Print the id this actor would use with these flags, and exit."""
 
@@ -50,7 +53,7 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
         heads = parse_heads(head_of(args.head, ctx.cfg.agent.heads), ctx.cfg.agent.heads)
         ident = args.id or actor_id(heads)
         service = ActorService(ctx.cfg, ctx.spec, session, ctx.keys, heads, ident=ident,
-                               sync=args.sync)
+                               sync=args.sync, whole_weights=args.whole_weights)
     try:
         service.run(stop)
     finally:

@@ -20,13 +20,14 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
+    TRUNK,
     Weights,
     decode_control,
     encode_insert,
     encode_metrics,
     weights_bytes_bound,
 )
-from bher.common.bus.weights import WeightsFollower
+from bher.common.bus.weights import PolicyPartsFollower, WeightsFollower
 from bher.common.config.settings import TrainConfig
 from bher.common.metrics import EVALUATION_COLUMNS, EVALUATIONS_CSV, PartLog, epoch_line
 from bher.common.nets.policy import Policy
@@ -53,19 +54,34 @@ class _StopWord:
 
 
 class _WeightsClient:
-    """The process's policy weights (a `WeightsFollower`) and the run's stop signal."""
+    """The process's policy weights and the run's stop signal. With `heads`, only the trunk
+    and those heads' parts are fetched (`PolicyPartsFollower`); without, the whole network
+    (`WeightsFollower`: the evaluator, which plays every head)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, policy: Policy, role: str,
-                 ident: str, keep_epoch_weights: bool = False) -> None:
+                 ident: str, keep_epoch_weights: bool = False,
+                 heads: list[int] | None = None) -> None:
         self.policy = policy
-        self.follower = WeightsFollower(
-            session, keys.policy_weights, "policy", policy.actor.state_dict(),
-            policy.norm.state_dict(), lambda w: policy.load_weights(w.params, w.norm, w.version),
-            keep_epochs=keep_epoch_weights)
-        self.key = keys.policy_weights
+
+        def load(w: Weights) -> None:
+            policy.load_weights(w.params, w.norm, w.version)
+
+        params, norm = policy.actor.state_dict(), policy.norm.state_dict()
         self.inbox = bus.Inbox(session)
-        self.inbox.subscriber("weights", keys.policy_weights, max_item_bytes=weights_bytes_bound(
-            policy.actor.state_dict(), policy.norm.state_dict()))
+        self.follower: WeightsFollower | PolicyPartsFollower
+        if heads is None:
+            self.follower = WeightsFollower(session, keys.policy_weights, "policy", params, norm,
+                                            load, keep_epochs=keep_epoch_weights)
+            self.key = keys.policy_weights
+            self.inbox.subscriber("weights", keys.policy_weights,
+                                  max_item_bytes=weights_bytes_bound(params, norm))
+        else:
+            parts = PolicyPartsFollower(session, keys, heads, params, norm,
+                                        policy.actor.state_dict, load)
+            for part, key in parts.keys_of_parts().items():
+                self.inbox.subscriber(f"part:{part}", key, max_item_bytes=weights_bytes_bound(
+                    parts.likes[part], norm if part == TRUNK else {}))
+            self.follower, self.key = parts, keys.policy_part("*")
         self.inbox.subscriber("control", keys.control, max_item_bytes=bus.SMALL_MESSAGE_BYTES)
         self.token = session.liveliness().declare_token(keys.alive(role, ident))
         self.stop_requested = _StopWord(self)
@@ -73,6 +89,8 @@ class _WeightsClient:
 
     @property
     def epoch_weights(self) -> deque[Weights]:
+        if not isinstance(self.follower, WeightsFollower):
+            raise TypeError("only a whole-network follower keeps epoch weights")
         return self.follower.epoch_weights
 
     @property
@@ -85,8 +103,11 @@ class _WeightsClient:
         while item is not None:
             name, payload = item
             try:
-                if name == "weights":
+                if name == "weights" and isinstance(self.follower, WeightsFollower):
                     self.follower.offer(payload)
+                elif name.startswith("part:") and isinstance(self.follower,
+                                                             PolicyPartsFollower):
+                    self.follower.offer(name.split(":", 1)[1], payload)
                 elif decode_control(payload) == "stop":
                     self.stop_requested.set()
             except ProtocolError as exc:
@@ -120,7 +141,7 @@ class ActorService:
 
     def __init__(self, cfg: TrainConfig, spec: EnvSpec, session: zenoh.Session, keys: Keys,
                  heads: list[int], *, ident: str, sync: bool,
-                 request_timeout_s: float = 10.0) -> None:
+                 request_timeout_s: float = 10.0, whole_weights: bool = False) -> None:
         bad = [h for h in heads if not 0 <= h < cfg.agent.heads]
         if bad or not heads:
             raise ValueError(f"heads {bad or heads} not in [0, {cfg.agent.heads})")
@@ -131,7 +152,9 @@ class ActorService:
         self.rows = self.rollouts.heads.tolist()
         self.policy = self.rollouts.policy
         try:
-            self.weights = _WeightsClient(session, keys, self.policy, "actor", ident)
+            # the trunk and its own heads' layers only, unless asked for the whole network
+            self.weights = _WeightsClient(session, keys, self.policy, "actor", ident,
+                                          heads=None if whole_weights else heads)
         except BaseException:
             self.rollouts.close()
             raise

@@ -11,12 +11,19 @@ one run:
 - direct: the subscribers of every remote host connect to A's router themselves. A's router
   sends each publication once per subscriber.
 
+With `--parts H` a publication is the policy as the learner also publishes it, in parts (the
+trunk with the normalizer and each head, `weights/policy/<part>`), and remote host i's
+subscribers follow the trunk and H heads of their own (heads i*H to i*H + H - 1, mod K), as
+actors playing those heads do; without it, the whole message.
+
 Bytes are A's veth link's transmit counter over the publications (the weights, and every other
 byte A sends meanwhile: Zenoh's keep-alives, declarations). Latency is from the put to each
-subscriber's receipt (the namespaces share one clock), over publications x subscribers samples.
+subscriber's receipt (the namespaces share one clock), over publications x subscribers samples
+(x the parts each follows).
 
     python bench/bench_hosts.py                       # 2 remote hosts x 16 subscribers, 100 puts
     python bench/bench_hosts.py --remote-hosts 2 --subscribers 128 --publications 100
+    python bench/bench_hosts.py --parts 4             # each host's actors play 4 of the 8 heads
     python bench/bench_hosts.py --json                # one JSON line per layout, for the test
 """
 
@@ -44,7 +51,8 @@ PORT = 7447
 # each receipt's (publication index, put time, receipt time) goes to stdout at the end.
 SUBSCRIBER = r"""
 import json, sys, threading, time, zenoh
-endpoint, key, subs, expected = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+endpoint, keys, subs = sys.argv[1], sys.argv[2].split(","), int(sys.argv[3])
+expected = int(sys.argv[4]) * len(keys)
 def session():
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
@@ -61,7 +69,7 @@ def on_sample(sample):
         if len(got) >= subs * expected:
             done.set()
 sessions = [session() for _ in range(subs)]
-subscribers = [s.declare_subscriber(key, on_sample) for s in sessions]
+subscribers = [s.declare_subscriber(key, on_sample) for s in sessions for key in keys]
 print("ready", flush=True)
 done.wait(float(sys.argv[5]))
 print(json.dumps(got), flush=True)
@@ -72,20 +80,22 @@ for s in sessions:
 # The publisher on host A: waits for "go" on stdin, puts the payload N times, then reports.
 PUBLISHER = r"""
 import json, sys, time, zenoh
-endpoint, key, path = sys.argv[1:4]
+endpoint, keys, paths = sys.argv[1], sys.argv[2].split(","), sys.argv[3].split(",")
 n, gap = int(sys.argv[4]), float(sys.argv[5])
-payload = open(path, "rb").read()
+payloads = [open(path, "rb").read() for path in paths]
 c = zenoh.Config()
 c.insert_json5("mode", '"client"')
 c.insert_json5("connect/endpoints", json.dumps([endpoint]))
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("transport/shared_memory/enabled", "false")
 s = zenoh.open(c)
-pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+pubs = [s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for key in keys]
 print("ready", flush=True)
 sys.stdin.readline()
 for i in range(n):
-    pub.put(payload, attachment=f"{i},{time.time()!r}")
+    for pub, payload in zip(pubs, payloads):
+        pub.put(payload, attachment=f"{i},{time.time()!r}")
     time.sleep(gap)
 print("sent", flush=True)
 sys.stdin.readline()
@@ -93,9 +103,10 @@ s.close()
 """
 
 
-def weights_payload(env: str, heads: int) -> bytes:
-    """The policy-weights message the learner publishes for this env and K."""
-    from bher.common.bus.messages import encode_weights
+def weights_payloads(env: str, heads: int) -> dict[str, bytes]:
+    """The policy-weights messages the learner publishes for this env and K: the whole ("")
+    and each part."""
+    from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
     from bher.common.config.settings import build_config
     from bher.common.envs.registry import spec_for
     from bher.learner.ddpg import MultiHeadDDPG
@@ -103,7 +114,12 @@ def weights_payload(env: str, heads: int) -> bytes:
     cfg = build_config(env, overrides={"agent": {"heads": heads}})
     spec = spec_for(cfg.env)
     agent = MultiHeadDDPG(spec, cfg.agent, cfg.gamma(spec.horizon))
-    return encode_weights("policy", 1, 1, agent.actor_state(), agent.norm_state())
+    actor, norm = agent.actor_state(), agent.norm_state()
+    out = {"": encode_weights("policy", 1, 1, actor, norm)}
+    for part, params in policy_parts(actor, heads).items():
+        out[part] = encode_weights("policy", 1, 1, params, norm if part == TRUNK else {}, "",
+                                   part)
+    return out
 
 
 class Layout:
@@ -143,8 +159,22 @@ class Layout:
 
 
 def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse.Namespace,
-            payload_file: Path, key: str, log_dir: Path) -> dict[str, float]:
+            files: dict[str, Path], log_dir: Path) -> dict[str, float]:
+    from bher.common.bus.keys import Keys
+    from bher.common.bus.messages import TRUNK, head_part
+
+    keys = Keys("hosts")
     remote = [h for h in addresses if h != "a"]
+    if args.parts:  # the publisher sends every part; host i follows the trunk and its heads
+        sent_parts = [p for p in files if p]
+        follows = {h: [TRUNK, *(head_part((i * args.parts + j) % args.heads)
+                                for j in range(args.parts))] for i, h in enumerate(remote)}
+    else:
+        sent_parts, follows = [""], {h: [""] for h in remote}
+
+    def key(part: str) -> str:
+        return keys.policy_part(part) if part else keys.policy_weights
+
     a = f"tcp/{addresses['a']}:{PORT}"
     run = Layout(net, {h: net.links[h][0] for h in addresses}, log_dir)
     try:
@@ -153,10 +183,13 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
             for h in remote:
                 run.router(h, a)
         endpoint = {h: f"tcp/127.0.0.1:{PORT}" if layout == "per-host" else a for h in remote}
-        subs = [run.start(h, f"subs-{h}-{layout}", "-c", SUBSCRIBER, endpoint[h], key,
-                          str(args.subscribers), str(args.publications), "120")
+        subs = [run.start(h, f"subs-{h}-{layout}", "-c", SUBSCRIBER, endpoint[h],
+                          ",".join(key(p) for p in follows[h]), str(args.subscribers),
+                          str(args.publications), "120")
                 for h in remote]
-        pub = run.start("a", f"pub-{layout}", "-c", PUBLISHER, a, key, str(payload_file),
+        pub = run.start("a", f"pub-{layout}", "-c", PUBLISHER, a,
+                        ",".join(key(p) for p in sent_parts),
+                        ",".join(str(files[p]) for p in sent_parts),
                         str(args.publications), str(args.gap), stdin=True)
         for p in [*subs, pub]:
             line = p.stdout.readline() if p.stdout else ""
@@ -177,8 +210,8 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
         pub.stdin.flush()
     finally:
         run.close()
-    n, size = args.publications, payload_file.stat().st_size
-    expected = len(remote) * args.subscribers * n
+    n, size = args.publications, files[""].stat().st_size  # per the whole message
+    expected = sum(len(f) for f in follows.values()) * args.subscribers * n
     lat = np.array([(r - s) * 1e3 for _, s, r in receipts]) if receipts else np.array([np.nan])
     return {"layout": layout, "remote_hosts": len(remote), "subscribers": args.subscribers,
             "publications": n, "payload_bytes": size, "received": len(receipts),
@@ -200,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", default="FetchReach", help="whose weights (default FetchReach)")
     p.add_argument("--heads", type=int, default=8, help="K of those weights (default 8)")
     p.add_argument("--layouts", default="per-host,direct", help="default per-host,direct")
+    p.add_argument("--parts", type=int, default=0, metavar="H",
+                   help="publish the policy's parts; each remote host follows the trunk and H "
+                        "heads (default 0: the whole message)")
     p.add_argument("--json", action="store_true", help="one JSON line per layout")
     args = p.parse_args(argv)
     if args.remote_hosts < 1 or args.subscribers < 1 or args.publications < 1:
@@ -212,19 +248,20 @@ def main(argv: list[str] | None = None) -> int:
     if why:
         print(f"bench_hosts: {why}", file=sys.stderr)
         return 2
-    from bher.common.bus.keys import Keys
-
-    key = Keys("hosts").policy_weights
+    if not 0 <= args.parts <= args.heads:
+        p.error(f"--parts must be in [0, --heads], got {args.parts}")
     with tempfile.TemporaryDirectory() as tmp:
-        payload_file = Path(tmp) / "weights.bin"
-        payload_file.write_bytes(weights_payload(args.env, args.heads))
+        files = {}
+        for part, payload in weights_payloads(args.env, args.heads).items():
+            files[part] = Path(tmp) / f"weights-{part or 'whole'}.bin"
+            files[part].write_bytes(payload)
         net = Network(prefix)
         try:
             addresses = {"a": f"{SUBNET}.1"}
             addresses.update({f"h{i}": f"{SUBNET}.{i + 2}" for i in range(args.remote_hosts)})
             for host, address in addresses.items():
                 net.host(host, address)
-            rows = [measure(net, addresses, layout, args, payload_file, key, Path(tmp))
+            rows = [measure(net, addresses, layout, args, files, Path(tmp))
                     for layout in layouts]
         finally:
             net.close()
@@ -235,7 +272,10 @@ def main(argv: list[str] | None = None) -> int:
         for row in rows:
             print(json.dumps(row))
         return 0
-    print(f"{args.env} policy weights, K={args.heads}: {rows[0]['payload_bytes']:,} bytes; "
+    what = (f"as parts, each host following the trunk and {args.parts} heads"
+            if args.parts else "whole")
+    print(f"{args.env} policy weights, K={args.heads}: {rows[0]['payload_bytes']:,} bytes, "
+          f"sent {what}; "
           f"{args.remote_hosts} remote hosts x {args.subscribers} subscribers, "
           f"{args.publications} publications {args.gap:g} s apart\n")
     print("| layout | received | bytes on A's link per publication | / payload | "

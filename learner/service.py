@@ -20,11 +20,13 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
+    TRUNK,
     decode_control,
     decode_norm,
     encode_control,
     encode_metrics,
     encode_weights,
+    policy_parts,
 )
 from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.settings import TrainConfig
@@ -68,9 +70,13 @@ class LearnerService:
         self.stop_requested = threading.Event()
         self.pub_policy = bus.publisher(session, keys.policy_weights)
         self.pub_critic = bus.publisher(session, keys.critic_weights)
+        # the policy also as its parts (the trunk, each head), for actors that fetch only the
+        # heads they play; the whole message for the evaluator
+        self.parts = list(policy_parts(self.agent.actor_state(), cfg.agent.heads))
+        self.pub_parts = [bus.publisher(session, keys.policy_part(p)) for p in self.parts]
         # the weights go out from a thread of their own (learner/publisher.py); lock-step runs
         # send every version (set in `run`, once the replay has said which it is)
-        self.publisher = WeightsPublisher([self.pub_policy, self.pub_critic])
+        self.publisher = WeightsPublisher([*self.pub_parts, self.pub_policy, self.pub_critic])
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
@@ -78,6 +84,7 @@ class LearnerService:
         self.inbox = bus.Inbox(session)
         self.inbox.queryable("policy", keys.policy_weights, small)
         self.inbox.queryable("critic", keys.critic_weights, small)
+        self.inbox.queryable("part", keys.policy_part("*"), small)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
 
@@ -94,11 +101,15 @@ class LearnerService:
 
     def _handle(self, name: str, obj: Any) -> None:
         try:
-            if name in ("policy", "critic"):
+            if name in ("policy", "critic", "part"):
                 if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
                     return
-                latest = self.publisher.latest  # the newest version encoded
-                payload = latest[0 if name == "policy" else 1] if latest else None
+                latest = self.publisher.latest  # the newest version encoded: parts, policy, critic
+                at = {"policy": len(self.parts), "critic": len(self.parts) + 1}.get(name)
+                if at is None:  # a part: the last chunk of the key asked for
+                    part = str(obj.key_expr).rsplit("/", 1)[-1]
+                    at = self.parts.index(part) if part in self.parts else None
+                payload = latest[at] if latest and at is not None else None
                 if payload is None:
                     bus.reply_error(obj, encode("error", {"code": "not_ready",
                                                           "error": "no weights yet"}))
@@ -129,7 +140,10 @@ class LearnerService:
 
         def encode() -> list[bytes]:  # on the publisher's thread
             # the critic's reader (the replay) holds the statistics: they never go back to it
-            return [encode_weights("policy", version, epoch, actor, norm, instance),
+            parts = [encode_weights("policy", version, epoch, params,
+                                    norm if part == TRUNK else {}, instance, part)
+                     for part, params in policy_parts(actor, self.cfg.agent.heads).items()]
+            return [*parts, encode_weights("policy", version, epoch, actor, norm, instance),
                     encode_weights("critic", version, epoch, critic, {}, instance)]
 
         self.publisher.offer(encode)
@@ -286,5 +300,5 @@ class LearnerService:
                  self.publisher.sent, self.publisher.dropped, 1e3 * self.publish_s_max,
                  1e3 * self.publisher.put_s_max)
         self.inbox.close()
-        bus.undeclare_all([self.pub_policy, self.pub_critic, self.pub_metrics,
+        bus.undeclare_all([*self.pub_parts, self.pub_policy, self.pub_critic, self.pub_metrics,
                            self.pub_control, self.token])

@@ -537,6 +537,10 @@ def test_every_key_has_an_acl_rule_for_each_role_that_uses_it() -> None:
                            ("learner", "declare_queryable", k.policy_weights),
                            *((r, m, k.policy_weights) for r in ("actor", "evaluator")
                              for m in ("declare_subscriber", "query"))],
+        "policy_part": [("learner", "put", k.policy_part("h3")),
+                        ("learner", "declare_queryable", k.policy_part("*")),
+                        *((r, m, k.policy_part(p)) for r in ("actor", "evaluator")
+                          for m in ("declare_subscriber", "query") for p in ("trunk", "h3"))],
         "critic_weights": [("learner", "put", k.critic_weights),
                            ("learner", "declare_queryable", k.critic_weights),
                            ("replay", "declare_subscriber", k.critic_weights),

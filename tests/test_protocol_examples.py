@@ -88,6 +88,14 @@ def test_training_cycle_sizes() -> None:
     flat = " ".join(PAGE.split())
     assert f"`weights/policy` ({_size(len(policy))} bytes)" in flat
     assert f"`weights/critic` ({_size(len(critic))} bytes)" in flat
+    from bher.common.bus.messages import TRUNK, policy_parts
+
+    parts = {p: len(encode_weights("policy", 0, 0, t, agent.norm_state() if p == TRUNK else {},
+                                   "3f2a9c0b1d4e", p))
+             for p, t in policy_parts(agent.actor_state(), 8).items()}
+    assert f"`weights/policy/trunk`, {_size(parts[TRUNK])} bytes" in flat
+    assert f"`h7`, {_size(parts['h7'])} bytes each" in flat
+    assert f"({_size(parts[TRUNK] + 4 * parts['h0'])} bytes in all)" in flat
     four = encode_insert("h0-3", "3f2a9c0b1d4e", 0, [0, 1, 2, 3], _episodes(4), 0)  # its id
     assert f"E = 4 ({_size(len(four))} bytes)" in flat
     her = encode_insert("h0", "3f2a9c0b1d4e", 0, [0] * 8, _episodes(8), 0)

@@ -6,6 +6,7 @@
 | replay/sample                    | queryable            | replay (the learner queries)      |
 | replay/stats                     | queryable            | replay (anyone)                   |
 | weights/policy                   | publisher, queryable | learner: actor network + normalizer |
+| weights/policy/<part>            | publisher, queryable | learner: trunk + normalizer; a head |
 | weights/critic                   | publisher, queryable | learner: critic network           |
 | metrics/<who>                    | publisher            | every component; `bher run` gathers |
 | control                          | publisher            | learner or `bher run`: stop       |
@@ -67,6 +68,10 @@ class Keys:
     @property
     def policy_weights(self) -> str:
         return f"{self.root}/weights/policy"
+
+    def policy_part(self, part: str) -> str:
+        """One part of the policy (the trunk, or one head: `messages.TRUNK`, `head_part`)."""
+        return f"{self.root}/weights/policy/{part}"
 
     @property
     def critic_weights(self) -> str:

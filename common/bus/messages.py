@@ -193,16 +193,40 @@ class Weights(NamedTuple):
     params: dict[str, torch.Tensor]
     norm: dict[str, torch.Tensor]
     instance: str = ""  # the learner process; a resumed learner restarts from its checkpoint
+    part: str = ""  # a policy part (`TRUNK`, `head_part(k)`); "": the whole network
+
+
+TRUNK = "trunk"
+"""The policy part that holds the shared trunk and the input normalizer."""
+
+
+def head_part(k: int) -> str:
+    """The policy part that holds head k's layers (each head tensor's k-th slice)."""
+    return f"h{k}"
+
+
+def is_head_tensor(name: str) -> bool:
+    """A parameter stacked over the heads (its first dimension is K): the heads' layers."""
+    return ".head_" in name
+
+
+def policy_parts(params: dict[str, torch.Tensor], heads: int) -> dict[str, dict[str, torch.Tensor]]:
+    """The policy's parameters as `TRUNK` and one part per head, each its own message (a
+    process fetches the trunk and the heads it plays); every tensor is a view, none copied."""
+    parts = {TRUNK: {k: v for k, v in params.items() if not is_head_tensor(k)}}
+    for h in range(heads):
+        parts[head_part(h)] = {k: v[h] for k, v in params.items() if is_head_tensor(k)}
+    return parts
 
 
 def encode_weights(kind: str, version: int, epoch: int, params: dict[str, torch.Tensor],
-                   norm: dict[str, torch.Tensor], instance: str = "") -> bytes:
+                   norm: dict[str, torch.Tensor], instance: str = "", part: str = "") -> bytes:
     def arrays(d: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
         return {k: v.detach().cpu().numpy() for k, v in d.items()}
 
     return encode("weights", {"kind": kind, "version": version, "epoch": epoch,
                               "instance": instance, "params": arrays(params),
-                              "norm": arrays(norm)})
+                              "norm": arrays(norm), **({"part": part} if part else {})})
 
 
 def weights_bytes_bound(params_like: dict[str, torch.Tensor],
@@ -213,7 +237,7 @@ def weights_bytes_bound(params_like: dict[str, torch.Tensor],
 
 
 def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tensor],
-                   norm_like: dict[str, torch.Tensor]) -> Weights:
+                   norm_like: dict[str, torch.Tensor], expect_part: str = "") -> Weights:
     """Check every tensor against the receiver's own network (names, shapes, finite)."""
     msg = decode(payload, "weights")
     if field(msg, "kind", str) != kind:
@@ -232,8 +256,11 @@ def decode_weights(payload: bytes, kind: str, params_like: dict[str, torch.Tenso
                 for k, v in like.items()}
 
     instance = field(msg, "instance", str) if "instance" in msg else ""
+    part = field(msg, "part", str) if "part" in msg else ""
+    if part != expect_part:
+        raise ProtocolError("bad_field", f"part {part[:20]!r}, expected {expect_part!r}")
     return Weights(kind, version, epoch, tensors("params", params_like),
-                   tensors("norm", norm_like), instance)
+                   tensors("norm", norm_like), instance, part)
 
 
 def encode_metrics(who: str, event: str, values: dict[str, Any]) -> bytes:
