@@ -140,7 +140,7 @@ def _version_of(payload: bytes) -> int:
 
 def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
            rate: float, shm: bool | None, config_file: str | None,
-           shm_send: bool | None) -> None:
+           shm_send: bool | None, whole: bool = False) -> None:
     """One process of `count` simulated actors; reports an ActorResult through `conn`."""
     global SHM
     SHM = shm
@@ -155,18 +155,34 @@ def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
     go, stop = threading.Event(), threading.Event()
     sessions, subs, threads = [], [], []
 
-    def on_weights(sample: Any) -> None:
-        t = time.time()  # wall clock: the learner stamps its publication in another process
-        payload = sample.payload.to_bytes()
-        version = _version_of(payload)
-        with lock:
-            out.receipts.setdefault(version, []).append(t)
-            out.weights_bytes += len(payload)
+    from bher.common.bus.messages import TRUNK, head_part
+
+    def follower(parts: int) -> Any:
+        """A subscriber's callback: a version is received when all its `parts` are (the
+        whole message, or the trunk and the actor's head, as actors follow them)."""
+        seen: dict[int, int] = {}
+
+        def on_weights(sample: Any) -> None:
+            t = time.time()  # wall clock: the learner stamps its publication in another process
+            payload = sample.payload.to_bytes()
+            version = _version_of(payload)
+            with lock:
+                out.weights_bytes += len(payload)
+                seen[version] = seen.get(version, 0) + 1
+                if seen[version] == parts:
+                    del seen[version]
+                    out.receipts.setdefault(version, []).append(t)
+        return on_weights
 
     for i in range(first, first + count):
         s = _connect(endpoint, time.time() + 60, config_file, shm_send)
         sessions.append(s)
-        subs.append(s.declare_subscriber(keys.policy_weights, on_weights))
+        if whole:
+            subs.append(s.declare_subscriber(keys.policy_weights, follower(1)))
+        else:  # actor i plays head i mod K: it follows the trunk and that head
+            on = follower(2)
+            subs += [s.declare_subscriber(keys.policy_part(p), on)
+                     for p in (TRUNK, head_part(i % heads))]
         threads.append(threading.Thread(target=_actor, daemon=True, args=(
             i, s, keys, spec, heads, per_insert, rate, go, stop, out, lock)))
     for t in threads:
@@ -198,6 +214,7 @@ class Learner:
                  update_ms: float = 0.0, prefetch: int = 1) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
+        from bher.common.bus.messages import policy_parts
         from bher.common.config.settings import build_config, with_derived
         from bher.common.envs.registry import spec_for
         from bher.learner.build import make_learner
@@ -208,10 +225,15 @@ class Learner:
         self.agent = make_learner(self.cfg, self.spec).agent
         self.pub_policy = bus.publisher(self.session, self.keys.policy_weights)
         self.pub_critic = bus.publisher(self.session, self.keys.critic_weights)
+        # as the learner: the policy's parts (trunk, each head) first, then whole, then critic
+        self.parts = list(policy_parts(self.agent.actor_state(), self.cfg.agent.heads))
+        self.pub_parts = [bus.publisher(self.session, self.keys.policy_part(p))
+                          for p in self.parts]
+        self.pubs = [*self.pub_parts, self.pub_policy, self.pub_critic]
         try:  # the learner's own: the puts on a thread of their own
             from bher.learner.publisher import WeightsPublisher
 
-            self.publisher: Any = WeightsPublisher([self.pub_policy, self.pub_critic])
+            self.publisher: Any = WeightsPublisher(self.pubs)
         except ImportError:  # a checkout from before it: the puts on the learner's thread
             self.publisher = None
         self.publish_ms: list[float] = []  # the learner's loop, per publication
@@ -233,7 +255,7 @@ class Learner:
             self.publish()
 
     def publish(self) -> None:
-        from bher.common.bus.messages import encode_weights
+        from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
 
         self._published_at = time.monotonic()
         a, version = self.agent, self.version
@@ -244,17 +266,20 @@ class Learner:
         actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
 
         def encode() -> list[bytes]:  # as the learner: on the publisher's thread where it has one
-            return [encode_weights("policy", version, 0, actor, norm, "bench"),
+            parts = [encode_weights("policy", version, 0, params,
+                                    norm if part == TRUNK else {}, "bench", part)
+                     for part, params in policy_parts(actor, self.cfg.agent.heads).items()]
+            return [*parts, encode_weights("policy", version, 0, actor, norm, "bench"),
                     encode_weights("critic", version, 0, critic, {}, "bench")]
 
         self.published[self.version] = time.time()
         if self.publisher is not None:
             self.publisher.offer(encode)
         else:
-            for pub, payload in zip((self.pub_policy, self.pub_critic), encode(), strict=True):
+            for pub, payload in zip(self.pubs, encode(), strict=True):
                 pub.put(payload)
         self.publish_ms.append((time.monotonic() - self._published_at) * 1e3)
-        self.policy_bytes = self.policy_bytes or len(encode()[0])
+        self.policy_bytes = self.policy_bytes or len(encode()[len(self.parts)])
 
     def run(self) -> None:
         k, b = self.cfg.agent.heads, self.cfg.batch_size
@@ -373,7 +398,8 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         parent, child = ctx.Pipe()
         p = ctx.Process(target=worker, daemon=True,
                         args=(child, endpoint, args.env, first, count, args.rate, SHM,
-                              args.actor_zenoh_config, None if args.actor_shm_send else False))
+                              args.actor_zenoh_config, None if args.actor_shm_send else False,
+                              args.whole_weights))
         p.start()
         workers.append((p, parent))
     for _, conn in workers:
@@ -514,6 +540,8 @@ def main() -> None:
     p.add_argument("--prefetch", type=int, default=2,
                    help="minibatch requests in flight (bher-learner --prefetch)")
     p.add_argument("--no-shm", action="store_true", help="Zenoh shared memory off everywhere")
+    p.add_argument("--whole-weights", action="store_true",
+                   help="actors follow the whole policy message, not its trunk and their head")
     p.add_argument("--actor-shm-send", action="store_true",
                    help="actors send through shared memory (Zenoh's default; bher-actor does "
                         "not since the first bench)")
