@@ -208,9 +208,8 @@ def keep_rows_through(path: Path, epoch: int) -> None:
     drop those of later epochs, which will."""
     if not path.exists():
         return
+    _drop_torn_line(path)  # a row cut short by a crash
     lines = path.read_text().splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
-        lines = lines[:-1]  # cut short by a crash
     header, rows = lines[:1], lines[1:]
     kept = [r for r in rows if r.split(",", 1)[0].isdigit() and int(r.split(",", 1)[0]) <= epoch]
     if len(kept) != len(rows):

@@ -11,13 +11,13 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Callable
-from typing import Any
 
 import torch
 import zenoh
 
 from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError
+from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
     TRUNK,
     Weights,
@@ -93,7 +93,7 @@ class PolicyPartsFollower:
 
     MAX_PENDING = 4  # versions being assembled at once (older ones are dropped)
 
-    def __init__(self, session: zenoh.Session, keys: Any, heads: list[int],
+    def __init__(self, session: zenoh.Session, keys: Keys, heads: list[int],
                  params_like: dict[str, torch.Tensor], norm_like: dict[str, torch.Tensor],
                  current: Callable[[], dict[str, torch.Tensor]],
                  load: Callable[[Weights], None]) -> None:
@@ -107,7 +107,6 @@ class PolicyPartsFollower:
         self._pending: dict[tuple[str, int], dict[str, Weights]] = {}
         self.version, self.instance = -1, ""
         self.received = 0
-        self.kind = "policy"
 
     def keys_of_parts(self) -> dict[str, str]:
         return {p: self.keys.policy_part(p) for p in self.parts}
