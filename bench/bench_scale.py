@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -140,10 +141,12 @@ def _version_of(payload: bytes) -> int:
 
 def worker(conn: Connection, endpoint: str, env: str, first: int, count: int,
            rate: float, shm: bool | None, config_file: str | None,
-           shm_send: bool | None, whole: bool = False) -> None:
+           shm_send: bool | None, whole: bool = False, nice: int = 0) -> None:
     """One process of `count` simulated actors; reports an ActorResult through `conn`."""
     global SHM
     SHM = shm
+    if nice:  # below the replay, router and learner (one session: nice works within it)
+        os.nice(nice)
     from bher.common.bus import session as bus
     from bher.common.bus.keys import Keys
     from bher.common.config.settings import build_config
@@ -232,11 +235,20 @@ class Learner:
         self.pubs = [*self.pub_parts, self.pub_policy, self.pub_critic]
         try:  # the learner's own: the puts on a thread of their own
             from bher.learner.publisher import WeightsPublisher
+            try:  # and the learner's switch interval beside that thread
+                from bher.common.process import shorten_switch_interval
+                shorten_switch_interval()
+            except ImportError:
+                pass
 
             self.publisher: Any = WeightsPublisher(self.pubs)
         except ImportError:  # a checkout from before it: the puts on the learner's thread
             self.publisher = None
         self.publish_ms: list[float] = []  # the learner's loop, per publication
+        self.publish_cpu_ms: list[float] = []  # of which the learner thread's own CPU time
+        # and the thread's page faults, waits (voluntary switches: a lock, the GIL) and
+        # preemptions (involuntary: the scheduler gave its core to another process) in it
+        self.publish_usage: list[tuple[int, int, int]] = []
         self.publish_hz, self.version = publish_hz, 0
         self.publish_every, self._published_at = publish_every, -float("inf")
         self.sample_ms: list[float] = []
@@ -258,6 +270,7 @@ class Learner:
         from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
 
         self._published_at = time.monotonic()
+        cpu0, ru0 = time.thread_time(), resource.getrusage(resource.RUSAGE_THREAD)
         a, version = self.agent, self.version
 
         def copy(d: dict[str, Any]) -> dict[str, Any]:
@@ -279,6 +292,10 @@ class Learner:
             for pub, payload in zip(self.pubs, encode(), strict=True):
                 pub.put(payload)
         self.publish_ms.append((time.monotonic() - self._published_at) * 1e3)
+        self.publish_cpu_ms.append((time.thread_time() - cpu0) * 1e3)
+        ru = resource.getrusage(resource.RUSAGE_THREAD)
+        self.publish_usage.append((ru.ru_minflt - ru0.ru_minflt, ru.ru_nvcsw - ru0.ru_nvcsw,
+                                   ru.ru_nivcsw - ru0.ru_nivcsw))
         self.policy_bytes = self.policy_bytes or len(encode()[len(self.parts)])
 
     def run(self) -> None:
@@ -372,6 +389,13 @@ def _connect(endpoint: str, deadline: float, config_file: str | None = None,
             time.sleep(0.2)
 
 
+def _of_longest(wall: list[float], of: list[Any]) -> Any:
+    """What `of` says about the longest of `wall`."""
+    if not wall:
+        return float("nan")
+    return of[max(range(len(wall)), key=wall.__getitem__)]
+
+
 def _pct(xs: list[float], q: float) -> float:
     if not xs:
         return float("nan")
@@ -399,7 +423,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         p = ctx.Process(target=worker, daemon=True,
                         args=(child, endpoint, args.env, first, count, args.rate, SHM,
                               args.actor_zenoh_config, None if args.actor_shm_send else False,
-                              args.whole_weights))
+                              args.whole_weights, args.actor_nice))
         p.start()
         workers.append((p, parent))
     for _, conn in workers:
@@ -463,6 +487,13 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         "ckpt_ms": 1e3 * stat("checkpoint_stall_s"),
         "stall_parts": after.get("serve_stall_parts_ms", {}),
         "pub_stall": max(learner.publish_ms[len(first):], default=float("nan")),
+        "pub_p50": _pct(learner.publish_ms[len(first):], 0.5),
+        # the learner thread's CPU time in its longest publish: the rest of that publish it
+        # waited (for a core, or for the GIL another thread of its process held)
+        "pub_stall_cpu": _of_longest(learner.publish_ms[len(first):],
+                                     learner.publish_cpu_ms[len(first):]),
+        "pub_stall_usage": _of_longest(learner.publish_ms[len(first):],
+                                       learner.publish_usage[len(first):]),
         # stored over the measured window only (warm-up and the end's drain not counted);
         # acknowledged over the whole run of the actors, drain included
         "stored_s": (end["inserted_episodes"] - mid["inserted_episodes"]) / measured,
@@ -505,7 +536,9 @@ COLUMNS = [("N", "n", "d"), ("learner busy", "util", ".2f"), ("samples", "sample
            ("stored unacked", "unacked", "d"), ("lost", "lost", "d"),
            ("refills", "refills", ".0f"), ("longest refill ms", "refill_ms", ".0f"),
            ("serve stall max ms", "stall_ms", ".0f"), ("checkpoint stall ms", "ckpt_ms", ".0f"),
-           ("learner publish max ms", "pub_stall", ".1f")]
+           ("learner publish p50 ms", "pub_p50", ".2f"),
+           ("learner publish max ms", "pub_stall", ".1f"),
+           ("its CPU ms", "pub_stall_cpu", ".1f")]
 
 
 def table(rows: list[dict[str, float]]) -> str:
@@ -547,6 +580,9 @@ def main() -> None:
                         "not since the first bench)")
     p.add_argument("--actor-zenoh-config", default=None, metavar="FILE.json5",
                    help="the simulated actors' Zenoh configuration file (the options override it)")
+    p.add_argument("--actor-nice", type=int, default=0, metavar="N",
+                   help="lower the simulated actors' processes by N (nice), below the replay, "
+                        "router and learner, as actors on cores of their own would be")
     p.add_argument("--no-persist", action="store_true", help="replay without its episode log")
     p.add_argument("--replay-args", default="", help="more bher-replay flags, space-separated")
     p.add_argument("--quick", action="store_true", help=f"N = {QUICK_ACTORS}, 5 s each")
@@ -597,6 +633,11 @@ def main() -> None:
             rows.append(window(n, args, endpoint, procs, monitor))
             r = rows[-1]
             print(f"N={n:>4}: the replay's longest turn, by phase (ms): {r['stall_parts']}")
+            if isinstance(r["pub_stall_usage"], tuple):
+                faults, waits, preempted = r["pub_stall_usage"]
+                print(f"N={n:>4}: the learner's longest publish: {r['pub_stall']:.1f} ms, "
+                      f"{r['pub_stall_cpu']:.1f} ms of its thread's CPU, {faults} page faults, "
+                      f"{waits} waits (a lock, the GIL), {preempted} preemptions")
             print(f"N={n:>4}: learner busy {r['util']:.2f}, stored {r['stored_s']:.0f} ep/s, "
                   f"ack p99 {r['ack_p99']:.1f} ms, "
                   f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms"
@@ -613,7 +654,8 @@ def main() -> None:
     print(f"\n{args.env}, {rows[0]['policy_mb']:.2f} MB policy weights per publication, "
           f"{args.seconds:.0f} s per N after the first cycle, tolerance {args.tolerance:g} "
           f"cycles, learner {args.update_ms:g} ms per update with {args.prefetch} requests in "
-          f"flight, actors over {args.procs} processes, rate "
+          f"flight, actors over {args.procs} processes"
+          f"{f' at nice {args.actor_nice}' if args.actor_nice else ''}, rate "
           f"{'as fast as acked' if args.rate <= 0 else f'{args.rate:g} ep/s each'}, learner "
           f"at most {args.publish_hz:g} cycles/s, publishing "
           f"{f'at most every {args.publish_every:g} s' if args.publish_every else 'every cycle'}"

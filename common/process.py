@@ -115,6 +115,20 @@ def lower_priority(nice: int) -> None:
         pass
 
 
+SWITCH_INTERVAL_S = 0.0005
+"""Python's thread switch interval in a process whose loop shares the interpreter with busy
+worker threads (the default is 5 ms)."""
+
+
+def shorten_switch_interval() -> None:
+    """A thread that releases the GIL (a reply, an fsync, a Zenoh call, a torch kernel) and
+    asks for it back while a worker thread runs Python waits up to the switch interval: 5 ms
+    by default, each time. The replay's serve thread beside its scorer threads, and the
+    learner's update loop beside its publisher thread and its replay client's callbacks,
+    take it back within 0.5 ms instead."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+
 def trim_heap() -> None:
     """Hand freed heap back to the system (glibc's malloc_trim; nothing elsewhere): numpy's
     temporaries of many small requests otherwise stay in the process's RSS after they are

@@ -38,6 +38,7 @@ from bher.common.metrics import (
     join_metrics,
     keep_rows_through,
 )
+from bher.common.process import shorten_switch_interval
 from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
 from bher.learner.bus_replay import BusReplay
@@ -75,7 +76,9 @@ class LearnerService:
         self.parts = list(policy_parts(self.agent.actor_state(), cfg.agent.heads))
         self.pub_parts = [bus.publisher(session, keys.policy_part(p)) for p in self.parts]
         # the weights go out from a thread of their own (learner/publisher.py); lock-step runs
-        # send every version (set in `run`, once the replay has said which it is)
+        # send every version (set in `run`, once the replay has said which it is). While it
+        # encodes, the update loop takes the GIL back after each kernel within 0.5 ms, not 5
+        shorten_switch_interval()
         self.publisher = WeightsPublisher([*self.pub_parts, self.pub_policy, self.pub_critic])
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import threading
 import time
 from collections import Counter
@@ -42,7 +41,7 @@ from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
 from bher.common.config.settings import TrainConfig
 from bher.common.envs.registry import RewardFn
-from bher.common.process import trim_heap
+from bher.common.process import shorten_switch_interval, trim_heap
 from bher.common.types import EnvSpec
 from bher.replay import faults
 from bher.replay.admission import Parked, Parking
@@ -51,9 +50,6 @@ from bher.replay.her_buffer import HERBuffer
 from bher.replay.replay import Admit, Replay
 
 log = logging.getLogger("bher.replay")
-
-SWITCH_INTERVAL_S = 0.0005
-"""Python's thread switch interval in a replay with scorer threads (the default is 5 ms)."""
 
 SAMPLE_BATCH_S = 0.002
 """The longest a minibatch's reply waits for more requests to share its fsync."""
@@ -77,7 +73,7 @@ class ReplayService:
             # the scorer threads hold the GIL between their kernels; each time the serve thread
             # takes it back (after every reply, fsync, Zenoh call) it would wait up to Python's
             # 5 ms switch interval: a turn of 64 requests could wait hundreds of ms
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            shorten_switch_interval()
         self.core, self.scorer, self.limiter = (self.replay.core, self.replay.scorer,
                                                 self.replay.limiter)
         # the critic comes without statistics: the scorer normalizes with the replay's own
