@@ -12,9 +12,11 @@ from __future__ import annotations
 import ctypes
 import logging
 import os
+import resource
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +129,31 @@ def shorten_switch_interval() -> None:
     learner's update loop beside its publisher thread and its replay client's callbacks,
     take it back within 0.5 ms instead."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+
+@dataclass(frozen=True)
+class ThreadUsage:
+    """What the calling thread has used so far: its CPU seconds, its voluntary switches (it
+    waited: for a lock, the GIL, the disk) and its involuntary ones (the scheduler gave its
+    core to another thread: it waited for a core). Subtract two to see where a span of wall
+    time went; the switch counts are 0 where the system does not count per thread."""
+
+    cpu_s: float
+    waits: int
+    preemptions: int
+
+    @staticmethod
+    def now() -> ThreadUsage:
+        kind = getattr(resource, "RUSAGE_THREAD", None)  # Linux only
+        if kind is None:
+            return ThreadUsage(time.thread_time(), 0, 0)
+        ru = resource.getrusage(kind)
+        return ThreadUsage(time.thread_time(), ru.ru_nvcsw, ru.ru_nivcsw)
+
+    def since(self, start: ThreadUsage) -> dict[str, float]:
+        return {"thread CPU ms": round((self.cpu_s - start.cpu_s) * 1e3, 1),
+                "waits": self.waits - start.waits,
+                "preemptions": self.preemptions - start.preemptions}
 
 
 def trim_heap() -> None:

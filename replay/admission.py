@@ -93,6 +93,7 @@ class Parking:
     def __init__(self, max_parked: int, park_s: float) -> None:
         self.max_parked, self.park_s = max_parked, park_s
         self._queue: deque[Parked] = deque()
+        self.cut_short = False  # the last retry stopped at its deadline: retry again soon
 
     def __len__(self) -> int:
         return len(self._queue)
@@ -108,17 +109,28 @@ class Parking:
         return any(p.kind == kind for p in self._queue)
 
     def retry(self, serve: Callable[[Parked], bool],
-              in_order: frozenset[str] = frozenset({"sample"})) -> list[Parked]:
+              in_order: frozenset[str] = frozenset({"sample"}),
+              deadline: float | None = None) -> list[Parked]:
         """Serve what can be now, again while any was; returns those that waited too long
         (taken out: the caller answers them busy). Of the kinds `in_order` none is served
         before an older one of its kind (a learner takes its minibatches in the order it
-        asked for them)."""
+        asked for them). Past `deadline` (time.monotonic) it stops, the rest parked in their
+        order for the next retry: a burst the limiter lets through at once does not hold the
+        caller's loop."""
         expired: list[Parked] = []
+        self.cut_short = False
         progress = True
         while progress and self._queue:
             progress = False
             stuck: set[str] = set()  # kinds whose oldest could not be served in this pass
-            for _ in range(len(self._queue)):
+            n = len(self._queue)
+            for visited in range(n):
+                if deadline is not None and time.monotonic() > deadline:
+                    # the unvisited are at the front, the visited ones kept (older) at the
+                    # back: put those back in front, as they were
+                    self._queue.rotate(-(n - visited))
+                    self.cut_short = True
+                    return expired
                 item = self._queue.popleft()
                 if item.kind not in stuck and serve(item):
                     progress = True

@@ -75,6 +75,14 @@ class Durability:
         """Group commit: one fsync for everything appended since the last one."""
         self.log.sync()
 
+    def flushed(self) -> LogPosition:
+        """Where the log ends now, everything up to it handed to the kernel: what a
+        `sync_to` of it (in the replay's syncer thread) makes durable."""
+        return self.log.flushed()
+
+    def sync_to(self, pos: LogPosition) -> None:
+        self.log.sync_to(pos)
+
     def checkpoint(self, state: Callable[[], dict[str, Any]]) -> int | None:
         """Write `state()` and the log position it covers; the log restarts in a new segment
         and older ones go. Returns the checkpoint's size, None if it could not be written."""

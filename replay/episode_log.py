@@ -24,6 +24,7 @@ import logging
 import os
 import shutil
 import struct
+import threading
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -103,8 +104,10 @@ class EpisodeLog:
         self.answered_end: LogPosition | None = self._acked
         self._segment = self._open_tail(segments)
         self._fh: BinaryIO = self._path(self._segment).open("ab")
-        self._dirty = False
-        self._write_mark()  # what the log holds now is what a restart restores
+        # held while a sync runs and while the segment file changes: a sync may run in a
+        # thread beside the one that appends (`sync_to`), never beside a rotation
+        self._lock = threading.Lock()
+        self._write_mark(self._here())  # what the log holds now is what a restart restores
         if fresh:
             _fsync_dir(self.dir)
 
@@ -127,9 +130,8 @@ class EpisodeLog:
                       "counts as acknowledged", self.dir / MARK_FILE)
         return None
 
-    def _write_mark(self) -> None:
+    def _write_mark(self, pos: LogPosition) -> None:
         """Record how far the log is synced: a restart never calls what is before it torn."""
-        pos = LogPosition(self._segment, self._fh.tell())
         head = struct.pack("<QQ", *pos)
         os.pwrite(self._mark_fd, head + struct.pack("<I", zlib.crc32(head)), 0)
         os.fdatasync(self._mark_fd)
@@ -215,7 +217,6 @@ class EpisodeLog:
         record = _HEADER.pack(len(payload), zlib.crc32(payload)) + payload
         faults.reached("log_torn", lambda: self._write_flushed(record[: len(record) // 2]))
         self._fh.write(record)
-        self._dirty = True
         faults.reached("log_write", self._fh.flush)
 
     def _write_flushed(self, data: bytes) -> None:
@@ -224,27 +225,49 @@ class EpisodeLog:
 
     def rotate(self) -> None:
         """Start a new segment (the checkpoint does, so that the older ones can go)."""
-        self.sync()
-        self._fh.close()
-        self._segment += 1
-        self._fh = self._path(self._segment).open("ab")
-        faults.reached("segment_rotate")
-        _fsync_dir(self.dir)
+        with self._lock:
+            self._sync_to(self.flushed())
+            self._fh.close()
+            self._segment += 1
+            self._fh = self._path(self._segment).open("ab")
+            faults.reached("segment_rotate")
+            _fsync_dir(self.dir)
 
     def sync(self) -> None:
         """Make everything appended so far durable (one fsync for the batch), then move the
         acknowledged mark past it."""
-        if self._dirty:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            faults.reached("log_synced")
-            self._write_mark()
-            faults.reached("log_acked")
-            self._dirty = False
+        with self._lock:
+            self._sync_to(self.flushed())
+
+    def flushed(self) -> LogPosition:
+        """Everything appended so far handed to the kernel (not yet durable); where the log
+        ends. Called by the thread that appends."""
+        self._fh.flush()
+        return self._here()
+
+    def sync_to(self, pos: LogPosition) -> None:
+        """Make the log durable up to `pos` (from `flushed`) and move the acknowledged mark
+        to it; from any thread, also while the appending thread goes on appending (the
+        replay's syncer). A position already synced (by a later sync, or by the rotation
+        that closed its segment) costs nothing."""
+        with self._lock:
+            self._sync_to(pos)
+
+    def _sync_to(self, pos: LogPosition) -> None:
+        if self._acked is not None and pos <= self._acked:
+            return
+        # a position not synced yet lies in the open segment: a rotation syncs the segment
+        # it closes, and moves the mark past it
+        os.fsync(self._fh.fileno())
+        faults.reached("log_synced")
+        self._write_mark(pos)
+        faults.reached("log_acked")
+
+    def _here(self) -> LogPosition:
+        return LogPosition(self._segment, self._fh.tell())
 
     def position(self) -> LogPosition:
-        self._fh.flush()
-        return LogPosition(self._segment, self._fh.tell())
+        return self.flushed()
 
     def missing_from(self, pos: LogPosition) -> list[int]:
         """Segments from `pos` on that should be here and are not: a gap between the segments
@@ -268,15 +291,16 @@ class EpisodeLog:
         an empty segment this log opened below it is removed."""
         if seg <= self._segment:
             return
-        self.sync()
-        self._fh.close()
-        old = self._path(self._segment)
-        if old.exists() and old.stat().st_size == 0:
-            old.unlink()
-        self._segment = seg
-        self._fh = self._path(seg).open("ab")
-        self._write_mark()
-        _fsync_dir(self.dir)
+        with self._lock:
+            self._sync_to(self.flushed())
+            self._fh.close()
+            old = self._path(self._segment)
+            if old.exists() and old.stat().st_size == 0:
+                old.unlink()
+            self._segment = seg
+            self._fh = self._path(seg).open("ab")
+            self._write_mark(self._here())
+            _fsync_dir(self.dir)
 
     def records_from(self, pos: LogPosition) -> Iterator[tuple[LogPosition, bytes]]:
         """(where, payload) of every record appended after `pos`, in order."""
@@ -300,9 +324,10 @@ class EpisodeLog:
         return sum(self._path(s).stat().st_size for s in self.segments())
 
     def close(self) -> None:
-        self.sync()
-        self._fh.close()
-        os.close(self._mark_fd)
+        with self._lock:
+            self._sync_to(self.flushed())
+            self._fh.close()
+            os.close(self._mark_fd)
 
 
 def _fsync_dir(path: Path) -> None:

@@ -41,15 +41,21 @@ from bher.common.bus.weights import WeightsFollower
 from bher.common.config import memory
 from bher.common.config.settings import TrainConfig
 from bher.common.envs.registry import RewardFn
-from bher.common.process import shorten_switch_interval, trim_heap
+from bher.common.process import ThreadUsage, shorten_switch_interval, trim_heap
 from bher.common.types import EnvSpec
 from bher.replay import faults
 from bher.replay.admission import Parked, Parking
 from bher.replay.durability import SAMPLED_RECORD, Durability
 from bher.replay.her_buffer import HERBuffer
 from bher.replay.replay import Admit, Replay
+from bher.replay.syncer import Syncer
 
 log = logging.getLogger("bher.replay")
+
+TURN_S = 0.01
+"""A turn of the serve loop handles requests for at most this long (and at most 64 of them),
+and retries parked ones for at most this long, before its fsync and replies: 64 HandReach
+inserts on busy cores took 100 ms, which every acknowledgement of the turn waited for."""
 
 SAMPLE_BATCH_S = 0.002
 """The longest a minibatch's reply waits for more requests to share its fsync."""
@@ -102,6 +108,9 @@ class ReplayService:
             except BaseException:
                 self.store.close()
                 raise
+        # the fsync of each turn's log records and then its replies, beside the serve loop
+        self.syncer = (Syncer(self.store.sync_to, bus.reply) if self.store is not None
+                       else None)
         # every key refuses, before copying it, a message bigger than a valid one can be
         small = bus.SMALL_MESSAGE_BYTES
         self.inbox.queryable("insert", keys.all_inserts,
@@ -161,11 +170,14 @@ class ReplayService:
 
     def _flush_acks(self) -> None:
         """Group commit: one fsync for every insert and minibatch handled since the last
-        flush, then their replies."""
+        flush, then their replies; both in the syncer's thread (replay/syncer.py), the serve
+        loop going on meanwhile."""
         if not self._acks:
             return
-        if self.store is not None:
-            self.store.sync()
+        if self.store is not None and self.syncer is not None:
+            self.syncer.submit(self.store.flushed(), self._acks)
+            self._acks = []
+            return
         for query, payload in self._acks:
             bus.reply(query, payload)
         self._acks.clear()
@@ -216,6 +228,8 @@ class ReplayService:
             "sample_wait_s": float(self.wait_s["sample"]),
             "serve_stall_max_s": self.stall_max_s, "serve_stall_parts_ms": self.stall_parts,
             "checkpoint_stall_s": self.counts["checkpoint_stall_us"] / 1e6,
+            "log_syncs": self.syncer.syncs if self.syncer is not None else 0,
+            "log_sync_s_max": self.syncer.sync_s_max if self.syncer is not None else 0.0,
         }
 
     def _handle(self, name: str, item: Any) -> None:
@@ -273,7 +287,7 @@ class ReplayService:
             return (self._try_insert(p.query, p.req, p.since) if p.kind == "insert"
                     else self._try_sample(p.query, p.req, p.since))
 
-        for p in self.parking.retry(serve):
+        for p in self.parking.retry(serve, deadline=time.monotonic() + TURN_S):
             self.counts[f"busy_{p.kind}"] += 1
             bus.reply(p.query, encode("busy", {"waited_s": time.monotonic() - p.since}))
 
@@ -293,20 +307,27 @@ class ReplayService:
         next_fetch = time.monotonic() + 2.0
         while not (stop.is_set() or self.stopped.is_set()):
             # a refill being drawn in slices: one slice per turn of the loop, no idle wait
-            item = self.inbox.get(timeout=0.0 if self.replay.drawing else 0.05)
+            # (and parked requests whose retry stopped at its deadline: no idle wait either)
+            item = self.inbox.get(
+                timeout=0.0 if self.replay.drawing or self.parking.cut_short else 0.05)
             busy_from = time.monotonic()  # the serve thread's work, not its wait, from here
+            usage_from = ThreadUsage.now()
             turn: dict[str, float] = {}  # its phases, for the longest turn's breakdown
             handled, first_sample = 0, 0.0
             # a batch of requests, then one fsync for all their log records (inserts and
             # minibatches alike: a learner with several requests in flight gets them under
             # one fsync); a minibatch waits at most SAMPLE_BATCH_S for the batch to close
+            slowest = (0.0, "")  # the turn's slowest request: (seconds, its kind)
             while item is not None:
+                t_item = time.monotonic()
                 self._safe_handle(item)
+                slowest = max(slowest, (time.monotonic() - t_item, item[0]))
                 handled += 1
                 if item[0] == "sample" and not first_sample:
                     first_sample = time.monotonic()
-                full = handled >= 64 or (
-                    first_sample and time.monotonic() - first_sample > SAMPLE_BATCH_S)
+                now = time.monotonic()
+                full = handled >= 64 or now - busy_from > TURN_S or (
+                    first_sample and now - first_sample > SAMPLE_BATCH_S)
                 item = None if full else self.inbox.get(0.0)
             mark = _Marks(turn, busy_from)
             mark("requests")
@@ -322,7 +343,9 @@ class ReplayService:
                 self._retry_parked()
             mark("parked")
             self._flush_acks()
-            mark("fsync and replies")
+            mark("replies handed to the syncer")
+            if self.syncer is not None and self.syncer.error is not None:
+                raise self.syncer.error  # the log cannot be made durable: nothing is answered
             if self.store is not None:
                 self._finished_checkpoint(self.store.finish_checkpoint())
                 if time.monotonic() >= next_checkpoint:
@@ -342,6 +365,10 @@ class ReplayService:
                 self.stall_max_s = took
                 self.stall_parts = {k: round(v * 1e3, 1) for k, v in turn.items() if v > 5e-4}
                 self.stall_parts["requests handled"] = handled
+                self.stall_parts[f"slowest request ({slowest[1]})"] = round(slowest[0] * 1e3, 1)
+                # of it, the thread's own CPU; the rest it waited: for the disk or the GIL
+                # (voluntary switches) or for a core (preemptions)
+                self.stall_parts.update(ThreadUsage.now().since(usage_from))
         # what an operator checks after a run (and the multi-host test: no acknowledged insert
         # lost): the episodes stored from each actor, warm-up included
         log.info("replay stops: episodes stored by actor %s",
@@ -461,6 +488,8 @@ class ReplayService:
             bus.reply(p.query, encode("busy", {"waited_s": 0.0}))
         if self.store is not None:
             self.checkpoint(background=False)
+            if self.syncer is not None:
+                self.syncer.close()
             self.store.close()
         self.inbox.close()
         bus.undeclare_all([self.metrics_pub, self.token])

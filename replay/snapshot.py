@@ -9,8 +9,9 @@ rename), straight into the file: no copy of B_o in memory.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -36,8 +37,30 @@ def save(path: Path, state: dict[str, Any]) -> int:
     meta: dict[str, Any] = {}
     _flatten(state, "", arrays, meta)
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    atomic_write(path, lambda fh: _savez(fh, arrays))
     return path.stat().st_size
+
+
+WRITE_CHUNK = 1 << 20
+"""Bytes per write of an array into the checkpoint (see `_savez`)."""
+
+
+def _savez(fh: BinaryIO, arrays: dict[str, np.ndarray]) -> None:
+    """What `np.savez` writes (an uncompressed zip of .npy files, read back by `np.load`),
+    from each array's own memory in 1 MB writes. np.savez copies each array to bytes in 16 MB
+    chunks while it holds the GIL: beside the replay's serve thread (the checkpoint writer
+    is a thread of it) that held the serve loop for up to 60 ms on busy cores (HandReach,
+    docs/scaling.md); a write and its CRC release the GIL."""
+    with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            if not arr.flags.c_contiguous:  # (np.ascontiguousarray would make a 0-d one 1-d)
+                arr = arr.copy(order="C")
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as out:
+                np.lib.format.write_array_header_1_0(
+                    out, np.lib.format.header_data_from_array_1_0(arr))
+                raw = memoryview(arr.reshape(-1).view(np.uint8))
+                for start in range(0, len(raw), WRITE_CHUNK):
+                    out.write(raw[start:start + WRITE_CHUNK])
 
 
 NOT_A_CHECKPOINT = ("it is not a checkpoint the replay wrote (a zip of numpy arrays with a "

@@ -124,3 +124,24 @@ def test_a_replay_checkpoint_that_is_no_checkpoint_is_named_so_never_with_unsafe
     message = str(info.value)
     assert "replay.npz" in message and "pickle" not in message.lower()
     assert snapshot.NOT_A_CHECKPOINT in message and "\n" not in message
+
+
+def test_replay_snapshot_round_trips_every_kind_of_array(tmp_path) -> None:
+    """The checkpoint's own zip writer (1 MB writes, replay/snapshot.py) reads back with
+    np.load as np.savez's did: 0-d, empty, bool, non-contiguous, and several chunks long."""
+    import numpy as np
+
+    from bher.replay import snapshot
+
+    big = np.random.default_rng(0).normal(size=(3, (1 << 20) // 4 + 7)).astype(np.float32)
+    state = {"core": {"zero_d": np.array(3.5), "empty": np.zeros((0, 3), np.float32),
+                      "mask": np.array([True, False, True]),
+                      "strided": np.arange(40, dtype=np.int64).reshape(5, 8)[:, ::3],
+                      "big": big},
+             "count": 7, "rng": {"state": 1}}
+    snapshot.save(tmp_path / "replay.npz", state)
+    back = snapshot.load(tmp_path / "replay.npz")
+    for name, arr in state["core"].items():
+        got = back["core"][name]
+        assert got.shape == arr.shape and got.dtype == arr.dtype and np.array_equal(got, arr)
+    assert back["count"] == 7 and back["rng"] == {"state": 1}

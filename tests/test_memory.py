@@ -51,7 +51,8 @@ print((peak() - before) / 1024)
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=120, check=True).stdout
-    # numpy's zip writer buffers 16 MiB an array; a copy of the arrays would be 31 MiB more
-    assert float(out) < 24.0, f"the checkpoint raised the peak RSS by {out.strip()} MiB"
+    # the writer hands the file 1 MiB at a time (np.savez buffered 16 MiB an array); a copy
+    # of the arrays would be 31 MiB more
+    assert float(out) < 8.0, f"the checkpoint raised the peak RSS by {out.strip()} MiB"
     state = snapshot.load(tmp_path / "replay.npz")
     assert state["core"]["original"]["o"].shape == (2000, 51, 40) and state["n"] == 1

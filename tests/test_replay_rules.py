@@ -113,6 +113,35 @@ def test_parked_minibatches_go_out_in_the_order_they_were_asked_for() -> None:
     assert parking.holds("sample") is False
 
 
+def test_a_retry_stopped_at_its_deadline_keeps_the_rest_parked_in_order(monkeypatch) -> None:
+    """[s1, i1, s2, i2]: s1 cannot go yet, i1 is served, then the deadline passes. The next
+    retry must still see s1 before s2 (none overtakes an older minibatch request) and i2."""
+    parking = Parking(10, park_s=60.0)
+    now = time.monotonic()
+    for kind, name in (("sample", "s1"), ("insert", "i1"), ("sample", "s2"),
+                       ("insert", "i2")):
+        parking.park(Parked(kind, None, name, now))
+    served: list[str] = []
+    clock = {"deadline_passed": False, "open": False}
+
+    def serve(p: Parked) -> bool:
+        if p.kind == "sample" and not clock["open"]:
+            return False
+        served.append(p.req)
+        clock["deadline_passed"] = True  # the first item served uses the turn up
+        return True
+
+    real = time.monotonic
+    with monkeypatch.context() as m:  # a clock past the deadline once the first is served
+        m.setattr(time, "monotonic",
+                  lambda: real() + (3600.0 if clock["deadline_passed"] else 0.0))
+        assert parking.retry(serve, deadline=real() + 60.0) == []
+    assert served == ["i1"] and parking.cut_short and len(parking) == 3
+    clock["open"] = True
+    assert parking.retry(serve) == [] and served == ["i1", "s1", "s2", "i2"]
+    assert not parking.cut_short and len(parking) == 0
+
+
 def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_path) -> None:
     """The background checkpoint writes B_o's arrays as they live: inserts stored while it is
     written overwrite slots (here the ring wraps) that replaying the log past the checkpoint

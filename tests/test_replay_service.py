@@ -442,3 +442,39 @@ def test_a_log_record_that_is_not_an_insert_stops_the_restart_naming_its_file(
     log.close()
     with pytest.raises(ValueError, match=r"seg-00000000\.log.* byte 0.*not an insert"):
         _point_server(client, data)
+
+
+def test_a_slow_fsync_holds_its_replies_not_the_serve_loop(client, tmp_path,
+                                                            monkeypatch) -> None:
+    """The episode log's fsync runs in the syncer's thread: while a disk takes its time, the
+    serve loop goes on (here: it answers stats, and has stored the insert), and the insert's
+    acknowledgement waits until its record is durable."""
+    import bher.replay.episode_log as episode_log
+
+    gate, real_fsync = threading.Event(), os.fsync
+    gate.set()
+
+    def slow_fsync(fd: int) -> None:
+        gate.wait(30)
+        real_fsync(fd)
+
+    server = _point_server(client, tmp_path / "data")
+    monkeypatch.setattr(episode_log.os, "fsync", slow_fsync)
+    close = _serve_in_thread(server)
+    s = client()
+    try:
+        gate.clear()  # the disk stalls from here
+        acks: list[dict] = []
+        sender = threading.Thread(target=lambda: acks.append(_ask(
+            s, Keys("t").insert("a"), encode_insert("a", "i", 0, [0, 1],
+                                                    _episodes(server.spec, 2), 0))))
+        sender.start()
+        wait_for(lambda: _stats(s)["inserted_episodes"] == 2, 3, "the insert stored")
+        assert acks == []  # stored, and not acknowledged before its fsync
+        gate.set()
+        sender.join(10)
+        assert acks and acks[0]["type"] == "insert_ok" and acks[0]["stored"] == 2
+        assert _stats(s)["log_syncs"] >= 1
+    finally:
+        gate.set()
+        close()
