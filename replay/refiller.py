@@ -30,8 +30,9 @@ import torch
 from bher.common.types import Transitions
 from bher.replay.scorer import VarianceScorer, score
 
-CHUNK = 8192
-"""Rows the caller draws per slice (HandReach: about 5 MB, a few ms)."""
+CHUNK = 4096
+"""Rows the caller draws per slice (HandReach: about 2.5 MB, a few ms; 10 ms and more on
+cores busy with actors, which the serve loop's turn waits for)."""
 
 
 class Scored(NamedTuple):

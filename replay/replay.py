@@ -263,7 +263,11 @@ class Replay:
                        "critic_version": self.scorer.version}
 
     def _refill_async(self) -> None:
-        self.poll()
+        # a refill the scorers finished goes in first; the slices of one under way, and of
+        # the one begun here, are drawn by the caller's `poll` (the serve loop draws one per
+        # turn), never inside a minibatch request: a draw of 8 192 HandReach rows took 10-25
+        # ms on busy cores, and a request that began a refill drew up to two
+        self.poll(draw=False)
         if not self.core.refill_owed or (self.refiller is not None and self.refiller.busy):
             return
         if self.refilled_version == self.scorer.version and self.core.her.size > 0:
@@ -278,7 +282,6 @@ class Replay:
         if n is not None:
             self._pending_due = due - self.core.refill_due
             self.refiller.begin(n)
-            self._draw_slice()
 
     def _draw_slice(self) -> None:
         """The next slice of the refill under way, drawn here and handed to the scorers."""
@@ -299,13 +302,14 @@ class Replay:
         self.refill_wall_s_last = wall_s
         self.refill_wall_s_max = max(self.refill_wall_s_max, wall_s)
 
-    def poll(self, wait: bool = False) -> bool:
-        """Draw the next slice of a refill under way (with `wait`, all of them), and push a
-        refill that the scorer threads have finished into B_h (with `wait`, after waiting for
-        it); True if one was pushed."""
+    def poll(self, wait: bool = False, draw: bool = True) -> bool:
+        """Draw the next slice of a refill under way (with `wait`, all of them; with `draw`
+        False, none), and push a refill that the scorer threads have finished into B_h (with
+        `wait`, after waiting for it); True if one was pushed."""
         if self.refiller is None:
             return False
-        self._draw_slice()
+        if draw:
+            self._draw_slice()
         while wait and self.drawing:
             self._draw_slice()
         done = self.refiller.poll(wait)

@@ -193,8 +193,8 @@ def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_
 
 def test_a_refill_is_drawn_in_slices_and_every_slice_scored_by_the_refill_s_critic(
         monkeypatch) -> None:
-    """The serve thread draws a refill a slice at a time (`poll` each turn of its loop); the
-    scorers score every slice with the critic the refill began with; B_h takes the whole."""
+    """The serve thread draws a refill a slice at a time (`poll` each turn of its loop, never
+    inside a minibatch request); the scorers score every slice with the critic the refill began with; B_h takes the whole."""
     import bher.replay.replay as replay_module
     from bher.common.types import Transitions
 
@@ -203,8 +203,10 @@ def test_a_refill_is_drawn_in_slices_and_every_slice_scored_by_the_refill_s_crit
     try:
         for seq in range(2):
             replay.store(_req(spec, seq))
-        assert replay.sample(K, 4) is None and replay.drawing  # one slice drawn so far
-        slices = 1
+        # the request begins the refill and draws nothing of it: every slice is the loop's
+        assert replay.sample(K, 4) is None and replay.drawing
+        assert replay.refiller.wanted == replay.cfg.refill()
+        slices = 0
         while replay.drawing:
             replay.poll()
             slices += 1
