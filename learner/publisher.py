@@ -11,9 +11,9 @@ anyway, since the learner cannot start cycle c + 1 before the actors have played
 with version c.
 `flush` waits until everything offered is out (before the learner announces the end).
 
-This is the one pattern for work beside a component's loop (as the replay's scorer threads and
-checkpoint writer): a worker thread owned by the component, fed by the loop, never reading
-the component's state, and stopped by its `close`.
+This is the one pattern for work beside a component's loop (as the replay's scorer threads,
+checkpoint writer and syncer): a worker thread owned by the component, fed by the loop,
+never reading the component's state, and stopped by its `close`.
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ began with. Once every slice is in and scored, the caller pushes the arrays into
 (`poll`, `HERBuffer.push` adopts them: no copy). torch releases the GIL in its kernels, so W
 threads score on W cores. Pure algorithm: no bus.
 
-This is the one pattern for work beside a component's loop (the learner's weights publisher
-and the replay's checkpoint writer are the others): a worker thread owned by the component,
-fed by the loop, never reading the component's state, and stopped by its `close`.
+This is the one pattern for work beside a component's loop (the learner's weights publisher,
+the replay's checkpoint writer and its syncer are the others): a worker thread owned by the
+component, fed by the loop, never reading the component's state, and stopped by its `close`.
 """
 
 from __future__ import annotations

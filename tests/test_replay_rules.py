@@ -194,7 +194,8 @@ def test_a_checkpoint_of_live_b_o_restores_exactly_once_the_log_is_replayed(tmp_
 def test_a_refill_is_drawn_in_slices_and_every_slice_scored_by_the_refill_s_critic(
         monkeypatch) -> None:
     """The serve thread draws a refill a slice at a time (`poll` each turn of its loop, never
-    inside a minibatch request); the scorers score every slice with the critic the refill began with; B_h takes the whole."""
+    inside a minibatch request); the scorers score every slice with the critic the refill
+    began with; B_h takes the whole."""
     import bher.replay.replay as replay_module
     from bher.common.types import Transitions
 
