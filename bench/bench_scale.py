@@ -244,6 +244,11 @@ class Learner:
             self.publisher: Any = WeightsPublisher(self.pubs)
         except ImportError:  # a checkout from before it: the puts on the learner's thread
             self.publisher = None
+        try:
+            from bher.learner.publisher import Snapshots
+            self.snapshots: Any = Snapshots()
+        except ImportError:
+            self.snapshots = None
         self.publish_ms: list[float] = []  # the learner's loop, per publication
         self.publish_cpu_ms: list[float] = []  # of which the learner thread's own CPU time
         # and the thread's page faults, waits (voluntary switches: a lock, the GIL) and
@@ -276,7 +281,13 @@ class Learner:
         def copy(d: dict[str, Any]) -> dict[str, Any]:
             return {k: v.clone() for k, v in d.items()}
 
-        actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
+        release = None
+        if self.snapshots is not None:  # as the learner: copies from its pool
+            (actor, critic, norm), release = self.snapshots.take(
+                [a.actor_state(), a.critic_state(), a.norm_state()])
+        else:  # a checkout from before it: a clone of every tensor
+            actor, critic, norm = (copy(a.actor_state()), copy(a.critic_state()),
+                                   copy(a.norm_state()))
 
         def encode() -> list[bytes]:  # as the learner: on the publisher's thread where it has one
             parts = [encode_weights("policy", version, 0, params,
@@ -287,7 +298,10 @@ class Learner:
 
         self.published[self.version] = time.time()
         if self.publisher is not None:
-            self.publisher.offer(encode)
+            if release is not None:
+                self.publisher.offer(encode, release)
+            else:
+                self.publisher.offer(encode)
         else:
             for pub, payload in zip(self.pubs, encode(), strict=True):
                 pub.put(payload)

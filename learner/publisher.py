@@ -25,6 +25,8 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import torch
+
 log = logging.getLogger("bher.learner")
 
 
@@ -33,7 +35,8 @@ class WeightsPublisher:
         """`publishers`: Zenoh publishers (anything with `put(bytes)`), one per message of a
         version (policy, critic)."""
         self.publishers, self.every = list(publishers), every
-        self._queue: deque[Callable[[], Sequence[bytes]]] = deque()
+        self._queue: deque[tuple[Callable[[], Sequence[bytes]],
+                                 Callable[[], None] | None]] = deque()
         self._cv = threading.Condition()
         self._in_flight = False
         self._closed = False
@@ -44,17 +47,22 @@ class WeightsPublisher:
         self._thread = threading.Thread(target=self._run, name="bher-publish", daemon=True)
         self._thread.start()
 
-    def offer(self, encode: Callable[[], Sequence[bytes]]) -> None:
+    def offer(self, encode: Callable[[], Sequence[bytes]],
+              release: Callable[[], None] | None = None) -> None:
         """One version: `encode()` gives its messages, in the publishers' order (called on the
         publisher's thread, and not at all for a version superseded before it went out);
-        returns at once."""
+        `release()` is called once `encode` has run or the version was dropped (the copy it
+        encodes from can be used again: `Snapshots`). Returns at once."""
         with self._cv:
             if self._closed:
                 raise RuntimeError("the weights publisher is closed")
             if not self.every and self._queue:  # an older version not sent yet: superseded
                 self.dropped += len(self._queue)
+                for _, dropped in self._queue:
+                    if dropped is not None:
+                        dropped()
                 self._queue.clear()
-            self._queue.append(encode)
+            self._queue.append((encode, release))
             self._cv.notify_all()
 
     def _run(self) -> None:
@@ -63,11 +71,15 @@ class WeightsPublisher:
                 self._cv.wait_for(lambda: self._queue or self._closed)
                 if not self._queue:
                     return  # closed, and everything sent
-                encode = self._queue.popleft()
+                encode, release = self._queue.popleft()
                 self._in_flight = True
             t0 = time.perf_counter()
             try:
-                payloads = list(encode())
+                try:
+                    payloads = list(encode())
+                finally:
+                    if release is not None:
+                        release()
                 if len(payloads) != len(self.publishers):
                     raise ValueError(f"{len(payloads)} messages for {len(self.publishers)} "
                                      "publishers")
@@ -95,3 +107,37 @@ class WeightsPublisher:
             self._closed = True
             self._cv.notify_all()
         self._thread.join(timeout)
+
+
+class Snapshots:
+    """The copies of the weights the learner hands to the publisher, from a pool: a copy the
+    publisher has encoded (or dropped) is filled again in place, with one `_foreach_copy_`.
+    Cloning every tensor cost the update loop a fresh 4.8 MB (FetchReach's policy and
+    critic: page faults) and a GIL release and reacquisition per tensor, each a chance to
+    wait for the publisher thread (docs/scaling.md, the publish stall). The pool holds as
+    many copies as are in use at once: being filled, queued, being encoded."""
+
+    def __init__(self) -> None:
+        self._free: list[list[dict[str, torch.Tensor]]] = []
+        self._lock = threading.Lock()
+        self.allocated = 0
+
+    def take(self, states: Sequence[dict[str, torch.Tensor]]
+             ) -> tuple[list[dict[str, torch.Tensor]], Callable[[], None]]:
+        """A copy of `states` as they are now, and the function that gives it back."""
+        with self._lock:
+            copy = self._free.pop() if self._free else None
+        with torch.no_grad():
+            if copy is None or any(d.keys() != c.keys() for d, c in zip(states, copy,
+                                                                         strict=True)):
+                copy = [{k: v.detach().clone() for k, v in d.items()} for d in states]
+                self.allocated += 1
+            else:
+                # one call for all of them: each torch call releases the GIL and takes it back
+                torch._foreach_copy_([dst[k] for src, dst in zip(states, copy, strict=True)
+                                      for k in src], [v for src in states for v in src.values()])
+
+        def release() -> None:
+            with self._lock:
+                self._free.append(copy)
+        return copy, release

@@ -43,7 +43,7 @@ from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
 from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
-from bher.learner.publisher import WeightsPublisher
+from bher.learner.publisher import Snapshots, WeightsPublisher
 
 log = logging.getLogger("bher.learner")
 
@@ -80,6 +80,7 @@ class LearnerService:
         # encodes, the update loop takes the GIL back after each kernel within 0.5 ms, not 5
         shorten_switch_interval()
         self.publisher = WeightsPublisher([*self.pub_parts, self.pub_policy, self.pub_critic])
+        self.snapshots = Snapshots()
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
@@ -135,11 +136,9 @@ class LearnerService:
 
     def _encode_and_offer(self, epoch: int) -> None:
         a, version, instance = self.agent, self.version, self.instance
-
-        def copy(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-            return {k: v.clone() for k, v in d.items()}  # the next update changes them
-
-        actor, critic, norm = copy(a.actor_state()), copy(a.critic_state()), copy(a.norm_state())
+        # a copy: the next update changes them (from the pool the publisher gives back to)
+        (actor, critic, norm), release = self.snapshots.take(
+            [a.actor_state(), a.critic_state(), a.norm_state()])
 
         def encode() -> list[bytes]:  # on the publisher's thread
             # the critic's reader (the replay) holds the statistics: they never go back to it
@@ -149,7 +148,7 @@ class LearnerService:
             return [*parts, encode_weights("policy", version, epoch, actor, norm, instance),
                     encode_weights("critic", version, epoch, critic, {}, instance)]
 
-        self.publisher.offer(encode)
+        self.publisher.offer(encode, release)
         self._published_at = time.monotonic()
 
     # -- training -----------------------------------------------------------------------------

@@ -77,3 +77,37 @@ def test_a_learner_with_no_replay_anywhere_says_it_waits_for_the_replay(
     said = [r.getMessage() for r in caplog.records]
     assert any("waiting for the replay" in m for m in said), said
     assert not any("warm-up episodes" in m for m in said), said
+
+
+def test_a_dropped_or_encoded_version_gives_its_copy_back_and_the_pool_copies_exactly() -> None:
+    import torch
+
+    from bher.learner.publisher import Snapshots
+
+    snaps = Snapshots()
+    w = {"a": torch.randn(3, 4, requires_grad=True), "b": torch.tensor(2.0)}
+    (first,), give_back = snaps.take([w])
+    assert first["a"] is not w["a"] and torch.equal(first["a"], w["a"])
+    with torch.no_grad():
+        w["a"].add_(1.0)  # the next update: the copy keeps what it was
+    assert not torch.equal(first["a"], w["a"])
+    link = SlowLink()
+    link.gate.set()
+    pub = WeightsPublisher([link])
+    given: list[int] = []
+    pub.offer(lambda: [b"v0"], lambda: (give_back(), given.append(0)))
+    assert pub.flush(10) and given == [0]  # encoded: its copy is free again
+    (again,), give_back = snaps.take([w])
+    assert again is first and torch.equal(again["a"], w["a"]) and snaps.allocated == 1
+    assert not again["a"].requires_grad and torch.equal(again["b"], w["b"])
+    # a version superseded before it went out gives its copy back too, unencoded
+    link.gate.clear()
+    pub.offer(lambda: [b"v1"])
+    assert link.entered.wait(5)
+    encoded: list[int] = []
+    pub.offer(lambda: (encoded.append(2), [b"v2"])[1], lambda: given.append(2))
+    pub.offer(lambda: [b"v3"], lambda: given.append(3))
+    assert given == [0, 2] and encoded == []
+    link.gate.set()
+    assert pub.flush(10) and given == [0, 2, 3]
+    pub.close()
