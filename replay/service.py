@@ -365,7 +365,9 @@ class ReplayService:
                 self.stall_max_s = took
                 self.stall_parts = {k: round(v * 1e3, 1) for k, v in turn.items() if v > 5e-4}
                 self.stall_parts["requests handled"] = handled
-                self.stall_parts[f"slowest request ({slowest[1]})"] = round(slowest[0] * 1e3, 1)
+                if slowest[1]:
+                    self.stall_parts[f"slowest request ({slowest[1]})"] = round(
+                        slowest[0] * 1e3, 1)
                 # of it, the thread's own CPU; the rest it waited: for the disk or the GIL
                 # (voluntary switches) or for a core (preemptions)
                 self.stall_parts.update(ThreadUsage.now().since(usage_from))
