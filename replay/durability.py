@@ -78,7 +78,7 @@ class Durability:
     def flushed(self) -> LogPosition:
         """Where the log ends now, everything up to it handed to the kernel: what a
         `sync_to` of it (in the replay's syncer thread) makes durable."""
-        return self.log.flushed()
+        return self.log.position()
 
     def sync_to(self, pos: LogPosition) -> None:
         self.log.sync_to(pos)

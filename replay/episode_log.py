@@ -226,7 +226,7 @@ class EpisodeLog:
     def rotate(self) -> None:
         """Start a new segment (the checkpoint does, so that the older ones can go)."""
         with self._lock:
-            self._sync_to(self.flushed())
+            self._sync_to(self.position())
             self._fh.close()
             self._segment += 1
             self._fh = self._path(self._segment).open("ab")
@@ -237,16 +237,11 @@ class EpisodeLog:
         """Make everything appended so far durable (one fsync for the batch), then move the
         acknowledged mark past it."""
         with self._lock:
-            self._sync_to(self.flushed())
+            self._sync_to(self.position())
 
-    def flushed(self) -> LogPosition:
-        """Everything appended so far handed to the kernel (not yet durable); where the log
-        ends. Called by the thread that appends."""
-        self._fh.flush()
-        return self._here()
 
     def sync_to(self, pos: LogPosition) -> None:
-        """Make the log durable up to `pos` (from `flushed`) and move the acknowledged mark
+        """Make the log durable up to `pos` (from `position`) and move the acknowledged mark
         to it; from any thread, also while the appending thread goes on appending (the
         replay's syncer). A position already synced (by a later sync, or by the rotation
         that closed its segment) costs nothing."""
@@ -267,7 +262,10 @@ class EpisodeLog:
         return LogPosition(self._segment, self._fh.tell())
 
     def position(self) -> LogPosition:
-        return self.flushed()
+        """Where the log ends, everything appended so far handed to the kernel (not yet
+        durable: `sync_to` it). Called by the thread that appends."""
+        self._fh.flush()
+        return self._here()
 
     def missing_from(self, pos: LogPosition) -> list[int]:
         """Segments from `pos` on that should be here and are not: a gap between the segments
@@ -292,7 +290,7 @@ class EpisodeLog:
         if seg <= self._segment:
             return
         with self._lock:
-            self._sync_to(self.flushed())
+            self._sync_to(self.position())
             self._fh.close()
             old = self._path(self._segment)
             if old.exists() and old.stat().st_size == 0:
@@ -325,7 +323,7 @@ class EpisodeLog:
 
     def close(self) -> None:
         with self._lock:
-            self._sync_to(self.flushed())
+            self._sync_to(self.position())
             self._fh.close()
             os.close(self._mark_fd)
 

@@ -21,14 +21,14 @@ def test_sync_to_marks_what_was_flushed_not_what_came_after(tmp_path) -> None:
     log = EpisodeLog(tmp_path / "log")
     for i in range(5):
         log.append(_payload(i))
-    pos = log.flushed()
+    pos = log.position()
     for i in range(5, 8):  # appended while the sync runs elsewhere: not claimed by it
         log.append(_payload(i))
     log.sync_to(pos)
     assert log._acked == pos
     log.sync_to(LogPosition(0, 1))  # an older position: already durable, the mark stays
     assert log._acked == pos
-    end = log.flushed()
+    end = log.position()
     log.close()
     again = EpisodeLog(tmp_path / "log")
     # the restart knows which records could have been answered: those before the mark
@@ -42,14 +42,14 @@ def test_sync_to_marks_what_was_flushed_not_what_came_after(tmp_path) -> None:
 def test_a_position_in_a_rotated_segment_was_synced_by_the_rotation(tmp_path) -> None:
     log = EpisodeLog(tmp_path / "log")
     log.append(_payload(0))
-    pos = log.flushed()
+    pos = log.position()
     log.rotate()  # a checkpoint's: syncs the segment it closes
     assert log._acked is not None and log._acked >= pos
     log.append(_payload(1))
     log.sync_to(pos)  # nothing to do, and no fsync of the new segment's file by mistake
-    assert log._acked < log.flushed()
-    log.sync_to(log.flushed())
-    assert log._acked == log.flushed()
+    assert log._acked < log.position()
+    log.sync_to(log.position())
+    assert log._acked == log.position()
     log.close()
 
 
