@@ -321,11 +321,11 @@ class ReplayService:
             while item is not None:
                 t_item = time.monotonic()
                 self._safe_handle(item)
-                slowest = max(slowest, (time.monotonic() - t_item, item[0]))
+                now = time.monotonic()
+                slowest = max(slowest, (now - t_item, item[0]))
                 handled += 1
                 if item[0] == "sample" and not first_sample:
-                    first_sample = time.monotonic()
-                now = time.monotonic()
+                    first_sample = now
                 full = handled >= 64 or now - busy_from > TURN_S or (
                     first_sample and now - first_sample > SAMPLE_BATCH_S)
                 item = None if full else self.inbox.get(0.0)
