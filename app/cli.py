@@ -12,6 +12,7 @@ import tyro
 
 from bher.app.experiment import SlurmOptions
 from bher.app.openmp import default_openmp_spin
+from bher.app.stats import REPS
 from bher.common.config.flags import (
     DEFAULT_PREFETCH,
     Config,
@@ -355,8 +356,9 @@ class PlotArgs:
     mean with CIs, and P(X > Y) for the same pairs; 0: not."""
     no_stats: Annotated[bool, Flag] = False
     """Draw the figure only: no tables (the statistics take a while on a large grid)."""
-    reps: int = 2000
-    """Bootstrap resamples of every confidence interval."""
+    reps: int = REPS
+    """Bootstrap resamples of every confidence interval (with 10 runs a side the CI ends move
+    by at most 0.01 across bootstrap seeds at 10 000; fewer resamples run faster)."""
     seed: int = 0
     """numpy seed of the bootstraps (the same seed, the same tables)."""
     robust_seeds: Annotated[int, tyro.conf.arg(metavar="N")] = 10

@@ -20,6 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from bher.app.stats import REPS  # noqa: E402
+
 
 @dataclass
 class RunData:
@@ -96,7 +98,7 @@ def _groups(runs: list[RunData]) -> dict[str, dict[str, list[RunData]]]:
 BAND = "shaded: 95% CI of the mean\n(stratified bootstrap, rliable)"
 
 
-def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int = 2000,
+def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int = REPS,
               seed: int = 0, coverage: bool = False) -> Path:
     """One panel per environment, one line per label: the mean over seeds per epoch with a
     shaded 95% CI band, of the success rate (or, with `variance`, B_h's Q variance by origin;
@@ -136,7 +138,7 @@ def plot_runs(runs: list[RunData], out: Path, variance: bool = False, reps: int 
     return out
 
 
-def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, seed: int = 0,
+def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = REPS, seed: int = 0,
                compare: list[str] | None = None, final: int = 0,
                seeds: int | None = None) -> str:
     """Markdown: the per-group scores (IQM and mean with CIs) and the paper's comparisons (or
@@ -181,7 +183,7 @@ def statistics(runs: list[RunData], threshold: float = 0.9, reps: int = 2000, se
     return "\n".join(parts)
 
 
-def coverage_statistics(runs: list[RunData], reps: int = 2000, seed: int = 0,
+def coverage_statistics(runs: list[RunData], reps: int = REPS, seed: int = 0,
                         compare: list[str] | None = None, seeds: int | None = None) -> str:
     """Markdown for Appendix D (`stats.coverage_tables`) over the runs that recorded their goal
     coverage (runs from before it have no goal_cells column and are left out, and said so);

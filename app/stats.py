@@ -41,6 +41,9 @@ import numpy as np
 Score = Literal["auc", "epochs"]
 SCORES: tuple[Score, ...] = ("auc", "epochs")
 CI_SIZE = 0.95
+REPS = 10_000
+"""Bootstrap resamples of every CI. Measured on the 10-seed grid: with 10 runs a side a CI end
+moves by at most 0.01 across bootstrap seeds at 10 000 resamples, by up to 0.04 at 2 000."""
 
 
 @dataclass(frozen=True)

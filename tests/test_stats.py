@@ -227,3 +227,35 @@ def test_a_verdict_that_flips_with_the_bootstrap_seed_is_marked_borderline() -> 
         assert said.startswith({1: "x higher", 0: "not separable", -1: "y higher"}[sides[0]])
         seen.add(e.borderline)
     assert seen == {True, False}  # the shifts above give both kinds
+
+
+
+def test_the_default_resamples_hold_ci_ends_to_a_hundredth() -> None:
+    """At the default `--reps` each CI end of P(X > Y) stays within 0.01 (one step of P with 10
+    runs a side) across bootstrap seeds 0-9, on committed runs: Reacher bher against her-8x, 10
+    seeds each, the three scores of the tables. At the old default, 2 000, the high end of
+    mean success moved by 0.04."""
+    import csv
+    from pathlib import Path
+
+    grid = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper" / "Reacher"
+
+    def scores(variant: str) -> tuple[dict[stats.Score, list[float]], list[float]]:
+        runs = [[float(r["success_rate"]) for r in csv.DictReader(f.open())]
+                for f in sorted((grid / variant).glob("seed*/metrics.csv"))]
+        assert len(runs) == 10
+        per = [stats.run_scores(r, 0.9) for r in runs]
+        return ({"auc": [p.auc for p in per], "epochs": [float(p.epochs) for p in per]},
+                [stats.final_score(r, 10) for r in runs])
+
+    (x, fx), (y, fy) = scores("bher"), scores("her-8x")
+    ends: dict[str, list[stats.Estimate]] = {"auc": [], "epochs": [], "final": []}
+    for seed in range(10):
+        both = stats.improvement(x, y, stats.REPS, seed, seeds=1)
+        ends["auc"].append(both["auc"])
+        ends["epochs"].append(both["epochs"])
+        ends["final"].append(stats.final_improvement(fx, fy, stats.REPS, seed, seeds=1))
+    for score, es in ends.items():
+        for end in ("low", "high"):
+            values = [getattr(e, end) for e in es]
+            assert max(values) - min(values) <= 0.01 + 1e-9, (score, end, values)
