@@ -53,12 +53,13 @@ SUBSCRIBER = r"""
 import json, sys, threading, time, zenoh
 endpoint, keys, subs = sys.argv[1], sys.argv[2].split(","), int(sys.argv[3])
 expected = int(sys.argv[4]) * len(keys)
+shm = sys.argv[6]
 def session():
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/shared_memory/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", shm)
     return zenoh.open(c)
 got, lock, done = [], threading.Lock(), threading.Event()
 def on_sample(sample):
@@ -137,8 +138,10 @@ class Layout:
         self.procs.append(p)
         return p
 
-    def router(self, host: str, *connect: str) -> None:
-        args = ["-m", "bher.app.router", "--no-shm", "--listen", f"tcp/0.0.0.0:{PORT}"]
+    def router(self, host: str, *connect: str, shm: bool = False) -> None:
+        args = ["-m", "bher.app.router", "--listen", f"tcp/0.0.0.0:{PORT}"]
+        if not shm:
+            args.append("--no-shm")
         for c in connect:
             args += ["--connect", c]
         p = self.start(host, f"router-{host}", *args)
@@ -180,12 +183,13 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
     try:
         run.router("a")
         if layout == "per-host":
-            for h in remote:
-                run.router(h, a)
+            for h in remote:  # A's router has it off: nothing crosses A's link through it
+                run.router(h, a, shm=args.local_shm)
         endpoint = {h: f"tcp/127.0.0.1:{PORT}" if layout == "per-host" else a for h in remote}
         subs = [run.start(h, f"subs-{h}-{layout}", "-c", SUBSCRIBER, endpoint[h],
                           ",".join(key(p) for p in follows[h]), str(args.subscribers),
-                          str(args.publications), "120")
+                          str(args.publications), "120",
+                          "true" if args.local_shm and layout == "per-host" else "false")
                 for h in remote]
         pub = run.start("a", f"pub-{layout}", "-c", PUBLISHER, a,
                         ",".join(key(p) for p in sent_parts),
@@ -236,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parts", type=int, default=0, metavar="H",
                    help="publish the policy's parts; each remote host follows the trunk and H "
                         "heads (default 0: the whole message)")
+    p.add_argument("--local-shm", action="store_true",
+                   help="per-host: shared memory between each remote host's router and its "
+                        "subscribers (as on a real host); A's router keeps it off, so A's link "
+                        "still carries every byte")
     p.add_argument("--json", action="store_true", help="one JSON line per layout")
     args = p.parse_args(argv)
     if args.remote_hosts < 1 or args.subscribers < 1 or args.publications < 1:
