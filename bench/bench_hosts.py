@@ -14,12 +14,16 @@ one run:
 With `--parts H` a publication is the policy as the learner also publishes it, in parts (the
 trunk with the normalizer and each head, `weights/policy/<part>`), and remote host i's
 subscribers follow the trunk and H heads of their own (heads i*H to i*H + H - 1, mod K), as
-actors playing those heads do; without it, the whole message.
+actors playing those heads do (`--spread`: subscriber s of each host the trunk and heads s*H ..,
+so that a host's subscribers between them follow every head); without it, the whole message.
+`--local-shm` turns on shared memory between each remote host's router and its subscribers, as
+on a real host (A's router keeps it off, so every byte to a remote host crosses A's link).
 
 Bytes are A's veth link's transmit counter over the publications (the weights, and every other
 byte A sends meanwhile: Zenoh's keep-alives, declarations). Latency is from the put to each
 subscriber's receipt (the namespaces share one clock), over publications x subscribers samples
-(x the parts each follows).
+(x the parts each follows), and per version from its first message's put to its last message at
+its last subscriber.
 
     python bench/bench_hosts.py                       # 2 remote hosts x 16 subscribers, 100 puts
     python bench/bench_hosts.py --remote-hosts 2 --subscribers 128 --publications 100
@@ -47,12 +51,13 @@ from netns import Network, ip, why_no_namespaces  # noqa: E402
 SUBNET = "10.232.0"
 PORT = 7447
 
-# A subscriber host: SUBS client sessions on one endpoint, each following the weights key;
-# each receipt's (publication index, put time, receipt time) goes to stdout at the end.
+# A subscriber host: SUBS client sessions on one endpoint, each following the weights keys;
+# each receipt's (session, publication index, put time, receipt time) goes to stdout at the end.
 SUBSCRIBER = r"""
 import json, sys, threading, time, zenoh
-endpoint, keys, subs = sys.argv[1], sys.argv[2].split(","), int(sys.argv[3])
-expected = int(sys.argv[4]) * len(keys)
+endpoint, subs = sys.argv[1], int(sys.argv[3])
+sets = [ks.split(",") for ks in sys.argv[2].split("|")]  # session j follows sets[j % len]
+expected = int(sys.argv[4]) * len(sets[0])
 shm = sys.argv[6]
 def session():
     c = zenoh.Config()
@@ -62,15 +67,16 @@ def session():
     c.insert_json5("transport/shared_memory/enabled", shm)
     return zenoh.open(c)
 got, lock, done = [], threading.Lock(), threading.Event()
-def on_sample(sample):
+def on_sample(j, sample):
     now = time.time()
     i, sent = sample.attachment.to_string().split(",")
     with lock:
-        got.append((int(i), float(sent), now))
+        got.append((j, int(i), float(sent), now))
         if len(got) >= subs * expected:
             done.set()
 sessions = [session() for _ in range(subs)]
-subscribers = [s.declare_subscriber(key, on_sample) for s in sessions for key in keys]
+subscribers = [s.declare_subscriber(key, lambda x, j=j: on_sample(j, x))
+               for j, s in enumerate(sessions) for key in sets[j % len(sets)]]
 print("ready", flush=True)
 done.wait(float(sys.argv[5]))
 print(json.dumps(got), flush=True)
@@ -170,10 +176,14 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
     remote = [h for h in addresses if h != "a"]
     if args.parts:  # the publisher sends every part; host i follows the trunk and its heads
         sent_parts = [p for p in files if p]
-        follows = {h: [TRUNK, *(head_part((i * args.parts + j) % args.heads)
-                                for j in range(args.parts))] for i, h in enumerate(remote)}
+        follows = {h: [[TRUNK, *(head_part((i * args.parts + j) % args.heads)
+                                 for j in range(args.parts))]] for i, h in enumerate(remote)}
+        if args.spread:  # a host's session s follows heads s*H .. s*H + H - 1 (mod K)
+            follows = {h: [[TRUNK, *(head_part((s * args.parts + j) % args.heads)
+                                     for j in range(args.parts))] for s in range(args.heads)]
+                       for h in remote}
     else:
-        sent_parts, follows = [""], {h: [""] for h in remote}
+        sent_parts, follows = [""], {h: [[""]] for h in remote}
 
     def key(part: str) -> str:
         return keys.policy_part(part) if part else keys.policy_weights
@@ -187,7 +197,8 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
                 run.router(h, a, shm=args.local_shm)
         endpoint = {h: f"tcp/127.0.0.1:{PORT}" if layout == "per-host" else a for h in remote}
         subs = [run.start(h, f"subs-{h}-{layout}", "-c", SUBSCRIBER, endpoint[h],
-                          ",".join(key(p) for p in follows[h]), str(args.subscribers),
+                          "|".join(",".join(key(p) for p in f) for f in follows[h]),
+                          str(args.subscribers),
                           str(args.publications), "120",
                           "true" if args.local_shm and layout == "per-host" else "false")
                 for h in remote]
@@ -205,25 +216,44 @@ def measure(net: Network, addresses: dict[str, str], layout: str, args: argparse
         pub.stdin.write("go\n")
         pub.stdin.flush()
         pub.stdout.readline()  # "sent"
-        receipts = []
-        for p in subs:
+        receipts = []  # (host, session, publication, put time, receipt time)
+        for h, p in zip(remote, subs, strict=True):
             out = p.stdout.readline() if p.stdout else ""
-            receipts += json.loads(out or "[]")
+            receipts += [(h, *r) for r in json.loads(out or "[]")]
         sent = net.bytes("a", "tx") - before
         pub.stdin.write("stop\n")
         pub.stdin.flush()
     finally:
         run.close()
     n, size = args.publications, files[""].stat().st_size  # per the whole message
-    expected = sum(len(f) for f in follows.values()) * args.subscribers * n
-    lat = np.array([(r - s) * 1e3 for _, s, r in receipts]) if receipts else np.array([np.nan])
+    expected = sum(len(f[0]) for f in follows.values()) * args.subscribers * n
+    lat = np.array([(r - s) * 1e3 for *_, s, r in receipts]) if receipts else np.array([np.nan])
+    # A version reaches a subscriber when the last of its messages does (its first put the
+    # start), and its fan-out ends at its last subscriber: per publication, over the complete.
+    first_put: dict[int, float] = {}
+    last_in: dict[tuple[str, int, int], tuple[int, float]] = {}
+    for h, j, i, s, r in receipts:
+        first_put[i] = min(first_put.get(i, s), s)
+        got, latest = last_in.get((h, j, i), (0, 0.0))
+        last_in[(h, j, i)] = (got + 1, max(latest, r))
+    per_host = {h: len(f[0]) for h, f in follows.items()}
+    done_at: dict[int, list[float]] = {}
+    for (h, _, i), (got, r) in last_in.items():
+        if got == per_host[h]:
+            done_at.setdefault(i, []).append(r)
+    subscribers = args.subscribers * len(remote)
+    fan = np.array([(max(rs) - first_put[i]) * 1e3 for i, rs in done_at.items()
+                    if len(rs) == subscribers]) if done_at else np.array([np.nan])
     return {"layout": layout, "remote_hosts": len(remote), "subscribers": args.subscribers,
             "publications": n, "payload_bytes": size, "received": len(receipts),
             "expected": expected, "link_bytes_per_publication": sent / n,
             "per_payload": sent / n / size, "per_host_payload": sent / n / size / len(remote),
             "latency_p50_ms": float(np.percentile(lat, 50)),
             "latency_p99_ms": float(np.percentile(lat, 99)), "latency_max_ms": float(lat.max()),
-            "latency_samples": len(receipts)}
+            "latency_samples": len(receipts),
+            "fanout_p50_ms": float(np.percentile(fan, 50)),
+            "fanout_p99_ms": float(np.percentile(fan, 99)), "fanout_max_ms": float(fan.max()),
+            "fanout_versions": int(np.isfinite(fan).sum())}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -240,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parts", type=int, default=0, metavar="H",
                    help="publish the policy's parts; each remote host follows the trunk and H "
                         "heads (default 0: the whole message)")
+    p.add_argument("--spread", action="store_true",
+                   help="with --parts: a host's subscribers between them follow every head "
+                        "(subscriber s the trunk and heads s*H ..), as a host's actors playing "
+                        "all K heads; without it every subscriber of host i follows host i's")
     p.add_argument("--local-shm", action="store_true",
                    help="per-host: shared memory between each remote host's router and its "
                         "subscribers (as on a real host); A's router keeps it off, so A's link "
@@ -280,22 +314,30 @@ def main(argv: list[str] | None = None) -> int:
         for row in rows:
             print(json.dumps(row))
         return 0
-    what = (f"as parts, each host following the trunk and {args.parts} heads"
+    what = (f"as parts, each subscriber following the trunk and {args.parts} heads"
+            f"{' (a host between its subscribers: every head)' if args.spread else ''}"
             if args.parts else "whole")
     print(f"{args.env} policy weights, K={args.heads}: {rows[0]['payload_bytes']:,} bytes, "
           f"sent {what}; "
           f"{args.remote_hosts} remote hosts x {args.subscribers} subscribers, "
-          f"{args.publications} publications {args.gap:g} s apart\n")
+          f"{args.publications} publications {args.gap:g} s apart; shared memory "
+          f"{'between each remote host router and its subscribers' if args.local_shm else 'off'}"
+          f"\n")
     print("| layout | received | bytes on A's link per publication | / payload | "
-          "/ (remote hosts x payload) | latency p50 ms | p99 ms | max ms |")
-    print("|---|---|---|---|---|---|---|---|")
+          "/ (remote hosts x payload) | per message: latency p50 / p99 / max ms | "
+          "per version, to its last subscriber: fan-out p50 / p99 / max ms (versions) |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['layout']} | {r['received']} of {r['expected']} | "
               f"{r['link_bytes_per_publication']:,.0f} | {r['per_payload']:.2f} | "
-              f"{r['per_host_payload']:.2f} | {r['latency_p50_ms']:.1f} | "
-              f"{r['latency_p99_ms']:.1f} | {r['latency_max_ms']:.1f} |")
-    print(f"\n(latency over publications x subscribers receipts: "
-          f"{rows[0]['latency_samples']} samples per layout)")
+              f"{r['per_host_payload']:.2f} | {r['latency_p50_ms']:.1f} / "
+              f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} | "
+              f"{r['fanout_p50_ms']:.1f} / {r['fanout_p99_ms']:.1f} / "
+              f"{r['fanout_max_ms']:.1f} ({r['fanout_versions']}) |")
+    print(f"\n(per message: over publications x subscribers x messages followed, "
+          f"{rows[0]['latency_samples']} receipts per layout; per version: from its first "
+          f"message's put to its last message at its last subscriber, over the versions every "
+          f"subscriber completed; a p99 over 100 versions is about their second largest)")
     return 0
 
 

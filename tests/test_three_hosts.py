@@ -46,7 +46,7 @@ def test_weights_cross_the_learners_link_once_per_host() -> None:
         pytest.skip(why)
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_hosts.py"),
                           "--subscribers", "4", "--publications", "8", "--gap", "0.1",
-                          "--json"], capture_output=True, text=True, timeout=240)
+                          "--local-shm", "--json"], capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = {r["layout"]: r for r in map(json.loads, out.stdout.splitlines())}
     per_host, direct = rows["per-host"], rows["direct"]
