@@ -214,7 +214,7 @@ class Learner:
     """The simulated learner: per cycle the preset's minibatches, then policy and critic."""
 
     def __init__(self, endpoint: str, env: str, publish_hz: float, publish_every: float,
-                 update_ms: float = 0.0, prefetch: int = 1) -> None:
+                 update_ms: float = 0.0, prefetch: int = 1, control: bool = True) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
         from bher.common.bus.messages import policy_parts
@@ -247,8 +247,14 @@ class Learner:
         try:
             from bher.learner.publisher import Snapshots
             self.snapshots: Any = Snapshots()
+            # a control: the same copy into a pool of its own, given back at once and never
+            # handed over, before or after the hand-over in turn; what the longest of it
+            # takes, any piece of the learner's work that size takes under this load
+            self.control: Any = Snapshots() if control else None
         except ImportError:
-            self.snapshots = None
+            self.snapshots = self.control = None
+        self.control_ms: list[float] = []
+        self.control_after: list[bool] = []  # taken after the hand-over (the publisher busy)
         self.publish_ms: list[float] = []  # the learner's loop, per publication
         self.publish_cpu_ms: list[float] = []  # of which the learner thread's own CPU time
         # and the thread's page faults, waits (voluntary switches: a lock, the GIL) and
@@ -271,9 +277,20 @@ class Learner:
         if time.monotonic() - self._published_at >= self.publish_every:
             self.publish()
 
+    def _control(self, after: bool) -> None:
+        if self.control is None:
+            return
+        a, t0 = self.agent, time.monotonic()
+        _, release = self.control.take([a.actor_state(), a.critic_state(), a.norm_state()])
+        release()
+        self.control_ms.append((time.monotonic() - t0) * 1e3)
+        self.control_after.append(after)
+
     def publish(self) -> None:
         from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
 
+        if self.version % 2 == 0:
+            self._control(after=False)
         self._published_at = time.monotonic()
         cpu0, ru0 = time.thread_time(), resource.getrusage(resource.RUSAGE_THREAD)
         a, version = self.agent, self.version
@@ -310,6 +327,8 @@ class Learner:
         ru = resource.getrusage(resource.RUSAGE_THREAD)
         self.publish_usage.append((ru.ru_minflt - ru0.ru_minflt, ru.ru_nvcsw - ru0.ru_nvcsw,
                                    ru.ru_nivcsw - ru0.ru_nivcsw))
+        if self.version % 2 == 1:
+            self._control(after=True)
         self.policy_bytes = self.policy_bytes or len(encode()[len(self.parts)])
 
     def run(self) -> None:
@@ -444,7 +463,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         if conn.recv() != "ready":
             raise RuntimeError("a worker did not start")
     learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every, args.update_ms,
-                      args.prefetch)
+                      args.prefetch, control=not args.no_control)
     learner.publish()  # version 0 before the clock starts, as the learner's start
     before = _stats(monitor)
     cpu0 = {name: _cpu(p) for name, p in procs.items()}
@@ -489,6 +508,10 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     learner.close()
     busy_window = learner.busy_s / max(time.perf_counter() - (learner.t_start or 0), 1e-9)
 
+    nan = float("nan")
+    control = list(zip(learner.control_ms[len(first):], learner.control_after[len(first):],
+                       strict=True))
+
     def stat(key: str, d: dict[str, Any] = after) -> float:
         return float(d.get(key, float("nan")))
 
@@ -508,6 +531,10 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
                                      learner.publish_cpu_ms[len(first):]),
         "pub_stall_usage": _of_longest(learner.publish_ms[len(first):],
                                        learner.publish_usage[len(first):]),
+        "control_max": max(learner.control_ms[len(first):], default=float("nan")),
+        "control_p50": _pct(learner.control_ms[len(first):], 0.5),
+        "control_before_max": max((t for t, after in control if not after), default=nan),
+        "control_after_max": max((t for t, after in control if after), default=nan),
         # stored over the measured window only (warm-up and the end's drain not counted);
         # acknowledged over the whole run of the actors, drain included
         "stored_s": (end["inserted_episodes"] - mid["inserted_episodes"]) / measured,
@@ -552,7 +579,9 @@ COLUMNS = [("N", "n", "d"), ("learner busy", "util", ".2f"), ("samples", "sample
            ("serve stall max ms", "stall_ms", ".0f"), ("checkpoint stall ms", "ckpt_ms", ".0f"),
            ("learner publish p50 ms", "pub_p50", ".2f"),
            ("learner publish max ms", "pub_stall", ".1f"),
-           ("its CPU ms", "pub_stall_cpu", ".1f")]
+           ("its CPU ms", "pub_stall_cpu", ".1f"),
+           ("control copy p50 ms", "control_p50", ".2f"),
+           ("control copy max ms", "control_max", ".1f")]
 
 
 def table(rows: list[dict[str, float]]) -> str:
@@ -597,6 +626,8 @@ def main() -> None:
     p.add_argument("--actor-nice", type=int, default=0, metavar="N",
                    help="lower the simulated actors' processes by N (nice), below the replay, "
                         "router and learner, as actors on cores of their own would be")
+    p.add_argument("--no-control", action="store_true",
+                   help="no control copy beside each hand-over (the learner's loop as it is)")
     p.add_argument("--no-persist", action="store_true", help="replay without its episode log")
     p.add_argument("--replay-args", default="", help="more bher-replay flags, space-separated")
     p.add_argument("--quick", action="store_true", help=f"N = {QUICK_ACTORS}, 5 s each")
@@ -651,7 +682,10 @@ def main() -> None:
                 faults, waits, preempted = r["pub_stall_usage"]
                 print(f"N={n:>4}: the learner's longest publish: {r['pub_stall']:.1f} ms, "
                       f"{r['pub_stall_cpu']:.1f} ms of its thread's CPU, {faults} page faults, "
-                      f"{waits} waits (a lock, the GIL), {preempted} preemptions")
+                      f"{waits} waits (a lock, the GIL), {preempted} preemptions; the same "
+                      f"copy not handed over (control): longest {r['control_max']:.1f} ms "
+                      f"({r['control_before_max']:.1f} before a hand-over, "
+                      f"{r['control_after_max']:.1f} after), p50 {r['control_p50']:.2f}")
             print(f"N={n:>4}: learner busy {r['util']:.2f}, stored {r['stored_s']:.0f} ep/s, "
                   f"ack p99 {r['ack_p99']:.1f} ms, "
                   f"sample p99 {r['sample_p99']:.1f} ms, fan-out p99 {r['fan_p99']:.1f} ms"
