@@ -101,6 +101,9 @@ class RunArgs:
     """CPU priority of the replay, the learner and the actors, N below the evaluator's, from
     zero (the same priority) to 19. Nothing waits for the evaluation: on shared cores,
     training at the same priority takes the CPU it needs, and the success rates trail it."""
+    publish_process: Annotated[bool, Flag] = False
+    """The learner encodes and puts its weights from a process of its own (bher-learner
+    --publish-process), not from a thread beside its update loop."""
 
 
 RUN = ("Run BHER as a distributed service on this machine: an in-process Zenoh router on a free "
@@ -205,7 +208,8 @@ def _run(argv: list[str]) -> int:
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
                         publish_every=args.publish_every, shm=not args.no_shm,
                         prefetch=args.prefetch, training_nice=args.training_nice,
-                        progress=not args.no_progress, preload=not args.no_preload)
+                        progress=not args.no_progress, preload=not args.no_preload,
+                        publish_process=args.publish_process)
     try:
         outcome = launcher.run()
     except RuntimeError as exc:

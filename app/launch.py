@@ -162,7 +162,7 @@ class Launcher:
                  progress: bool = True, prefetch: int = DEFAULT_PREFETCH,
                  child_args: list[str] | None = None,
                  until_success: float | None = None, preload: bool = True,
-                 training_nice: int = 10) -> None:
+                 training_nice: int = 10, publish_process: bool = False) -> None:
         if not 0 <= training_nice <= 19:  # before the run directory is made
             raise ValueError(f"training_nice must be in [0, 19], got {training_nice}")
         # an unknown name fails here, before any process starts
@@ -175,6 +175,7 @@ class Launcher:
         self.keys = Keys(run_name(self.run_dir))
         self.actors, self.sync, self.tolerance = actors, sync, tolerance
         self.publish_every = publish_every
+        self.publish_process = publish_process  # the learner's weights from a child of its own
         self.prefetch = prefetch  # the learner's minibatch requests in flight
         self.shm, self.progress = shm, progress
         self.child_args = child_args or []
@@ -216,7 +217,8 @@ class Launcher:
             Child("learner", [*py, "bher.learner.main", *common,
                               "--prefetch", str(self.prefetch),
                               *(["--publish-every", str(self.publish_every)]
-                                if self.publish_every > 0 else [])]),
+                                if self.publish_every > 0 else []),
+                              *(["--publish-process"] if self.publish_process else [])]),
             Child("evaluator", [*py, "bher.actor.main", *evaluator, "--eval"]),
         ]
         for heads in split_heads(self.cfg.agent.heads, self.actors):

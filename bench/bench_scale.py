@@ -214,7 +214,8 @@ class Learner:
     """The simulated learner: per cycle the preset's minibatches, then policy and critic."""
 
     def __init__(self, endpoint: str, env: str, publish_hz: float, publish_every: float,
-                 update_ms: float = 0.0, prefetch: int = 1, control: bool = True) -> None:
+                 update_ms: float = 0.0, prefetch: int = 1, control: bool = True,
+                 process: bool = False) -> None:
         from bher.common.bus import session as bus
         from bher.common.bus.keys import Keys
         from bher.common.bus.messages import policy_parts
@@ -233,17 +234,30 @@ class Learner:
         self.pub_parts = [bus.publisher(self.session, self.keys.policy_part(p))
                           for p in self.parts]
         self.pubs = [*self.pub_parts, self.pub_policy, self.pub_critic]
-        try:  # the learner's own: the puts on a thread of their own
-            from bher.learner.publisher import WeightsPublisher
-            try:  # and the learner's switch interval beside that thread
-                from bher.common.process import shorten_switch_interval
-                shorten_switch_interval()
-            except ImportError:
-                pass
+        self.process: Any = None
+        if process:  # bher-learner --publish-process: encoding and puts in a child
+            from bher.common.bus import session as bus_
+            from bher.learner.publish_process import PublisherProcess
 
-            self.publisher: Any = WeightsPublisher(self.pubs)
-        except ImportError:  # a checkout from before it: the puts on the learner's thread
-            self.publisher = None
+            bus.undeclare_all(self.pubs)  # the child declares the weights keys
+            a = self.agent
+            self.process = PublisherProcess(
+                bus_.BusOptions(mode="client", connect=[endpoint], multicast=False, shm=SHM),
+                self.keys.run, self.parts, self.cfg.agent.heads,
+                [a.actor_state(), a.critic_state(), a.norm_state()])
+        self.publisher: Any = None
+        if self.process is None:
+            try:  # the learner's own: the puts on a thread of their own
+                from bher.learner.publisher import WeightsPublisher
+                try:  # and the learner's switch interval beside that thread
+                    from bher.common.process import shorten_switch_interval
+                    shorten_switch_interval()
+                except ImportError:
+                    pass
+
+                self.publisher = WeightsPublisher(self.pubs)
+            except ImportError:  # a checkout from before it: the puts on the learner's thread
+                self.publisher = None
         try:
             from bher.learner.publisher import Snapshots
             self.snapshots: Any = Snapshots()
@@ -295,33 +309,38 @@ class Learner:
         cpu0, ru0 = time.thread_time(), resource.getrusage(resource.RUSAGE_THREAD)
         a, version = self.agent, self.version
 
-        def copy(d: dict[str, Any]) -> dict[str, Any]:
-            return {k: v.clone() for k, v in d.items()}
-
-        release = None
-        if self.snapshots is not None:  # as the learner: copies from its pool
-            (actor, critic, norm), release = self.snapshots.take(
-                [a.actor_state(), a.critic_state(), a.norm_state()])
-        else:  # a checkout from before it: a clone of every tensor
-            actor, critic, norm = (copy(a.actor_state()), copy(a.critic_state()),
-                                   copy(a.norm_state()))
-
-        def encode() -> list[bytes]:  # as the learner: on the publisher's thread where it has one
-            parts = [encode_weights("policy", version, 0, params,
-                                    norm if part == TRUNK else {}, "bench", part)
-                     for part, params in policy_parts(actor, self.cfg.agent.heads).items()]
-            return [*parts, encode_weights("policy", version, 0, actor, norm, "bench"),
-                    encode_weights("critic", version, 0, critic, {}, "bench")]
-
-        self.published[self.version] = time.time()
-        if self.publisher is not None:
-            if release is not None:
-                self.publisher.offer(encode, release)
-            else:
-                self.publisher.offer(encode)
+        if self.process is not None:  # the copy into shared memory is the hand-over
+            self.published[self.version] = time.time()
+            self.process.offer_states([a.actor_state(), a.critic_state(), a.norm_state()],
+                                      version, 0, "bench")
         else:
-            for pub, payload in zip(self.pubs, encode(), strict=True):
-                pub.put(payload)
+            def copy(d: dict[str, Any]) -> dict[str, Any]:
+                return {k: v.clone() for k, v in d.items()}
+
+            release = None
+            if self.snapshots is not None:  # as the learner: copies from its pool
+                (actor, critic, norm), release = self.snapshots.take(
+                    [a.actor_state(), a.critic_state(), a.norm_state()])
+            else:  # a checkout from before it: a clone of every tensor
+                actor, critic, norm = (copy(a.actor_state()), copy(a.critic_state()),
+                                       copy(a.norm_state()))
+
+            def encode() -> list[bytes]:  # as the learner: on its publisher's thread
+                parts = [encode_weights("policy", version, 0, params,
+                                        norm if part == TRUNK else {}, "bench", part)
+                         for part, params in policy_parts(actor, self.cfg.agent.heads).items()]
+                return [*parts, encode_weights("policy", version, 0, actor, norm, "bench"),
+                        encode_weights("critic", version, 0, critic, {}, "bench")]
+
+            self.published[self.version] = time.time()
+            if self.publisher is not None:
+                if release is not None:
+                    self.publisher.offer(encode, release)
+                else:
+                    self.publisher.offer(encode)
+            else:
+                for pub, payload in zip(self.pubs, encode(), strict=True):
+                    pub.put(payload)
         self.publish_ms.append((time.monotonic() - self._published_at) * 1e3)
         self.publish_cpu_ms.append((time.thread_time() - cpu0) * 1e3)
         ru = resource.getrusage(resource.RUSAGE_THREAD)
@@ -329,7 +348,9 @@ class Learner:
                                    ru.ru_nivcsw - ru0.ru_nivcsw))
         if self.version % 2 == 1:
             self._control(after=True)
-        self.policy_bytes = self.policy_bytes or len(encode()[len(self.parts)])
+        if not self.policy_bytes:
+            self.policy_bytes = len(encode_weights("policy", version, 0, a.actor_state(),
+                                                   a.norm_state(), "bench"))
 
     def run(self) -> None:
         k, b = self.cfg.agent.heads, self.cfg.batch_size
@@ -356,6 +377,8 @@ class Learner:
             self.stop.wait(max(0.0, 1.0 / self.publish_hz - (time.perf_counter() - t_cycle)))
 
     def close(self) -> None:
+        if self.process is not None:
+            self.process.close()
         if self.publisher is not None:
             self.publisher.close()
         self.session.close()
@@ -463,7 +486,8 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
         if conn.recv() != "ready":
             raise RuntimeError("a worker did not start")
     learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every, args.update_ms,
-                      args.prefetch, control=not args.no_control)
+                      args.prefetch, control=not args.no_control,
+                      process=args.publish_process)
     learner.publish()  # version 0 before the clock starts, as the learner's start
     before = _stats(monitor)
     cpu0 = {name: _cpu(p) for name, p in procs.items()}
@@ -626,6 +650,9 @@ def main() -> None:
     p.add_argument("--actor-nice", type=int, default=0, metavar="N",
                    help="lower the simulated actors' processes by N (nice), below the replay, "
                         "router and learner, as actors on cores of their own would be")
+    p.add_argument("--publish-process", action="store_true",
+                   help="the learner's weights encoded and put from a process of their own "
+                        "(bher-learner --publish-process), not a thread")
     p.add_argument("--no-control", action="store_true",
                    help="no control copy beside each hand-over (the learner's loop as it is)")
     p.add_argument("--no-persist", action="store_true", help="replay without its episode log")

@@ -12,7 +12,7 @@ import tyro
 
 from bher.common.config.errors import ConfigError
 from bher.common.config.flags import DEFAULT_PREFETCH, Flag, Prefetch, PublishEvery, parse
-from bher.common.process import Context, ProcessArgs, run_process
+from bher.common.process import Context, ProcessArgs, bus_options, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
                "updates all K heads in one batched step, publishes weights every cycle, owns "
@@ -32,6 +32,10 @@ class LearnerArgs(ProcessArgs):
     checkpoint_every: Annotated[int, tyro.conf.arg(metavar="UPDATES")] = 1000
     """Also checkpoint every this many updates (always at each epoch's end and on
     SIGTERM/SIGINT)."""
+    publish_process: Annotated[bool, Flag] = False
+    """Encode and put the weights in a process of its own (the learner's credentials, the
+    weights through shared memory), so that the encoding never holds this process's GIL;
+    without it, from a thread of the learner's process."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
@@ -50,7 +54,9 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
     service = LearnerService(ctx.cfg, ctx.spec, session, ctx.keys, run_dir, ident=args.id,
                              device=str(ctx.run.device), tensorboard=not args.no_tensorboard,
                              checkpoint_every=args.checkpoint_every,
-                             publish_every_s=args.publish_every, prefetch=args.prefetch)
+                             publish_every_s=args.publish_every, prefetch=args.prefetch,
+                             publish_bus=bus_options(args.bus, max_message_bytes=1 << 20)
+                             if args.publish_process else None)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
         service.load_checkpoint(checkpoint)

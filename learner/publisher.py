@@ -27,7 +27,48 @@ from typing import Any
 
 import torch
 
+from bher.common.bus import session as bus
+from bher.common.bus.codec import encode
+from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
+
 log = logging.getLogger("bher.learner")
+
+States = list[dict[str, torch.Tensor]]
+"""One version's tensors: the actor's, the critic's and the input normalizer's."""
+
+
+def encode_version(states: States, heads: int, version: int, epoch: int,
+                   instance: str) -> list[bytes]:
+    """A version's messages, in the publishers' order: the policy's parts (the trunk with the
+    normalizer, then each head), the whole policy, the critic (without the normalizer: its
+    reader, the replay, holds the statistics)."""
+    actor, critic, norm = states
+    parts = [encode_weights("policy", version, epoch, params, norm if part == TRUNK else {},
+                            instance, part)
+             for part, params in policy_parts(actor, heads).items()]
+    return [*parts, encode_weights("policy", version, epoch, actor, norm, instance),
+            encode_weights("critic", version, epoch, critic, {}, instance)]
+
+
+def answer_weights_query(name: str, query: Any, latest: Sequence[bytes],
+                         parts: Sequence[str]) -> None:
+    """A late joiner's query for the latest weights ("policy", "critic" or "part"), answered
+    from `latest` (a version's messages as `encode_version` orders them), or `not_ready`."""
+    try:
+        if bus.refuse_oversized(query):  # the payload is ignored, but bounded
+            return
+        at = {"policy": len(parts), "critic": len(parts) + 1}.get(name)
+        if at is None:  # a part: the last chunk of the key asked for
+            part = bus.query_key(query).rsplit("/", 1)[-1]
+            at = list(parts).index(part) if part in parts else None
+        payload = latest[at] if latest and at is not None else None
+        if payload is None:
+            bus.reply_error(query, encode("error", {"code": "not_ready",
+                                                    "error": "no weights yet"}))
+        else:
+            bus.reply(query, payload)
+    except Exception as exc:  # no query may stop the publisher
+        log.warning("ignored a bad %s query: %s", name, exc)
 
 
 class WeightsPublisher:
@@ -141,3 +182,50 @@ class Snapshots:
             with self._lock:
                 self._free.append(copy)
         return copy, release
+
+
+class ThreadPublisher:
+    """The weights from a thread of the learner's process: `Snapshots` copies, encoded and put
+    by a `WeightsPublisher`. The learner's one loop answers the late joiners from `latest`.
+    (`PublisherProcess`, learner/publish_process.py, is the same interface in a child.)"""
+
+    def __init__(self, publishers: Sequence[Any], heads: int) -> None:
+        self.heads = heads
+        self.publisher = WeightsPublisher(publishers)
+        self.snapshots = Snapshots()
+
+    @property
+    def every(self) -> bool:
+        return self.publisher.every
+
+    @every.setter
+    def every(self, value: bool) -> None:
+        self.publisher.every = value
+
+    @property
+    def latest(self) -> list[bytes]:
+        return self.publisher.latest
+
+    @property
+    def sent(self) -> int:
+        return self.publisher.sent
+
+    @property
+    def dropped(self) -> int:
+        return self.publisher.dropped
+
+    @property
+    def put_s_max(self) -> float:
+        return self.publisher.put_s_max
+
+    def offer_states(self, states: States, version: int, epoch: int, instance: str) -> None:
+        copy, release = self.snapshots.take(states)  # the next update changes them
+        heads = self.heads
+        self.publisher.offer(lambda: encode_version(copy, heads, version, epoch, instance),
+                             release)
+
+    def flush(self, timeout: float = 60.0) -> bool:
+        return self.publisher.flush(timeout)
+
+    def close(self, timeout: float = 60.0) -> None:
+        self.publisher.close(timeout)

@@ -20,12 +20,10 @@ from bher.common.bus import session as bus
 from bher.common.bus.codec import ProtocolError, decode, encode
 from bher.common.bus.keys import Keys
 from bher.common.bus.messages import (
-    TRUNK,
     decode_control,
     decode_norm,
     encode_control,
     encode_metrics,
-    encode_weights,
     policy_parts,
 )
 from bher.common.config.flags import DEFAULT_PREFETCH
@@ -43,7 +41,8 @@ from bher.common.types import EnvSpec
 from bher.learner.build import make_learner
 from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
-from bher.learner.publisher import Snapshots, WeightsPublisher
+from bher.learner.publish_process import PublisherProcess
+from bher.learner.publisher import ThreadPublisher, answer_weights_query
 
 log = logging.getLogger("bher.learner")
 
@@ -53,7 +52,11 @@ class LearnerService:
                  run_dir: Path, *, ident: str = "0", device: str = "cpu",
                  request_timeout_s: float = 10.0, tensorboard: bool = True,
                  checkpoint_every: int = 1000, publish_every_s: float = 0.0,
-                 prefetch: int = DEFAULT_PREFETCH) -> None:
+                 prefetch: int = DEFAULT_PREFETCH,
+                 publish_bus: bus.BusOptions | None = None) -> None:
+        """`publish_bus`: the weights' encoding and puts in a process of their own, with a
+        session opened from these options (the learner's own: its user, its access rules);
+        None: from a thread of this process (learner/publisher.py)."""
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
         self.request_timeout_s = request_timeout_s
@@ -69,26 +72,34 @@ class LearnerService:
         self.checkpoint_every = checkpoint_every
         self.instance = uuid.uuid4().hex[:12]
         self.stop_requested = threading.Event()
-        self.pub_policy = bus.publisher(session, keys.policy_weights)
-        self.pub_critic = bus.publisher(session, keys.critic_weights)
         # the policy also as its parts (the trunk, each head), for actors that fetch only the
         # heads they play; the whole message for the evaluator
         self.parts = list(policy_parts(self.agent.actor_state(), cfg.agent.heads))
-        self.pub_parts = [bus.publisher(session, keys.policy_part(p)) for p in self.parts]
-        # the weights go out from a thread of their own (learner/publisher.py); lock-step runs
-        # send every version (set in `run`, once the replay has said which it is). While it
-        # encodes, the update loop takes the GIL back after each kernel within 0.5 ms, not 5
-        shorten_switch_interval()
-        self.publisher = WeightsPublisher([*self.pub_parts, self.pub_policy, self.pub_critic])
-        self.snapshots = Snapshots()
+        # lock-step runs send every version (set in `run`, once the replay has said which it
+        # is); the weights keys (puts and the late joiners' queries) belong to the publisher
+        self.weights_pubs: list[zenoh.Publisher] = []
+        self.publisher: ThreadPublisher | PublisherProcess
+        if publish_bus is not None:
+            self.publisher = PublisherProcess(publish_bus, keys.run, self.parts,
+                                              cfg.agent.heads, self._states())
+        else:
+            # While its thread encodes, the update loop takes the GIL back after each kernel
+            # within 0.5 ms, not 5
+            shorten_switch_interval()
+            self.weights_pubs = [*(bus.publisher(session, keys.policy_part(p))
+                                   for p in self.parts),
+                                 bus.publisher(session, keys.policy_weights),
+                                 bus.publisher(session, keys.critic_weights)]
+            self.publisher = ThreadPublisher(self.weights_pubs, cfg.agent.heads)
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
         small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; control little
         self.inbox = bus.Inbox(session)
-        self.inbox.queryable("policy", keys.policy_weights, small)
-        self.inbox.queryable("critic", keys.critic_weights, small)
-        self.inbox.queryable("part", keys.policy_part("*"), small)
+        if isinstance(self.publisher, ThreadPublisher):
+            self.inbox.queryable("policy", keys.policy_weights, small)
+            self.inbox.queryable("critic", keys.critic_weights, small)
+            self.inbox.queryable("part", keys.policy_part("*"), small)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
 
@@ -104,22 +115,11 @@ class LearnerService:
             item = self.inbox.get(timeout=0.0)
 
     def _handle(self, name: str, obj: Any) -> None:
+        if name in ("policy", "critic", "part") and isinstance(self.publisher, ThreadPublisher):
+            answer_weights_query(name, obj, self.publisher.latest, self.parts)
+            return
         try:
-            if name in ("policy", "critic", "part"):
-                if bus.refuse_oversized(obj):  # the payload is ignored, but bounded
-                    return
-                latest = self.publisher.latest  # the newest version encoded: parts, policy, critic
-                at = {"policy": len(self.parts), "critic": len(self.parts) + 1}.get(name)
-                if at is None:  # a part: the last chunk of the key asked for
-                    part = str(obj.key_expr).rsplit("/", 1)[-1]
-                    at = self.parts.index(part) if part in self.parts else None
-                payload = latest[at] if latest and at is not None else None
-                if payload is None:
-                    bus.reply_error(obj, encode("error", {"code": "not_ready",
-                                                          "error": "no weights yet"}))
-                else:
-                    bus.reply(obj, payload)
-            elif name == "control" and decode_control(obj) == "stop":
+            if name == "control" and decode_control(obj) == "stop":
                 self.stop_requested.set()
         except Exception as exc:  # no message may stop the learner
             log.warning("ignored a bad %s message: %s", name, exc)
@@ -127,28 +127,20 @@ class LearnerService:
     # -- weights ------------------------------------------------------------------------------
 
     def publish_weights(self, epoch: int = 0) -> None:
-        """Publish policy and critic; `epoch` (1-based) when this publication closes one. The
-        messages are encoded here (a copy of the weights as they are now) and put on the bus
-        by the publisher's thread."""
+        """Publish policy and critic; `epoch` (1-based) when this publication closes one. A
+        copy of the weights as they are now goes to the publisher (a thread, or a process of
+        its own), which encodes them and puts the messages on the bus."""
         t0 = time.perf_counter()
         self._encode_and_offer(epoch)
         self.publish_s_max = max(self.publish_s_max, time.perf_counter() - t0)
 
+    def _states(self) -> list[dict[str, torch.Tensor]]:
+        a = self.agent
+        return [a.actor_state(), a.critic_state(), a.norm_state()]
+
     def _encode_and_offer(self, epoch: int) -> None:
-        a, version, instance = self.agent, self.version, self.instance
-        # a copy: the next update changes them (from the pool the publisher gives back to)
-        (actor, critic, norm), release = self.snapshots.take(
-            [a.actor_state(), a.critic_state(), a.norm_state()])
-
-        def encode() -> list[bytes]:  # on the publisher's thread
-            # the critic's reader (the replay) holds the statistics: they never go back to it
-            parts = [encode_weights("policy", version, epoch, params,
-                                    norm if part == TRUNK else {}, instance, part)
-                     for part, params in policy_parts(actor, self.cfg.agent.heads).items()]
-            return [*parts, encode_weights("policy", version, epoch, actor, norm, instance),
-                    encode_weights("critic", version, epoch, critic, {}, instance)]
-
-        self.publisher.offer(encode, release)
+        # a copy of the weights as they are now goes to the publisher, which encodes it
+        self.publisher.offer_states(self._states(), self.version, epoch, self.instance)
         self._published_at = time.monotonic()
 
     # -- training -----------------------------------------------------------------------------
@@ -302,5 +294,4 @@ class LearnerService:
                  self.publisher.sent, self.publisher.dropped, 1e3 * self.publish_s_max,
                  1e3 * self.publisher.put_s_max)
         self.inbox.close()
-        bus.undeclare_all([*self.pub_parts, self.pub_policy, self.pub_critic, self.pub_metrics,
-                           self.pub_control, self.token])
+        bus.undeclare_all([*self.weights_pubs, self.pub_metrics, self.pub_control, self.token])

@@ -121,3 +121,23 @@ def test_a_lock_step_replay_killed_mid_run_restarts_into_the_same_numbers(
         assert not differ, f"epoch {epoch}: {differ}"
     for name, w in weights.items():
         assert torch.equal(w, _weights(out)[name]), f"{name} differs"
+
+
+@pytest.mark.slow
+def test_the_weights_from_a_process_of_their_own_compute_the_same_run(tmp_path: Path) -> None:
+    """`--publish-process`: the learner hands each version to a child through shared memory;
+    under --sync the run is the one `bher train` computes, row for row and bit for bit."""
+    overrides = {"epochs": 2, "seed": 5, "torch_threads": 1}
+    env = "Point2DLargeEnv"
+    cfg = build_config(env, overrides={**overrides, "out": str(tmp_path / "train")})
+    SyncTrainer(cfg, progress=False, verbose=False, tensorboard=False).run()
+    want = _rows(tmp_path / "train")
+    out = tmp_path / "run"
+    cfg = build_config(env, overrides={**overrides, "out": str(out)})
+    outcome = Launcher(cfg, actors=2, sync=True, progress=False, publish_process=True).run()
+    assert not outcome.interrupted
+    assert _rows(out) == want
+    weights, run_weights = _weights(tmp_path / "train"), _weights(out)
+    assert all(torch.equal(w, run_weights[k]) for k, w in weights.items())
+    assert "weights published from a process of their own" in (
+        out / "logs" / "learner.log").read_text()
