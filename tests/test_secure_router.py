@@ -189,8 +189,11 @@ def _replies(handler) -> list[tuple[bool, bytes]]:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("publish_process", [False, True], ids=["thread", "process"])
 def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
-        tmp_path, secure, processes) -> None:
+        tmp_path, secure, processes, publish_process) -> None:
+    """With `--publish-process` the learner's child publishes and answers under the learner's
+    own login, with the same rules."""
     start_router(processes, secure)
     run = SHORT["BHER_RUN"]
     root = f"bher/{run}"
@@ -224,6 +227,8 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     for name, svc, extra in runs:
         cmd = [secure.endpoint if a == "tls/router:7447" else a
                for a in compose_local.command(svc)]
+        if name == "learner" and publish_process:
+            cmd.append("--publish-process")
         env = clean_env(**{**compose_local.environment(svc), **extra})
         processes.start(name, map_paths(local_argv(cmd), mounts), env=env, cwd=tmp_path)
     # the compose actor's command without credentials cannot even join
@@ -307,6 +312,8 @@ def test_wrong_roles_cannot_insert_publish_or_sample_and_training_goes_on(
     assert processes.wait("no-credentials", timeout=60) == 2
     assert "cannot open the Zenoh session" in processes.log("no-credentials")
     assert processes.wait("learner", timeout=300) == 0, processes.logs()
+    assert ("weights published from a process of their own" in processes.log("learner", 10**6)
+            ) == publish_process
     assert attacked_while_training, f"the run ended before the attacks: raise EPOCHS ({EPOCHS})"
     # the evaluator plays the epochs it still holds once training is over, then exits
     assert processes.wait("evaluator", timeout=120) == 0, processes.logs()
