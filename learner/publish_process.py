@@ -29,7 +29,15 @@ import torch.multiprocessing as tmp
 
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
-from bher.learner.publisher import States, WeightsPublisher, answer_weights_query, encode_version
+from bher.learner.publisher import (
+    States,
+    WeightsPublisher,
+    answer_weights_query,
+    copy_states,
+    encode_version,
+    weights_publishers,
+    weights_queryables,
+)
 
 log = logging.getLogger("bher.learner")
 
@@ -149,11 +157,7 @@ class PublisherProcess:
                 raise RuntimeError(f"the weights publisher process is gone ({self.error})"
                                    ) from None
         slot = self._free.pop()
-        with torch.no_grad():
-            # one call for all of them: each torch call releases the GIL and takes it back
-            torch._foreach_copy_([dst[k] for src, dst in zip(states, self._slots[slot],
-                                                             strict=True) for k in src],
-                                 [v for src in states for v in src.values()])
+        copy_states(self._slots[slot], states)
         self._send(("version", slot, version, epoch, instance))
 
     def flush(self, timeout: float = 60.0) -> bool:
@@ -204,15 +208,10 @@ def _serve(conn: Any, opts: bus.BusOptions, run: str, parts: list[str], heads: i
         say(("error", f"cannot open the Zenoh session: {exc}"))
         return
     keys = Keys(run)
-    pubs = [*(bus.publisher(session, keys.policy_part(p)) for p in parts),
-            bus.publisher(session, keys.policy_weights),
-            bus.publisher(session, keys.critic_weights)]
+    pubs = weights_publishers(session, keys, parts)
     publisher = WeightsPublisher(pubs)
     inbox = bus.Inbox(session)
-    small = bus.SMALL_MESSAGE_BYTES  # the queries carry nothing
-    inbox.queryable("policy", keys.policy_weights, small)
-    inbox.queryable("critic", keys.critic_weights, small)
-    inbox.queryable("part", keys.policy_part("*"), small)
+    weights_queryables(inbox, keys)
     said_error = False
     try:
         say(("ready",))

@@ -29,6 +29,7 @@ import torch
 
 from bher.common.bus import session as bus
 from bher.common.bus.codec import encode
+from bher.common.bus.keys import Keys
 from bher.common.bus.messages import TRUNK, encode_weights, policy_parts
 
 log = logging.getLogger("bher.learner")
@@ -48,6 +49,31 @@ def encode_version(states: States, heads: int, version: int, epoch: int,
              for part, params in policy_parts(actor, heads).items()]
     return [*parts, encode_weights("policy", version, epoch, actor, norm, instance),
             encode_weights("critic", version, epoch, critic, {}, instance)]
+
+
+def weights_publishers(session: Any, keys: Keys, parts: Sequence[str]) -> list[Any]:
+    """The publishers of a version's messages, in `encode_version`'s order."""
+    return [*(bus.publisher(session, keys.policy_part(p)) for p in parts),
+            bus.publisher(session, keys.policy_weights),
+            bus.publisher(session, keys.critic_weights)]
+
+
+def weights_queryables(inbox: bus.Inbox, keys: Keys) -> None:
+    """The late joiners' queries for the latest weights, as `answer_weights_query` names
+    them (they carry nothing)."""
+    small = bus.SMALL_MESSAGE_BYTES
+    inbox.queryable("policy", keys.policy_weights, small)
+    inbox.queryable("critic", keys.critic_weights, small)
+    inbox.queryable("part", keys.policy_part("*"), small)
+
+
+def copy_states(dst: Sequence[dict[str, torch.Tensor]],
+                src: Sequence[dict[str, torch.Tensor]]) -> None:
+    """`dst` (tensors of `src`'s names and shapes) takes `src`'s values, in place: one call
+    for all of them, since each torch call releases the GIL and takes it back."""
+    with torch.no_grad():
+        torch._foreach_copy_([d[k] for s, d in zip(src, dst, strict=True) for k in s],
+                             [v for s in src for v in s.values()])
 
 
 def answer_weights_query(name: str, query: Any, latest: Sequence[bytes],
@@ -168,15 +194,12 @@ class Snapshots:
         """A copy of `states` as they are now, and the function that gives it back."""
         with self._lock:
             copy = self._free.pop() if self._free else None
-        with torch.no_grad():
-            if copy is None or any(d.keys() != c.keys() for d, c in zip(states, copy,
-                                                                         strict=True)):
+        if copy is None or any(d.keys() != c.keys() for d, c in zip(states, copy, strict=True)):
+            with torch.no_grad():
                 copy = [{k: v.detach().clone() for k, v in d.items()} for d in states]
-                self.allocated += 1
-            else:
-                # one call for all of them: each torch call releases the GIL and takes it back
-                torch._foreach_copy_([dst[k] for src, dst in zip(states, copy, strict=True)
-                                      for k in src], [v for src in states for v in src.values()])
+            self.allocated += 1
+        else:
+            copy_states(copy, states)
 
         def release() -> None:
             with self._lock:

@@ -42,7 +42,12 @@ from bher.learner.build import make_learner
 from bher.learner.bus_replay import BusReplay
 from bher.learner.checkpoint import load_checkpoint_file, save_checkpoint
 from bher.learner.publish_process import PublisherProcess
-from bher.learner.publisher import ThreadPublisher, answer_weights_query
+from bher.learner.publisher import (
+    ThreadPublisher,
+    answer_weights_query,
+    weights_publishers,
+    weights_queryables,
+)
 
 log = logging.getLogger("bher.learner")
 
@@ -86,20 +91,15 @@ class LearnerService:
             # While its thread encodes, the update loop takes the GIL back after each kernel
             # within 0.5 ms, not 5
             shorten_switch_interval()
-            self.weights_pubs = [*(bus.publisher(session, keys.policy_part(p))
-                                   for p in self.parts),
-                                 bus.publisher(session, keys.policy_weights),
-                                 bus.publisher(session, keys.critic_weights)]
+            self.weights_pubs = weights_publishers(session, keys, self.parts)
             self.publisher = ThreadPublisher(self.weights_pubs, cfg.agent.heads)
         self.publish_s_max = 0.0  # the longest the update loop spent handing weights over
         self.pub_metrics = bus.publisher(session, keys.metrics("learner"))
         self.pub_control = bus.publisher(session, keys.control)
-        small = bus.SMALL_MESSAGE_BYTES  # its queries carry nothing; control little
+        small = bus.SMALL_MESSAGE_BYTES  # control is little
         self.inbox = bus.Inbox(session)
         if isinstance(self.publisher, ThreadPublisher):
-            self.inbox.queryable("policy", keys.policy_weights, small)
-            self.inbox.queryable("critic", keys.critic_weights, small)
-            self.inbox.queryable("part", keys.policy_part("*"), small)
+            weights_queryables(self.inbox, keys)
         self.inbox.subscriber("control", keys.control, max_item_bytes=small)
         self.token = session.liveliness().declare_token(keys.alive("learner", ident))
 

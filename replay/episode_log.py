@@ -239,7 +239,6 @@ class EpisodeLog:
         with self._lock:
             self._sync_to(self.position())
 
-
     def sync_to(self, pos: LogPosition) -> None:
         """Make the log durable up to `pos` (from `position`) and move the acknowledged mark
         to it; from any thread, also while the appending thread goes on appending (the
