@@ -241,10 +241,13 @@ class Learner:
 
             bus.undeclare_all(self.pubs)  # the child declares the weights keys
             a = self.agent
+            mine = os.sched_getaffinity(0)
+            _pin(_others(_LEARNER_CPUS))  # the child starts on the other cores
             self.process = PublisherProcess(
                 bus_.BusOptions(mode="client", connect=[endpoint], multicast=False, shm=SHM),
                 self.keys.run, self.parts, self.cfg.agent.heads,
                 [a.actor_state(), a.critic_state(), a.norm_state()])
+            os.sched_setaffinity(0, mine)
         self.publisher: Any = None
         if self.process is None:
             try:  # the learner's own: the puts on a thread of their own
@@ -445,6 +448,22 @@ def _connect(endpoint: str, deadline: float, config_file: str | None = None,
             time.sleep(0.2)
 
 
+_LEARNER_CPUS: set[int] | None = None  # --learner-cpus
+
+
+def _others(learner_cpus: set[int] | None) -> set[int] | None:
+    """Every core but the learner's (None: no pinning)."""
+    if not learner_cpus:
+        return None
+    return set(range(os.cpu_count() or 1)) - learner_cpus
+
+
+def _pin(cpus: set[int] | None) -> None:
+    """This thread, and the threads and processes it starts from now on, on `cpus`."""
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+
+
 def _of_longest(wall: list[float], of: list[Any]) -> Any:
     """What `of` says about the longest of `wall`."""
     if not wall:
@@ -485,6 +504,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
     for _, conn in workers:
         if conn.recv() != "ready":
             raise RuntimeError("a worker did not start")
+    _pin(args.learner_cpus)  # the learner's threads, made from here on, on its own cores
     learner = Learner(endpoint, args.env, args.publish_hz, args.publish_every, args.update_ms,
                       args.prefetch, control=not args.no_control,
                       process=args.publish_process)
@@ -530,6 +550,7 @@ def window(n: int, args: argparse.Namespace, endpoint: str, procs: dict[str, Any
             fan.append((max(got) - t_pub) * 1e3)
     n_pub = len(learner.published) - len(first)
     learner.close()
+    _pin(_others(args.learner_cpus))  # the next window's actors on the other cores
     busy_window = learner.busy_s / max(time.perf_counter() - (learner.t_start or 0), 1e-9)
 
     nan = float("nan")
@@ -653,6 +674,10 @@ def main() -> None:
     p.add_argument("--publish-process", action="store_true",
                    help="the learner's weights encoded and put from a process of their own "
                         "(bher-learner --publish-process), not a thread")
+    p.add_argument("--learner-cpus", type=int, nargs="+", default=None, metavar="CPU",
+                   help="the simulated learner's threads on these cores, everything else (router, "
+                        "replay, actors, a --publish-process child, the Zenoh runtime's "
+                        "threads) on the others: a learner with cores of its own")
     p.add_argument("--no-control", action="store_true",
                    help="no control copy beside each hand-over (the learner's loop as it is)")
     p.add_argument("--no-persist", action="store_true", help="replay without its episode log")
@@ -667,6 +692,14 @@ def main() -> None:
         p.error("--actors, --procs and --seconds must be positive")
     if args.prefetch < 1 or args.update_ms < 0 or args.tolerance < 0:
         p.error("--prefetch must be >= 1, --update-ms and --tolerance >= 0")
+
+    global _LEARNER_CPUS
+    if args.learner_cpus is not None:
+        _LEARNER_CPUS = set(args.learner_cpus)
+        if not _LEARNER_CPUS <= set(range(os.cpu_count() or 1)) or not _others(_LEARNER_CPUS):
+            p.error(f"--learner-cpus must leave a core of the {os.cpu_count()} for the rest")
+    args.learner_cpus = _LEARNER_CPUS
+    _pin(_others(_LEARNER_CPUS))  # the router, replay and Zenoh's runtime start there
 
     import psutil
 
@@ -737,7 +770,9 @@ def main() -> None:
           f", shared memory {'off' if args.no_shm else 'on'} (actors "
           f"{'send through it' if args.actor_shm_send else 'send through the socket'}), "
           "episode log "
-          f"{'off' if args.no_persist else 'fsynced'}, {os.cpu_count()} cores\n")
+          f"{'off' if args.no_persist else 'fsynced'}, {os.cpu_count()} cores"
+          + (f", the learner on cores {sorted(args.learner_cpus)} and the rest on the others"
+             if args.learner_cpus else "") + "\n")
     print(table(rows), flush=True)
     os._exit(0)  # zenoh's runtime can hang the interpreter's exit after many sessions
 
