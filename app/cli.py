@@ -104,6 +104,11 @@ class RunArgs:
     publish_process: Annotated[bool, Flag] = False
     """The learner encodes and puts its weights from a process of its own (bher-learner
     --publish-process), not from a thread beside its update loop."""
+    learner_cpus: Annotated[tuple[int, ...], tyro.conf.arg(
+        metavar="CPU", help_behavior_hint="(default: none, every process on any core)")] = ()
+    """The learner on these cores of its own, and the replay, the actors, the evaluator, this
+    launcher's router and a --publish-process publisher on the others (bher-* --cpus), so
+    that nothing takes the update loop's cores."""
 
 
 RUN = ("Run BHER as a distributed service on this machine: an in-process Zenoh router on a free "
@@ -199,17 +204,30 @@ def _run(argv: list[str]) -> int:
     if args.publish_every < 0 or (args.sync and args.publish_every > 0):
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
+    if args.learner_cpus:
+        from bher.common.process import check_cpus
+
+        try:
+            cpus = check_cpus(args.learner_cpus, "--learner-cpus")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if not set(range(os.cpu_count() or 1)) - cpus:
+            raise ConfigError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
+                              "cores for the replay, the actors, the evaluator and the router")
     from bher.app.launch import Launcher
 
     print(f"bher run: env {cfg.env}, {cfg.agent.heads} heads on {args.actors} actor processes, "
           f"{cfg.epochs} epochs, priority {cfg.replay.priority}, "
           f"{'lock-step' if args.sync else f'tolerance {args.tolerance:g} cycles'}, "
-          f"run dir {cfg.run_dir()}", flush=True)
+          + (f"the learner on cores {' '.join(map(str, sorted(set(args.learner_cpus))))} and "
+             "the rest on the others, " if args.learner_cpus else "")
+          + f"run dir {cfg.run_dir()}", flush=True)
     launcher = Launcher(cfg, actors=args.actors, sync=args.sync, tolerance=args.tolerance,
                         publish_every=args.publish_every, shm=not args.no_shm,
                         prefetch=args.prefetch, training_nice=args.training_nice,
                         progress=not args.no_progress, preload=not args.no_preload,
-                        publish_process=args.publish_process)
+                        publish_process=args.publish_process,
+                        learner_cpus=args.learner_cpus)
     try:
         outcome = launcher.run()
     except RuntimeError as exc:

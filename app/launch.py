@@ -32,6 +32,7 @@ from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig
 from bher.common.metrics import epoch_line
+from bher.common.process import check_cpus, pin_to_cpus
 
 log = logging.getLogger("bher.run")
 
@@ -162,9 +163,17 @@ class Launcher:
                  progress: bool = True, prefetch: int = DEFAULT_PREFETCH,
                  child_args: list[str] | None = None,
                  until_success: float | None = None, preload: bool = True,
-                 training_nice: int = 10, publish_process: bool = False) -> None:
+                 training_nice: int = 10, publish_process: bool = False,
+                 learner_cpus: tuple[int, ...] = ()) -> None:
         if not 0 <= training_nice <= 19:  # before the run directory is made
             raise ValueError(f"training_nice must be in [0, 19], got {training_nice}")
+        # the learner on cores of its own, everything else (this launcher and its router
+        # too) on the others: its update loop then shares its cores with nothing
+        self.learner_cpus = check_cpus(learner_cpus, "--learner-cpus") if learner_cpus else set()
+        self.other_cpus = set(range(os.cpu_count() or 1)) - self.learner_cpus
+        if self.learner_cpus and not self.other_cpus:
+            raise ValueError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
+                             "cores for the replay, the actors, the evaluator and the router")
         # an unknown name fails here, before any process starts
         run = resolve_run(cfg)  # a copy: `cfg` stays the caller's as it was
         self.cfg, self.run_dir = run.cfg, run.run_dir
@@ -207,14 +216,22 @@ class Launcher:
             common.append("--no-shm")
         sync = ["--sync"] if self.sync else []
         py = [sys.executable, "-m"]
+        learner = [*common]
+        if self.learner_cpus:
+            others = ["--cpus", *map(str, sorted(self.other_cpus))]
+            learner += ["--cpus", *map(str, sorted(self.learner_cpus))]
+            if self.publish_process:  # its encoding off the update loop's cores too
+                learner += ["--publish-cpus", *others[1:]]
+            common = [*common, *others]
         evaluator = common  # the evaluator at the launcher's own priority, the others below
         if self.training_nice:
             common = [*common, "--nice", str(self.training_nice)]
+            learner += ["--nice", str(self.training_nice)]
         children = [
             Child("replay", [*py, "bher.replay.main", *common, *sync,
                              "--tolerance", str(self.tolerance),
                              "--data-dir", str(self.run_dir / "replay")]),
-            Child("learner", [*py, "bher.learner.main", *common,
+            Child("learner", [*py, "bher.learner.main", *learner,
                               "--prefetch", str(self.prefetch),
                               *(["--publish-every", str(self.publish_every)]
                                 if self.publish_every > 0 else []),
@@ -271,6 +288,16 @@ class Launcher:
         self._start(child, ("--resume",) if child.name == "learner" else ())
 
     def run(self) -> RunOutcome:
+        if not self.learner_cpus:
+            return self._run()
+        saved = os.sched_getaffinity(0)
+        pin_to_cpus(self.other_cpus)  # the router's threads and the fork server inherit it
+        try:
+            return self._run()
+        finally:
+            pin_to_cpus(saved)  # a caller in this process (a test) gets its cores back
+
+    def _run(self) -> RunOutcome:
         prune_orphans()  # segments left by crashed runs
         if self.preload:  # first, so that its imports overlap the router's start (~0.5 s)
             self.forks = ForkServer(self._preload_modules(),

@@ -102,6 +102,11 @@ class ProcessArgs:
     """Lower this process's CPU priority by N (from 0 to 19, as `nice -n N`) before it starts
     any thread. `bher run` starts the replay, the learner and the actors at 10 and the
     evaluator at none: nothing waits for the evaluation, and on shared cores it goes first."""
+    cpus: Annotated[tuple[int, ...], tyro.conf.arg(
+        metavar="CPU", help_behavior_hint="(default: any core)")] = ()
+    """Run this process, every thread of it and what it starts, on these cores only (as with
+    taskset -c), e.g. the learner on a core of its own and the actors on the others, as bher
+    run --learner-cpus does."""
 
 
 def lower_priority(nice: int) -> None:
@@ -115,6 +120,34 @@ def lower_priority(nice: int) -> None:
         Path("/proc/self/autogroup").write_text(f"{nice}\n")
     except OSError:  # no autogroup (not Linux, or the kernel has none): the nice is enough
         pass
+
+
+def check_cpus(cpus: tuple[int, ...] | set[int], what: str = "--cpus") -> set[int]:
+    """The cores as a set, or a ValueError that says which one this machine does not have."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise ValueError(f"{what} needs Linux (sched_setaffinity)")
+    have = os.cpu_count() or 1
+    bad = sorted(c for c in cpus if not 0 <= c < have)
+    if bad:
+        raise ValueError(f"{what}: no core {', '.join(map(str, bad))} on this machine "
+                         f"(it has 0-{have - 1})")
+    return set(cpus)
+
+
+def pin_to_cpus(cpus: set[int]) -> None:
+    """Every thread of this process on `cpus` (the threads and processes it starts later
+    inherit it): the kernel sets a thread's affinity, not a process's, and Zenoh's runtime
+    or a launcher's helpers may have started threads already. OSError where the kernel
+    refuses the cores (a cgroup's cpuset without them)."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # no /proc: this thread, and what it starts from now on
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass
 
 
 SWITCH_INTERVAL_S = 0.0005
@@ -209,6 +242,7 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
         args: Any = parse_args(sys.argv[1:] if argv is None else argv)
         if not 0 <= args.nice <= 19:
             raise ValueError(f"--nice must be in [0, 19], got {args.nice}")
+        cpus = check_cpus(args.cpus) if args.cpus else None
         if check is not None:
             check(args)
     except (ConfigError, ValueError) as exc:
@@ -216,9 +250,17 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
         return 2
     if args.nice:
         lower_priority(args.nice)
+    if cpus:
+        try:
+            pin_to_cpus(cpus)
+        except OSError as exc:
+            print(f"{name}: --cpus {' '.join(map(str, sorted(cpus)))}: {exc}", file=sys.stderr)
+            return 2
     logging.basicConfig(level=args.bus.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     log = logging.getLogger(f"bher.{name}")
+    if cpus:
+        log.info("on cores %s only", " ".join(map(str, sorted(cpus))))
     try:
         ctx = _context(args)
     except (ConfigError, UnknownEnvironmentError, ValueError) as exc:

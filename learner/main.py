@@ -12,7 +12,7 @@ import tyro
 
 from bher.common.config.errors import ConfigError
 from bher.common.config.flags import DEFAULT_PREFETCH, Flag, Prefetch, PublishEvery, parse
-from bher.common.process import Context, ProcessArgs, bus_options, run_process
+from bher.common.process import Context, ProcessArgs, bus_options, check_cpus, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
                "updates all K heads in one batched step, publishes weights every cycle, owns "
@@ -36,6 +36,10 @@ class LearnerArgs(ProcessArgs):
     """Encode and put the weights in a process of its own (the learner's credentials, the
     weights through shared memory), so that the encoding never holds this process's GIL;
     without it, from a thread of the learner's process."""
+    publish_cpus: Annotated[tuple[int, ...], tyro.conf.arg(
+        metavar="CPU", help_behavior_hint="(default: the learner's)")] = ()
+    """With --publish-process: the cores of that process, e.g. the others than --cpus gives
+    the learner, so that its encoding does not take the update loop's core."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
@@ -56,7 +60,8 @@ def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
                              checkpoint_every=args.checkpoint_every,
                              publish_every_s=args.publish_every, prefetch=args.prefetch,
                              publish_bus=bus_options(args.bus, max_message_bytes=1 << 20)
-                             if args.publish_process else None)
+                             if args.publish_process else None,
+                             publish_cpus=set(args.publish_cpus) or None)
     checkpoint = run_dir / "checkpoint.pt"
     if args.resume and checkpoint.exists():
         service.load_checkpoint(checkpoint)
@@ -80,8 +85,18 @@ def max_message(ctx: Context) -> int:
     return batch_bytes_bound(ctx.spec, ctx.cfg.agent.heads, ctx.cfg.batch_size)
 
 
+def check(args: LearnerArgs) -> None:
+    """What can be told from the options alone, before anything starts."""
+    if args.publish_cpus:
+        if not args.publish_process:
+            raise ValueError("--publish-cpus is for --publish-process (the publisher's own "
+                             "process); without it the weights go from a thread of this one")
+        check_cpus(args.publish_cpus, "--publish-cpus")
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_process("bher-learner", parse_args, argv, _start, max_message=max_message)
+    return run_process("bher-learner", parse_args, argv, _start, check=check,
+                       max_message=max_message)
 
 
 if __name__ == "__main__":

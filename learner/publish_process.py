@@ -29,6 +29,7 @@ import torch.multiprocessing as tmp
 
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
+from bher.common.process import pin_to_cpus
 from bher.learner.publisher import (
     States,
     WeightsPublisher,
@@ -55,7 +56,9 @@ class PublisherProcess:
     `flush` waits until the child has sent everything offered; `close` stops it."""
 
     def __init__(self, opts: bus.BusOptions, run: str, parts: Sequence[str], heads: int,
-                 like: States, slots: int = SLOTS, start_timeout_s: float = 120.0) -> None:
+                 like: States, slots: int = SLOTS, start_timeout_s: float = 120.0,
+                 cpus: set[int] | None = None) -> None:
+        """`cpus`: the child's cores (None: the learner's)."""
         ctx = tmp.get_context("spawn")
         with torch.no_grad():
             self._slots = [[{k: v.detach().clone().share_memory_() for k, v in d.items()}
@@ -63,7 +66,8 @@ class PublisherProcess:
         self._free = list(range(slots))
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, name="bher-publish", daemon=True,
-                                 args=(child, opts, run, list(parts), heads, self._slots))
+                                 args=(child, opts, run, list(parts), heads, self._slots,
+                                       sorted(cpus) if cpus else None))
         self._proc.start()
         child.close()
         self.sent = self.dropped = 0
@@ -190,8 +194,14 @@ class PublisherProcess:
 
 
 def _serve(conn: Any, opts: bus.BusOptions, run: str, parts: list[str], heads: int,
-           slots: list[States]) -> None:
+           slots: list[States], cpus: list[int] | None = None) -> None:
     """The child: the learner's weights on the bus, until the learner closes it or is gone."""
+    if cpus:  # before its session starts Zenoh's threads, which inherit it
+        try:
+            pin_to_cpus(set(cpus))
+        except OSError as exc:
+            conn.send(("error", f"cannot run on cores {cpus}: {exc}"))
+            return
     # Ctrl-C and SIGTERM reach the learner's whole group: the learner decides when this ends
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -58,10 +58,12 @@ class LearnerService:
                  request_timeout_s: float = 10.0, tensorboard: bool = True,
                  checkpoint_every: int = 1000, publish_every_s: float = 0.0,
                  prefetch: int = DEFAULT_PREFETCH,
-                 publish_bus: bus.BusOptions | None = None) -> None:
+                 publish_bus: bus.BusOptions | None = None,
+                 publish_cpus: set[int] | None = None) -> None:
         """`publish_bus`: the weights' encoding and puts in a process of their own, with a
         session opened from these options (the learner's own: its user, its access rules);
-        None: from a thread of this process (learner/publisher.py)."""
+        None: from a thread of this process (learner/publisher.py). `publish_cpus`: that
+        process's cores (None: the learner's own)."""
         self.cfg, self.spec, self.session, self.keys = cfg, spec, session, keys
         self.run_dir, self.ident = run_dir, ident
         self.request_timeout_s = request_timeout_s
@@ -86,7 +88,8 @@ class LearnerService:
         self.publisher: ThreadPublisher | PublisherProcess
         if publish_bus is not None:
             self.publisher = PublisherProcess(publish_bus, keys.run, self.parts,
-                                              cfg.agent.heads, self._states())
+                                              cfg.agent.heads, self._states(),
+                                              cpus=publish_cpus)
         else:
             # While its thread encodes, the update loop takes the GIL back after each kernel
             # within 0.5 ms, not 5

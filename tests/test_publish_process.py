@@ -4,9 +4,11 @@ in order, late joiners get the latest, and a publisher that died is an error, no
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
+import psutil
 import pytest
 import torch
 
@@ -139,3 +141,27 @@ def test_a_publisher_process_that_died_is_an_error_not_a_hang(publisher) -> None
             publisher.offer_states(states(), v, 0, "inst")
     assert time.monotonic() - t0 < 30
     assert not publisher.flush(1)
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2 or not hasattr(os, "sched_setaffinity"),
+                    reason="needs two cores and Linux's sched_setaffinity")
+def test_the_process_runs_on_the_cores_it_is_given(router, client) -> None:
+    """`--publish-cpus`: every thread of the child (its Zenoh runtime's too) on those cores,
+    and it still publishes from there."""
+    last = (os.cpu_count() or 2) - 1
+    assert os.sched_getaffinity(0) != {last}  # else the check below could not fail
+    pub = PublisherProcess(bus.BusOptions(mode="client", connect=[router], multicast=False),
+                           KEYS.run, list(policy_parts(states()[0], HEADS)), HEADS, states(),
+                           cpus={last})
+    try:
+        tids = [t.id for t in psutil.Process(pub._proc.pid).threads()]
+        assert len(tids) > 1
+        assert {tid: os.sched_getaffinity(tid) for tid in tids} == {t: {last} for t in tids}
+        got = Received(client(), states())
+        time.sleep(0.5)  # the subscriptions reach the router
+        pub.every = True
+        pub.offer_states(states(), 1, 0, "inst")
+        assert pub.flush(20)
+        got.wait("critic", 1)
+    finally:
+        pub.close()

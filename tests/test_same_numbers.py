@@ -7,6 +7,7 @@ weights, bit for bit."""
 from __future__ import annotations
 
 import csv
+import os
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +127,9 @@ def test_a_lock_step_replay_killed_mid_run_restarts_into_the_same_numbers(
 @pytest.mark.slow
 def test_the_weights_from_a_process_of_their_own_compute_the_same_run(tmp_path: Path) -> None:
     """`--publish-process`: the learner hands each version to a child through shared memory;
-    under --sync the run is the one `bher train` computes, row for row and bit for bit."""
+    under --sync the run is the one `bher train` computes, row for row and bit for bit. Where
+    there are two cores, also with the learner on one of its own (`--learner-cpus`) and the
+    rest, its publisher included, on the others."""
     overrides = {"epochs": 2, "seed": 5, "torch_threads": 1}
     env = "Point2DLargeEnv"
     cfg = build_config(env, overrides={**overrides, "out": str(tmp_path / "train")})
@@ -134,8 +137,16 @@ def test_the_weights_from_a_process_of_their_own_compute_the_same_run(tmp_path: 
     want = _rows(tmp_path / "train")
     out = tmp_path / "run"
     cfg = build_config(env, overrides={**overrides, "out": str(out)})
-    outcome = Launcher(cfg, actors=2, sync=True, progress=False, publish_process=True).run()
+    last = (os.cpu_count() or 1) - 1
+    cores = (last,) if last >= 1 and hasattr(os, "sched_setaffinity") else ()
+    mine = os.sched_getaffinity(0) if cores else set()
+    outcome = Launcher(cfg, actors=2, sync=True, progress=False, publish_process=True,
+                       learner_cpus=cores).run()
     assert not outcome.interrupted
+    if cores:  # the launcher pinned itself for the run only
+        assert os.sched_getaffinity(0) == mine
+        assert f"on cores {last} only" in (out / "logs" / "learner.log").read_text()
+        assert "on cores 0" in (out / "logs" / "replay.log").read_text()
     assert _rows(out) == want
     weights, run_weights = _weights(tmp_path / "train"), _weights(out)
     assert all(torch.equal(w, run_weights[k]) for k, w in weights.items())
