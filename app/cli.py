@@ -205,15 +205,12 @@ def _run(argv: list[str]) -> int:
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
     if args.learner_cpus:
-        from bher.common.process import check_cpus
+        from bher.common.process import split_cpus
 
         try:
-            cpus = check_cpus(args.learner_cpus, "--learner-cpus")
+            split_cpus(args.learner_cpus)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-        if not set(range(os.cpu_count() or 1)) - cpus:
-            raise ConfigError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
-                              "cores for the replay, the actors, the evaluator and the router")
     from bher.app.launch import Launcher
 
     print(f"bher run: env {cfg.env}, {cfg.agent.heads} heads on {args.actors} actor processes, "

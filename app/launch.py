@@ -32,7 +32,7 @@ from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig
 from bher.common.metrics import epoch_line
-from bher.common.process import check_cpus, pin_to_cpus
+from bher.common.process import pin_to_cpus, split_cpus
 
 log = logging.getLogger("bher.run")
 
@@ -169,11 +169,8 @@ class Launcher:
             raise ValueError(f"training_nice must be in [0, 19], got {training_nice}")
         # the learner on cores of its own, everything else (this launcher and its router
         # too) on the others: its update loop then shares its cores with nothing
-        self.learner_cpus = check_cpus(learner_cpus, "--learner-cpus") if learner_cpus else set()
-        self.other_cpus = set(range(os.cpu_count() or 1)) - self.learner_cpus
-        if self.learner_cpus and not self.other_cpus:
-            raise ValueError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
-                             "cores for the replay, the actors, the evaluator and the router")
+        self.learner_cpus, self.other_cpus = (split_cpus(learner_cpus) if learner_cpus
+                                              else (set(), set()))
         # an unknown name fails here, before any process starts
         run = resolve_run(cfg)  # a copy: `cfg` stays the caller's as it was
         self.cfg, self.run_dir = run.cfg, run.run_dir

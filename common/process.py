@@ -134,6 +134,17 @@ def check_cpus(cpus: tuple[int, ...] | set[int], what: str = "--cpus") -> set[in
     return set(cpus)
 
 
+def split_cpus(learner_cpus: tuple[int, ...] | set[int]) -> tuple[set[int], set[int]]:
+    """`bher run --learner-cpus`: the learner's cores and the others', or a ValueError where a
+    core is missing or none is left for the rest."""
+    mine = check_cpus(learner_cpus, "--learner-cpus")
+    others = set(range(os.cpu_count() or 1)) - mine
+    if not others:
+        raise ValueError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
+                         "cores for the replay, the actors, the evaluator and the router")
+    return mine, others
+
+
 def pin_to_cpus(cpus: set[int]) -> None:
     """Every thread of this process on `cpus` (the threads and processes it starts later
     inherit it): the kernel sets a thread's affinity, not a process's, and Zenoh's runtime
