@@ -205,7 +205,7 @@ def _run(argv: list[str]) -> int:
         raise ConfigError("--publish-every must be >= 0, and 0 with --sync (lock-step waits "
                           "for every version's weights)")
     if args.learner_cpus:
-        from bher.common.process import split_cpus
+        from bher.common.cores import split_cpus
 
         try:
             split_cpus(args.learner_cpus)

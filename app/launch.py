@@ -31,8 +31,8 @@ from bher.common.config.flags import DEFAULT_PREFETCH
 from bher.common.config.record import prepare_run_dir
 from bher.common.config.run import resolve_run
 from bher.common.config.settings import TrainConfig
+from bher.common.cores import pin_to_cpus, split_cpus
 from bher.common.metrics import epoch_line
-from bher.common.process import pin_to_cpus, split_cpus
 
 log = logging.getLogger("bher.run")
 

@@ -26,6 +26,7 @@ from bher.common.bus.keys import Keys, check_name
 from bher.common.bus.messages import decode_control
 from bher.common.bus.parent import PARENT_ENV
 from bher.common.bus.shm import prune_after_exit, prune_orphans
+from bher.common.cores import check_cpus, pin_to_cpus
 
 
 def _cfg_item(text: str) -> tuple[str, str]:
@@ -70,6 +71,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="set one configuration value (JSON5), as zenohd's --cfg; applied "
                         "after the file, --listen and --connect")
     p.add_argument("--no-shm", action="store_true", help="disable shared memory")
+    p.add_argument("--cpus", type=int, nargs="+", default=[], metavar="CPU",
+                   help="route on these cores only, as the bher-* services' --cpus (e.g. off "
+                        "the learner's cores); default: any core")
     p.add_argument("--exit-with-run", metavar="RUN", type=_run_name, default=None,
                    help="exit (status 0) once run RUN's learner announces the end of the run "
                         "(bher/RUN/control stop), so that `docker compose up` can return")
@@ -98,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     prune_orphans()  # segments of processes killed before they could remove theirs
     try:
+        if args.cpus:  # before the session starts Zenoh's threads, which inherit it
+            pin_to_cpus(check_cpus(tuple(args.cpus)))
         cfg = make_config(args)
         endpoints = cfg.get_json("listen/endpoints")
         peers = cfg.get_json("connect/endpoints")

@@ -31,6 +31,7 @@ from bher.common.bus.shm import prune_after_exit, prune_orphans
 from bher.common.config.flags import Config, ConfigFile, Flag, NoShm
 from bher.common.config.run import Run, resolve_run
 from bher.common.config.settings import ConfigError, TrainConfig
+from bher.common.cores import check_cpus, pin_to_cpus
 from bher.common.envs.base import UnknownEnvironmentError
 from bher.common.types import EnvSpec
 
@@ -120,45 +121,6 @@ def lower_priority(nice: int) -> None:
         Path("/proc/self/autogroup").write_text(f"{nice}\n")
     except OSError:  # no autogroup (not Linux, or the kernel has none): the nice is enough
         pass
-
-
-def check_cpus(cpus: tuple[int, ...] | set[int], what: str = "--cpus") -> set[int]:
-    """The cores as a set, or a ValueError that says which one this machine does not have."""
-    if not hasattr(os, "sched_setaffinity"):
-        raise ValueError(f"{what} needs Linux (sched_setaffinity)")
-    have = os.cpu_count() or 1
-    bad = sorted(c for c in cpus if not 0 <= c < have)
-    if bad:
-        raise ValueError(f"{what}: no core {', '.join(map(str, bad))} on this machine "
-                         f"(it has 0-{have - 1})")
-    return set(cpus)
-
-
-def split_cpus(learner_cpus: tuple[int, ...] | set[int]) -> tuple[set[int], set[int]]:
-    """`bher run --learner-cpus`: the learner's cores and the others', or a ValueError where a
-    core is missing or none is left for the rest."""
-    mine = check_cpus(learner_cpus, "--learner-cpus")
-    others = set(range(os.cpu_count() or 1)) - mine
-    if not others:
-        raise ValueError(f"--learner-cpus must leave at least one of the {os.cpu_count()} "
-                         "cores for the replay, the actors, the evaluator and the router")
-    return mine, others
-
-
-def pin_to_cpus(cpus: set[int]) -> None:
-    """Every thread of this process on `cpus` (the threads and processes it starts later
-    inherit it): the kernel sets a thread's affinity, not a process's, and Zenoh's runtime
-    or a launcher's helpers may have started threads already. OSError where the kernel
-    refuses the cores (a cgroup's cpuset without them)."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:  # no /proc: this thread, and what it starts from now on
-        tids = [0]
-    for tid in tids:
-        try:
-            os.sched_setaffinity(tid, cpus)
-        except ProcessLookupError:  # a thread that ended meanwhile
-            pass
 
 
 SWITCH_INTERVAL_S = 0.0005

@@ -12,7 +12,8 @@ import tyro
 
 from bher.common.config.errors import ConfigError
 from bher.common.config.flags import DEFAULT_PREFETCH, Flag, Prefetch, PublishEvery, parse
-from bher.common.process import Context, ProcessArgs, bus_options, check_cpus, run_process
+from bher.common.cores import check_cpus
+from bher.common.process import Context, ProcessArgs, bus_options, run_process
 
 DESCRIPTION = ("The BHER learner: asks the replay for one prioritized minibatch per head, "
                "updates all K heads in one batched step, publishes weights every cycle, owns "

@@ -29,7 +29,7 @@ import torch.multiprocessing as tmp
 
 from bher.common.bus import session as bus
 from bher.common.bus.keys import Keys
-from bher.common.process import pin_to_cpus
+from bher.common.cores import pin_to_cpus
 from bher.learner.publisher import (
     States,
     WeightsPublisher,

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import psutil
 import pytest
 
 from bher.app.launch import Launcher
@@ -23,7 +24,7 @@ TWO_CORES = pytest.mark.skipif(
 def test_every_thread_goes_to_the_cores_also_those_started_before() -> None:
     code = """
 import os, threading
-from bher.common.process import pin_to_cpus
+from bher.common.cores import pin_to_cpus
 seen, go = {}, threading.Event()
 def early():
     go.wait()
@@ -90,3 +91,28 @@ def test_the_learner_alone_on_its_cores_and_its_publisher_with_the_rest(tmp_path
     assert all("--cpus" not in c.cmd for c in plain)
     with pytest.raises(ValueError, match="no core 4096"):
         Launcher(cfg, progress=False, learner_cpus=(4096,))
+
+
+def test_a_router_on_cores_this_machine_does_not_have_is_refused() -> None:
+    done = subprocess.run([sys.executable, "-m", "bher.app.router", "--cpus", "4096",
+                           "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 2 and "--cpus: no core 4096" in done.stderr, done.stderr
+
+
+@TWO_CORES
+def test_the_router_routes_from_the_cores_it_is_given() -> None:
+    from bher.common.bus import session as bus
+
+    last = (os.cpu_count() or 2) - 1
+    endpoint = bus.free_tcp_endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "bher.app.router", "--cpus", str(last),
+                             "--listen", endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and "routing on" in proc.stdout.readline()
+        tids = [t.id for t in psutil.Process(proc.pid).threads()]
+        assert len(tids) > 1  # Zenoh's runtime is up, and on that core too
+        assert {t: os.sched_getaffinity(t) for t in tids} == {t: {last} for t in tids}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
