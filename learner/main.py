@@ -39,8 +39,8 @@ class LearnerArgs(ProcessArgs):
     without it, from a thread of the learner's process."""
     publish_cpus: Annotated[tuple[int, ...], tyro.conf.arg(
         metavar="CPU", help_behavior_hint="(default: the learner's)")] = ()
-    """With --publish-process: the cores of that process, e.g. the others than --cpus gives
-    the learner, so that its encoding does not take the update loop's core."""
+    """With --publish-process: that process's cores, e.g. cores other than the learner's
+    --cpus, so that the encoding does not take the update loop's core."""
 
 
 def _start(ctx: Context, session: Any, stop: threading.Event) -> None:
