@@ -213,22 +213,22 @@ class Launcher:
             common.append("--no-shm")
         sync = ["--sync"] if self.sync else []
         py = [sys.executable, "-m"]
-        learner = [*common]
+        mine: list[str] = []  # the learner's cores, and everyone else's
+        theirs: list[str] = []
         if self.learner_cpus:
-            others = ["--cpus", *map(str, sorted(self.other_cpus))]
-            learner += ["--cpus", *map(str, sorted(self.learner_cpus))]
+            others = [str(c) for c in sorted(self.other_cpus)]
+            theirs = ["--cpus", *others]
+            mine = ["--cpus", *(str(c) for c in sorted(self.learner_cpus))]
             if self.publish_process:  # its encoding off the update loop's cores too
-                learner += ["--publish-cpus", *others[1:]]
-            common = [*common, *others]
-        evaluator = common  # the evaluator at the launcher's own priority, the others below
+                mine += ["--publish-cpus", *others]
+        evaluator = [*common, *theirs]  # at the launcher's own priority, the others below
         if self.training_nice:
             common = [*common, "--nice", str(self.training_nice)]
-            learner += ["--nice", str(self.training_nice)]
         children = [
-            Child("replay", [*py, "bher.replay.main", *common, *sync,
+            Child("replay", [*py, "bher.replay.main", *common, *theirs, *sync,
                              "--tolerance", str(self.tolerance),
                              "--data-dir", str(self.run_dir / "replay")]),
-            Child("learner", [*py, "bher.learner.main", *learner,
+            Child("learner", [*py, "bher.learner.main", *common, *mine,
                               "--prefetch", str(self.prefetch),
                               *(["--publish-every", str(self.publish_every)]
                                 if self.publish_every > 0 else []),
@@ -237,8 +237,8 @@ class Launcher:
         ]
         for heads in split_heads(self.cfg.agent.heads, self.actors):
             spec = f"{heads[0]}-{heads[-1]}"
-            children.append(Child(f"actor-{spec}", [*py, "bher.actor.main", *common, *sync,
-                                                     "--head", spec]))
+            children.append(Child(f"actor-{spec}", [*py, "bher.actor.main", *common, *theirs,
+                                                     *sync, "--head", spec]))
         return children
 
     def _start(self, child: Child, extra: tuple[str, ...] = ()) -> None:

@@ -241,13 +241,12 @@ class Learner:
 
             bus.undeclare_all(self.pubs)  # the child declares the weights keys
             a = self.agent
-            mine = os.sched_getaffinity(0)
-            _pin(_others(_LEARNER_CPUS))  # the child starts on the other cores
+            # with --learner-cpus the child on the other cores, as bher run puts it
+            cores = {"cpus": _others(_LEARNER_CPUS)} if _LEARNER_CPUS else {}
             self.process = PublisherProcess(
                 bus_.BusOptions(mode="client", connect=[endpoint], multicast=False, shm=SHM),
                 self.keys.run, self.parts, self.cfg.agent.heads,
-                [a.actor_state(), a.critic_state(), a.norm_state()])
-            os.sched_setaffinity(0, mine)
+                [a.actor_state(), a.critic_state(), a.norm_state()], **cores)
         self.publisher: Any = None
         if self.process is None:
             try:  # the learner's own: the puts on a thread of their own

@@ -223,17 +223,18 @@ def run_process(name: str, parse_args: Callable[[list[str]], Any], argv: list[st
         return 2
     if args.nice:
         lower_priority(args.nice)
+    cores = " ".join(map(str, sorted(cpus or ())))
     if cpus:
         try:
             pin_to_cpus(cpus)
         except OSError as exc:
-            print(f"{name}: --cpus {' '.join(map(str, sorted(cpus)))}: {exc}", file=sys.stderr)
+            print(f"{name}: --cpus {cores}: {exc}", file=sys.stderr)
             return 2
     logging.basicConfig(level=args.bus.log_level, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     log = logging.getLogger(f"bher.{name}")
     if cpus:
-        log.info("on cores %s only", " ".join(map(str, sorted(cpus))))
+        log.info("on cores %s only", cores)
     try:
         ctx = _context(args)
     except (ConfigError, UnknownEnvironmentError, ValueError) as exc:
